@@ -1,0 +1,1 @@
+"""The ``texfusion-rt`` command: argument parsing and reporting, no math."""

@@ -1,0 +1,26 @@
+"""Project errors. Each carries one line that names the file and what is wrong.
+
+The CLI turns any :class:`TexFusionError` into that line on stderr and exit status 2.
+"""
+
+from __future__ import annotations
+
+
+class TexFusionError(Exception):
+    """Base class: bad input that the user can fix. ``str(err)`` is the one-line message."""
+
+
+class MeshError(TexFusionError):
+    """The mesh file is unreadable, empty or geometrically unusable."""
+
+
+class ModelError(TexFusionError):
+    """A model folder is malformed, tampered with or incompatible."""
+
+
+class ConfigError(TexFusionError):
+    """An option or configuration value is invalid."""
+
+
+class OutputError(TexFusionError):
+    """An output path cannot be written."""
