@@ -1,0 +1,406 @@
+"""The Sequential Interlaced Multiview Sampler (SIMS), numpy only.
+
+Paper: TexFusion (Cao et al., ICCV 2023), Section 4.1 (Eq. 3), Section 4.2.2 (Eq. 4, aggregation)
+and Algorithm 1 of the appendix. :func:`sims` is Algorithm 1, top to bottom; the two-round
+driver of Section 4.2.3 is :mod:`texfusion_rt.rounds`.
+
+Layouts: a latent texture is (H, W, C) float32 at the API and a flat (H*W, C) float32 array
+inside (row-major texel index ``row * W + col``, see :mod:`texfusion_rt.gbuffer`); latent images
+for the denoiser are (V, C, h, w) float32 channel-first, depth (V, 1, h, w) float32.
+
+Speed rule (DESIGN.md): geometry buffers depend on cameras only, so a worker thread computes them
+(and every texture-independent per-view array: unique texels, pixel grouping, quality ``Q_n``)
+ahead of the sampler. A camera-step on the critical path touches only the texels its view sees.
+"""
+
+from __future__ import annotations
+
+import time
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Callable, Literal, Protocol, Sequence, runtime_checkable
+
+import numpy as np
+
+from .cameras import Camera
+from .errors import ConfigError
+from .gbuffer import ViewBuffers
+from .schedule import Schedule, ddim_coefficients, ddim_step, renoise_coefficients
+
+Renoise = Literal["shared", "fresh"]
+BufferSource = Callable[[Camera], ViewBuffers]
+
+
+@runtime_checkable
+class Denoiser(Protocol):
+    """Anything that predicts epsilon for a batch of latent views.
+
+    ``eps = denoiser(x, t, depth, prompts)`` with x (V, C, h, w) float32 at training timestep
+    ``t`` (int), depth (V, 1, h, w) float32 in [-1, 1], prompts a sequence of V strings; returns
+    (V, C, h, w) float32. The Models issue's guided UNet, :class:`texfusion_rt.oracle.OracleDenoiser`
+    and :class:`texfusion_rt.oracle.NullDenoiser` are implementations.
+
+    Optional: a method ``observe_view(buf: ViewBuffers)``; when present, :func:`sims` calls it
+    with the view's buffers right before each call (oracles need to know which texel a pixel
+    shows; a real UNet does not).
+    """
+
+    def __call__(self, x: np.ndarray, t: int, depth: np.ndarray, prompts: Sequence[str]) -> np.ndarray: ...
+
+
+@dataclass(frozen=True, eq=False)
+class ViewPlan:
+    """Texture-independent arrays of one view, computed off the critical path.
+
+    buf : the view's :class:`ViewBuffers` (k hit pixels, m distinct texels seen).
+    texels : (m,) int64 distinct flat texel indices the view sees, ascending.
+    inverse : (k,) int64, position in ``texels`` of each hit pixel (``buf.pix`` order).
+    pix_sorted : (k,) int64 hit pixel flat indices grouped by texel (stable order).
+    starts : (m,) int64 start of each texel's group in ``pix_sorted``.
+    count : (m, 1) float32 pixels per texel, the paper's M_{i,n} > 0.
+    quality : (m,) float32, Q_{i,n} = per-texel max of -J (negative Jacobian magnitude).
+    background : (b,) int64 flat indices of pixels that miss the mesh, ascending.
+    depth : (1, 1, h, w) float32 conditioning.
+    """
+
+    buf: ViewBuffers
+    texels: np.ndarray
+    inverse: np.ndarray
+    pix_sorted: np.ndarray
+    starts: np.ndarray
+    count: np.ndarray
+    quality: np.ndarray
+    background: np.ndarray
+    depth: np.ndarray
+
+
+def plan_view(buf: ViewBuffers) -> ViewPlan:
+    """Precompute a :class:`ViewPlan` from geometry buffers (pure function of the buffers)."""
+    texels, inverse, count = np.unique(buf.pix_texel, return_inverse=True, return_counts=True)
+    order = np.argsort(inverse, kind="stable")
+    starts = np.zeros(texels.size, dtype=np.int64)
+    if texels.size:
+        starts[1:] = np.cumsum(count)[:-1]
+    pix_sorted = buf.pix[order]
+    neg_j = -np.asarray(buf.jacobian, np.float32).reshape(-1)[pix_sorted]
+    quality = np.maximum.reduceat(neg_j, starts) if texels.size else np.zeros(0, np.float32)
+    miss = np.ones(buf.height * buf.width, dtype=bool)
+    miss[buf.pix] = False
+    return ViewPlan(
+        buf=buf,
+        texels=texels.astype(np.int64),
+        inverse=inverse.astype(np.int64).reshape(-1),
+        pix_sorted=pix_sorted,
+        starts=starts,
+        count=count.astype(np.float32)[:, None],
+        quality=quality.astype(np.float32),
+        background=np.flatnonzero(miss),
+        depth=np.asarray(buf.depth, np.float32).reshape(1, 1, buf.height, buf.width),
+    )
+
+
+class PlanPrefetcher:
+    """Computes the view plans of a known camera sequence ahead, on one worker thread.
+
+    source : camera -> ViewBuffers (e.g. ``RayCaster(...).buffers`` with the texture size bound).
+    cameras : the flat sequence of cameras in the order :func:`sims` will ask for them.
+    ahead : how many positions to keep submitted ahead of the current one (0: compute inline).
+    A camera that occurs several times (fixed cameras of round 2) is computed once and kept
+    until its last use. ``wait_s`` accumulates the time the sampler spent blocked on plans.
+    """
+
+    def __init__(self, source: BufferSource, cameras: Sequence[Camera], ahead: int = 24):
+        self._source = source
+        self._cams = list(cameras)
+        self._ahead = max(int(ahead), 0)
+        self._last_use = {c: pos for pos, c in enumerate(self._cams)}
+        self._pending: dict[Camera, Future | ViewPlan] = {}
+        self._next = 0
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="sims-buffers") if self._ahead else None
+        self.wait_s = 0.0
+
+    def _make(self, cam: Camera) -> ViewPlan:
+        return plan_view(self._source(cam))
+
+    def _submit_until(self, end: int) -> None:
+        end = min(end, len(self._cams))
+        while self._next < end:
+            cam = self._cams[self._next]
+            if cam not in self._pending:
+                self._pending[cam] = self._pool.submit(self._make, cam)
+            self._next += 1
+
+    def get(self, pos: int) -> ViewPlan:
+        """The plan of the camera at flat position ``pos`` (blocks until it is ready)."""
+        cam = self._cams[pos]
+        t0 = time.perf_counter()
+        if self._pool is None:
+            item = self._pending.get(cam)
+            plan = item if item is not None else self._make(cam)
+            if self._last_use[cam] > pos:
+                self._pending[cam] = plan
+        else:
+            self._submit_until(pos + 1)
+            plan = self._pending[cam].result()
+        if self._last_use[cam] == pos:
+            self._pending.pop(cam, None)
+        self.wait_s += time.perf_counter() - t0
+        if self._pool is not None:
+            self._submit_until(pos + 1 + self._ahead)
+        return plan
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+        self._pending.clear()
+
+
+@dataclass(frozen=True, eq=False)
+class SimsEvent:
+    """What the progress callback receives after each camera-step (references, not copies).
+
+    round : run label given to :func:`sims` (1 or 2 in the two-round driver).
+    step : 0-based step counter (0 .. steps-1); level : the paper's i (T .. 1), going from
+    t = ``t`` to t = ``t_prev``; view, views : n (0-based) and N of this step.
+    camera, plan : the view's camera and :class:`ViewPlan` (texels (m,), count, quality).
+    z_in : (m, C) float32 composed values z_{i,n} at ``plan.texels`` (what the view rendered).
+    renoised : (m,) bool, texels re-noised from level i-1 (visited earlier in this step).
+    written : (m,) bool, texels this view wrote (update area U of Eq. 4).
+    x_in : (C, h, w) float32 rendered input including background noise; eps : (C, h, w) float32.
+    """
+
+    round: int
+    step: int
+    steps: int
+    level: int
+    t: int
+    t_prev: int
+    view: int
+    views: int
+    camera: Camera
+    plan: ViewPlan
+    z_in: np.ndarray
+    renoised: np.ndarray
+    written: np.ndarray
+    x_in: np.ndarray
+    eps: np.ndarray
+
+
+@dataclass
+class SimsStats:
+    """Timings of one run (seconds) and counts. ``critical_s = total_s - denoise_s - wait_s`` is
+    the sampler's own work; divide by ``camera_steps`` for the per-camera-step overhead."""
+
+    camera_steps: int = 0
+    denoiser_calls: int = 0
+    total_s: float = 0.0
+    denoise_s: float = 0.0
+    wait_s: float = 0.0
+
+    @property
+    def critical_s(self) -> float:
+        return self.total_s - self.denoise_s - self.wait_s
+
+
+@dataclass(frozen=True, eq=False)
+class SimsResult:
+    """Output of :func:`sims`.
+
+    texture : (H, W, C) float32, z_0: the texture aggregated at level 0 (t = timesteps[0], 300).
+    x0_texture : (H, W, C) float32, the last step's x0 predictions aggregated by the same rule
+        (Eq. 4: per-texel mean, best quality wins); 0 where no last-step view saw the texel.
+    x0_seen : (H, W) bool, texels some view of the last step saw.
+    x0_views : (N, C, h, w) float32, x0 prediction of every view of the last step (the output
+        for decoding), background pixels included (mask them with ``views[n].hit``).
+    views : the last step's N ViewBuffers; cameras : their cameras.
+    stats : :class:`SimsStats`.
+    """
+
+    texture: np.ndarray
+    x0_texture: np.ndarray
+    x0_seen: np.ndarray
+    x0_views: np.ndarray
+    views: list[ViewBuffers]
+    cameras: list[Camera]
+    stats: SimsStats = field(default_factory=SimsStats)
+
+
+def view_prompt(prompt: str, camera: Camera) -> str:
+    """View-dependent prompt of the paper's appendix: ``"<prompt>, <front|side|rear|top> view"``."""
+    return f"{prompt}, {camera.label} view"
+
+
+def sims(
+    denoiser: Denoiser,
+    z_T: np.ndarray,
+    cameras: Sequence[Sequence[Camera]],
+    buffers: BufferSource,
+    schedule: Schedule,
+    rng: np.random.Generator,
+    prompt: str = "",
+    *,
+    eta: float = 1.0,
+    tau: float = 0.5,
+    renoise: Renoise = "shared",
+    view_prompts: bool = True,
+    callback: Callable[[SimsEvent], None] | None = None,
+    round_label: int = 1,
+    prefetch: int = 24,
+) -> SimsResult:
+    """Sequential Interlaced Multiview Sampler: TexFusion Algorithm 1 (appendix), Eq. 3 and 4.
+
+    Parameters
+    ----------
+    denoiser : :class:`Denoiser`, called once per camera-step with V = 1.
+    z_T : (H, W, C) float32, the latent texture at level T (t = ``schedule.timesteps[-1]``):
+        N(0, I) for round 1, the stochastically encoded round-1 texture for round 2.
+    cameras : one sequence of N cameras per step, noisiest step first (``len == schedule.steps``);
+        round 1 passes fresh jittered cameras for every step, round 2 the same 9 each step.
+    buffers : camera -> :class:`ViewBuffers` with ``tex_shape == (H, W)``; called on a worker
+        thread ahead of need (``prefetch`` positions ahead; 0 computes inline).
+    schedule : levels t_T .. t_0 and their alpha (see :mod:`texfusion_rt.schedule`).
+    rng : the run's generator. Draw order, exactly: for each step i = T .. 1: (1) with
+        ``renoise="shared"``, eps_i as (H*W, C) float32; then for each view n = 1 .. N:
+        (2) with ``renoise="fresh"`` and some texel to re-noise, (r, C) float32 for those r texels
+        in ascending texel order; (3) background noise (b, C) float32 for the b pixels that miss,
+        ascending pixel order, when b > 0; (4) when tau * sigma_i > 0, varepsilon_{i,n} as
+        (C, h, w) float32. Nothing else draws (camera jitter is drawn by the caller).
+    prompt : text prompt; with ``view_prompts`` each view gets ``"<prompt>, <label> view"``.
+    eta, tau : DDIM noise scale and temperature (appendix: eta 1; tau 0.5 round 1, 0 round 2).
+    renoise : "shared" draws eps_i once per step as Algorithm 1 does (a texel re-noised twice in
+        one step receives the same noise twice); "fresh" draws new texture-space noise for every
+        re-noising, which keeps every marginal exact (instrument 2).
+    callback : called with a :class:`SimsEvent` after every camera-step (progress, instruments).
+    round_label : copied into events.
+
+    Returns a :class:`SimsResult`.
+
+    Notation (code -> paper): ``z_lvl`` -> z_i (texture at the start of step i), ``z`` ->
+    z_{i-1,n} (being aggregated), ``visited`` -> M_i > 0, ``Q`` -> Q_i, ``plan.quality`` ->
+    Q_{i,n}, ``plan.count`` -> M_{i,n}, ``(a, b)`` -> re-noising coefficients
+    (sqrt(alpha_i/alpha_{i-1}), sqrt(1 - alpha_i/alpha_{i-1})), ``coef`` -> DDIM scalars,
+    ``x`` -> x'_{i,n}, ``x_prev`` -> x_{i-1,n}, ``x0`` -> hat x_{0,n}.
+    """
+    if renoise not in ("shared", "fresh"):
+        raise ConfigError(f"sims: renoise must be 'shared' or 'fresh', got {renoise!r}")
+    if len(cameras) != schedule.steps:
+        raise ConfigError(f"sims: {len(cameras)} camera sets given for a {schedule.steps}-step schedule")
+    if z_T.ndim != 3:
+        raise ConfigError(f"sims: z_T must be (H, W, C), got shape {z_T.shape}")
+    H, W, C = z_T.shape
+    HW = H * W
+    stats = SimsStats()
+    t_start = time.perf_counter()
+    observe = getattr(denoiser, "observe_view", None)
+    flat_cams = [cam for step_cams in cameras for cam in step_cams]
+    fetch = PlanPrefetcher(buffers, flat_cams, ahead=prefetch)
+    pos = 0
+
+    z = np.array(z_T, dtype=np.float32).reshape(HW, C)  # z_T ~ N(0, I) (or encoded round-1 texture)
+    x0_tex = np.zeros((HW, C), np.float32)
+    x0_seen = np.zeros(HW, bool)
+    x0_views: list[np.ndarray] = []
+    last_bufs: list[ViewBuffers] = []
+    try:
+        for step in range(schedule.steps):
+            i = schedule.steps - step  # paper's level index, T .. 1
+            t, t_prev = int(schedule.timesteps[i]), int(schedule.timesteps[i - 1])
+            abar_i, abar_prev = float(schedule.abar[i]), float(schedule.abar[i - 1])
+            a, b = renoise_coefficients(abar_i, abar_prev)
+            coef = ddim_coefficients(abar_i, abar_prev, eta=eta, tau=tau)
+            last = i == 1
+            step_cams = cameras[step]
+            N = len(step_cams)
+            # Step init: M_i = 0, Q_i = -inf, z_{i-1,0} = z_i, forward noise eps_i.
+            z_lvl = z
+            z = z_lvl.copy()
+            visited = np.zeros(HW, bool)
+            Q = np.full(HW, -np.inf, np.float32)
+            eps_i = rng.standard_normal((HW, C), dtype=np.float32) if renoise == "shared" else None
+
+            for n, cam in enumerate(step_cams):
+                plan = fetch.get(pos)
+                pos += 1
+                buf = plan.buf
+                if buf.tex_shape != (H, W):
+                    raise ConfigError(f"sims: buffers have tex_shape {buf.tex_shape}, texture is {(H, W)}")
+                tx = plan.texels
+                hw = buf.height * buf.width
+
+                # Compose (Eq. 3, corrected ratio): z_{i,n} = M_i (a z_{i-1,n-1} + b eps_i) + (1 - M_i) z_i,
+                # evaluated only at the texels this view sees.
+                seen_before = visited[tx]
+                z_in = z_lvl[tx]
+                if seen_before.any():
+                    tv = tx[seen_before]
+                    noise = eps_i[tv] if eps_i is not None else rng.standard_normal((tv.size, C), dtype=np.float32)
+                    z_in[seen_before] = a * z[tv] + b * noise
+
+                # Render R(z_{i,n}; C_n) by nearest texel; background ~ N(0, 1), the variance-preserving
+                # marginal of unit-variance latents at any t (the oracle's background prior).
+                x = np.empty((C, hw), np.float32)
+                if plan.background.size:
+                    x[:, plan.background] = rng.standard_normal((plan.background.size, C), dtype=np.float32).T
+                x[:, buf.pix] = z_in[plan.inverse].T
+
+                # Denoise with guidance, the view's prompt and depth.
+                if observe is not None:
+                    observe(buf)
+                t0 = time.perf_counter()
+                eps = denoiser(
+                    x.reshape(1, C, buf.height, buf.width),
+                    t,
+                    plan.depth,
+                    [view_prompt(prompt, cam) if view_prompts else prompt],
+                )
+                stats.denoise_s += time.perf_counter() - t0
+                stats.denoiser_calls += 1
+                eps = np.asarray(eps, np.float32).reshape(C, hw)
+
+                # DDIM step with eta and temperature tau (Algorithm 1, "Perform denoising").
+                var_noise = (
+                    rng.standard_normal((C, hw), dtype=np.float32) if coef.prev_noise > 0.0 else None
+                )
+                x_prev, x0 = ddim_step(x, eps, coef, var_noise)
+
+                # Inverse render: z'_{i-1,n} = per-texel mean of the pixels that hit it; Q_{i,n} precomputed.
+                z_new = (np.add.reduceat(x_prev[:, plan.pix_sorted], plan.starts, axis=1).T / plan.count)
+
+                # Aggregate (Eq. 4): update where M_{i,n} > 0 and Q_{i,n} > Q_i; then M_i, Q_i.
+                q_old = Q[tx]
+                upd = plan.quality > q_old
+                z[tx[upd]] = z_new[upd]
+                visited[tx] = True
+                Q[tx] = np.maximum(q_old, plan.quality)
+
+                if last:  # x0 predictions are the outputs; aggregate them by the same rule.
+                    x0_views.append(x0.reshape(C, buf.height, buf.width))
+                    last_bufs.append(buf)
+                    x0_mean = np.add.reduceat(x0[:, plan.pix_sorted], plan.starts, axis=1).T / plan.count
+                    x0_tex[tx[upd]] = x0_mean[upd]
+                    x0_seen[tx] = True
+                stats.camera_steps += 1
+                if callback is not None:
+                    callback(
+                        SimsEvent(
+                            round=round_label, step=step, steps=schedule.steps, level=i, t=t, t_prev=t_prev,
+                            view=n, views=N, camera=cam, plan=plan, z_in=z_in, renoised=seen_before,
+                            written=upd, x_in=x.reshape(C, buf.height, buf.width),
+                            eps=eps.reshape(C, buf.height, buf.width),
+                        )
+                    )
+            # z_{i-1} = z_{i-1,N}
+    finally:
+        stats.wait_s = fetch.wait_s
+        fetch.close()
+    stats.total_s = time.perf_counter() - t_start
+    return SimsResult(
+        texture=z.reshape(H, W, C),
+        x0_texture=x0_tex.reshape(H, W, C),
+        x0_seen=x0_seen.reshape(H, W),
+        x0_views=np.stack(x0_views) if x0_views else np.zeros((0, C, 0, 0), np.float32),
+        views=last_bufs,
+        cameras=list(cameras[-1]),
+        stats=stats,
+    )
