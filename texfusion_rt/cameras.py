@@ -22,6 +22,7 @@ front/rear, since such a camera sees the front or rear at least as much as the s
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from functools import cached_property
 from typing import Literal, Sequence
 
 import numpy as np
@@ -52,6 +53,10 @@ class Camera:
 
     def basis(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Unit (right, up, forward) vectors, each (3,) float64; forward points at the target."""
+        return self._basis
+
+    @cached_property
+    def _basis(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         eye = np.asarray(self.eye, np.float64)
         fwd = np.asarray(self.target, np.float64) - eye
         fwd /= np.linalg.norm(fwd)
@@ -61,6 +66,8 @@ class Camera:
         right = np.cross(fwd, hint)
         right /= np.linalg.norm(right)
         up = np.cross(right, fwd)
+        for a in (right, up, fwd):
+            a.setflags(write=False)
         return right, up, fwd
 
     @property

@@ -1,0 +1,329 @@
+"""Stage 4 of DESIGN.md: geometry buffers by ray casting (Embree through embreex, or numpy).
+
+One ray API with two backends, checked against each other in the tests: :class:`EmbreeBackend`
+(fast, float32) and :class:`NumpyBackend` (Moller-Trumbore over every triangle, float64: the
+reference, for tests and for machines without embreex). Both return, per ray, the hit face
+(-1 on a miss), the ray parameter ``t`` and Embree's barycentric ``(u, v)`` of the hit, with the
+hit point ``(1 - u - v) p0 + u p1 + v p2``.
+
+:class:`RayCaster` turns hits into :class:`~texfusion_rt.gbuffer.ViewBuffers`:
+
+- Jacobian: analytic, from ray differentials on the hit triangle (no neighbour differences). For
+  a pixel ray ``o + s d(p, q)`` hitting the plane ``n . x = n . p0``, the hit point moves as
+  ``dX/dp = s (d_p - d (n . d_p) / (n . d))`` (same for q), and UV moves as ``M dX`` with the
+  per-face linear map ``M = T (E^T E)^-1 E^T`` (E: the face's edge vectors, T: its UV edges).
+  In texels, ``J = W H |du/dp dv/dq - du/dq dv/dp|``.
+- Depth for SD2-depth: inverse depth ``1 / z`` (z along the view axis), near is high. Per view,
+  the nearest surface maps to 1, the farthest to ``-1 + 2 * depth_gap`` and background to -1 (a
+  gap keeps the far side of the object apart from the background, as monocular depth of a
+  rendered object on an empty background would). Supersampling is adaptive: inverse depth is
+  linear in screen space on a plane, so a pixel that one plane covers has its exact pixel mean at
+  the center; only pixels at silhouettes and depth discontinuities (some 3x3 neighbour differs in
+  hit, or the second difference of inverse depth is large) are resampled with ``ss x ss`` stratified rays and averaged.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from .cameras import Camera
+from .gbuffer import ViewBuffers, uv_to_texel
+
+
+class RayBackend(Protocol):
+    def intersect(self, origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """origins (r, 3), directions (r, 3) float64 -> face (r,) int64, t (r,), u (r,), v (r,) float64."""
+
+
+class EmbreeBackend:
+    """Embree scene of one triangle mesh (float32 inside Embree)."""
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray):
+        try:
+            from embreex import rtcore_scene
+            from embreex.mesh_construction import TriangleMesh
+        except ImportError:  # pragma: no cover - embreex is a runtime dependency
+            raise ImportError("embreex is missing: pip install embreex (or use backend='numpy')") from None
+        self._scene = rtcore_scene.EmbreeScene()
+        # keep references: Embree shares these buffers
+        self._v = np.ascontiguousarray(vertices, np.float32)
+        self._f = np.ascontiguousarray(faces, np.int32)
+        TriangleMesh(self._scene, self._v, self._f)
+
+    def intersect(self, origins, directions):
+        o = np.ascontiguousarray(np.broadcast_to(origins, directions.shape), np.float32)
+        d = np.ascontiguousarray(directions, np.float32)
+        res = self._scene.run(o, d, output=1)
+        face = res["primID"].astype(np.int64)
+        face[res["geomID"] < 0] = -1
+        return face, res["tfar"].astype(np.float64), res["u"].astype(np.float64), res["v"].astype(np.float64)
+
+
+class NumpyBackend:
+    """Reference ray caster: Moller-Trumbore against every triangle, float64, chunked."""
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, chunk: int = 2_000_000):
+        tri = np.asarray(vertices, np.float64)[np.asarray(faces)]
+        self.p0 = tri[:, 0]
+        self.e1 = tri[:, 1] - tri[:, 0]
+        self.e2 = tri[:, 2] - tri[:, 0]
+        self.chunk = chunk
+
+    def intersect(self, origins, directions):
+        d_all = np.asarray(directions, np.float64).reshape(-1, 3)
+        o_all = np.broadcast_to(np.asarray(origins, np.float64), d_all.shape)
+        r = d_all.shape[0]
+        m = self.p0.shape[0]
+        face = np.full(r, -1, np.int64)
+        tbest = np.full(r, np.inf)
+        ub = np.zeros(r)
+        vb = np.zeros(r)
+        step = max(1, self.chunk // max(m, 1))
+        for s in range(0, r, step):
+            o = o_all[s : s + step, None, :]
+            d = d_all[s : s + step, None, :]
+            pvec = np.cross(d, self.e2[None])
+            det = np.einsum("rmk,mk->rm", pvec, self.e1)
+            ok = np.abs(det) > 1e-14
+            inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
+            tvec = o - self.p0[None]
+            u = np.einsum("rmk,rmk->rm", tvec, pvec) * inv
+            qvec = np.cross(tvec, self.e1[None])
+            v = np.einsum("rmk,rmk->rm", d, qvec) * inv
+            t = np.einsum("mk,rmk->rm", self.e2, qvec) * inv
+            hit = ok & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 1e-9)
+            t = np.where(hit, t, np.inf)
+            j = np.argmin(t, axis=1)
+            rows = np.arange(j.size)
+            tj = t[rows, j]
+            got = np.isfinite(tj)
+            sl = slice(s, s + step)
+            face[sl] = np.where(got, j, -1)
+            tbest[sl] = tj
+            ub[sl] = np.where(got, u[rows, j], 0.0)
+            vb[sl] = np.where(got, v[rows, j], 0.0)
+        return face, tbest, ub, vb
+
+
+@dataclass(frozen=True)
+class DepthOptions:
+    """SD2-depth map settings: ``supersample`` rays per side at edge pixels, ``gap`` between the
+    farthest surface and the background (normalized units), ``edge_jump`` second difference of inverse
+    depth, relative to the view's inverse-depth range, that marks a depth discontinuity."""
+
+    supersample: int = 3
+    gap: float = 0.1
+    edge_jump: float = 0.05
+
+
+class RayCaster:
+    """Geometry buffers of a mesh, for any camera and texture size.
+
+    vertices (n, 3), faces (m, 3), uv (n, 2): a :class:`~texfusion_rt.mesh.PreparedMesh`'s arrays.
+    backend : "embree" (default) or "numpy" (the reference).
+    """
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray, backend: str = "embree"):
+        self.vertices = np.asarray(vertices, np.float64)
+        self.faces = np.asarray(faces, np.int64)
+        self.uv = np.asarray(uv, np.float64)
+        if backend == "embree":
+            self.backend: RayBackend = EmbreeBackend(self.vertices, self.faces)
+        elif backend == "numpy":
+            self.backend = NumpyBackend(self.vertices, self.faces)
+        else:
+            raise ValueError(f"unknown ray backend {backend!r}; expected 'embree' or 'numpy'")
+        tri = self.vertices[self.faces]
+        self.p0 = tri[:, 0]
+        e1 = tri[:, 1] - tri[:, 0]
+        e2 = tri[:, 2] - tri[:, 0]
+        n = np.cross(e1, e2)
+        self.normals = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+        # UV map per face: duv = M (dX), M = T (E^T E)^-1 E^T  (2 x 3), E = [e1 e2], T = [t1 t2]
+        E = np.stack([e1, e2], axis=-1)  # (m, 3, 2)
+        uvt = self.uv[self.faces]
+        T = np.stack([uvt[:, 1] - uvt[:, 0], uvt[:, 2] - uvt[:, 0]], axis=-1)  # (m, 2, 2)
+        G = np.linalg.pinv(E)  # (m, 2, 3) = (E^T E)^-1 E^T
+        self.uv_map = T @ G  # (m, 2, 3)
+        self.uv_tri = uvt
+
+    @classmethod
+    def from_mesh(cls, mesh, backend: str = "embree") -> "RayCaster":
+        """From a :class:`~texfusion_rt.mesh.PreparedMesh`."""
+        return cls(mesh.vertices, mesh.faces, mesh.uv, backend=backend)
+
+    def intersect(self, origins: np.ndarray, directions: np.ndarray):
+        """Backend hits for rays: see :class:`RayBackend`."""
+        return self.backend.intersect(origins, directions.reshape(-1, 3))
+
+    def buffers(
+        self,
+        camera: Camera,
+        tex_shape: tuple[int, int],
+        resolution: int | tuple[int, int] = 64,
+        depth: DepthOptions | None = DepthOptions(),
+    ) -> ViewBuffers:
+        """All geometry buffers of ``camera`` at ``resolution`` for a ``tex_shape`` texture.
+
+        depth None skips the depth map (zeros), e.g. for decoded-view ray casts.
+        """
+        h, w = (resolution, resolution) if np.isscalar(resolution) else tuple(resolution)
+        H, W = int(tex_shape[0]), int(tex_shape[1])
+        eye, dirs = camera.pixel_rays(h, w)
+        face, t, bu, bv = self.intersect(eye, dirs)
+        hit_flat = face >= 0
+        pix = np.flatnonzero(hit_flat)
+        f = face[pix]
+        b = np.stack([1.0 - bu[pix] - bv[pix], bu[pix], bv[pix]], axis=-1)
+        corners = self.vertices[self.faces[f]]  # (k, 3, 3)
+        xyz_k = np.einsum("kj,kjc->kc", b, corners)
+        uv_k = np.einsum("kj,kjc->kc", b, self.uv_tri[f])
+        d = dirs.reshape(-1, 3)[pix]
+        nrm = self.normals[f]
+        nd = np.einsum("kc,kc->k", nrm, d)
+        nrm_out = np.where((nd > 0)[:, None], -nrm, nrm)
+
+        # --- Jacobian (texels per pixel) from ray differentials ---
+        right, up, _ = camera.basis()
+        tanh = camera.tan_half_fov
+        d_p = (2.0 * tanh / w) * right  # dd/dp
+        d_q = -(2.0 * tanh / h) * up  # dd/dq
+        s = np.einsum("kc,kc->k", nrm, self.p0[f] - eye) / np.where(np.abs(nd) > 1e-300, nd, 1e-300)
+        nd_safe = np.where(np.abs(nd) > 1e-300, nd, 1e-300)
+        dX_dp = s[:, None] * (d_p[None] - d * ((nrm @ d_p) / nd_safe)[:, None])
+        dX_dq = s[:, None] * (d_q[None] - d * ((nrm @ d_q) / nd_safe)[:, None])
+        M = self.uv_map[f]  # (k, 2, 3)
+        duv_dp = np.einsum("kij,kj->ki", M, dX_dp)
+        duv_dq = np.einsum("kij,kj->ki", M, dX_dq)
+        jac_k = W * H * np.abs(duv_dp[:, 0] * duv_dq[:, 1] - duv_dq[:, 0] * duv_dp[:, 1])
+
+        n = h * w
+        hit = hit_flat.reshape(h, w)
+        face_img = face.astype(np.int32).reshape(h, w)
+        bary = _scatter(n, pix, b, 3).reshape(h, w, 3)
+        xyz = _scatter(n, pix, xyz_k, 3).reshape(h, w, 3)
+        normal = _scatter(n, pix, nrm_out, 3).reshape(h, w, 3)
+        uv = _scatter(n, pix, uv_k, 2).reshape(h, w, 2)
+        texel_k = uv_to_texel(uv_k, (H, W))
+        texel = np.full(n, -1, np.int64)
+        texel[pix] = texel_k
+        jac = np.zeros(n, np.float32)
+        jac[pix] = jac_k
+        depth_img = (
+            self._depth(camera, h, w, hit_flat, t, depth) if depth is not None else np.zeros((h, w), np.float32)
+        )
+        return ViewBuffers(
+            camera=camera,
+            height=h,
+            width=w,
+            tex_shape=(H, W),
+            hit=hit,
+            face=face_img,
+            bary=bary,
+            xyz=xyz,
+            normal=normal,
+            uv=uv,
+            texel=texel.reshape(h, w),
+            jacobian=jac.reshape(h, w),
+            depth=depth_img,
+            pix=pix.astype(np.int64),
+            pix_texel=texel_k.astype(np.int64),
+        )
+
+    def _depth(self, camera: Camera, h: int, w: int, hit: np.ndarray, t: np.ndarray, opt: DepthOptions) -> np.ndarray:
+        """SD2-depth map (h, w) float32, see the module docstring."""
+        if not hit.any():
+            return np.full((h, w), -1.0, np.float32)
+        # t is the z-depth: pixel directions have a unit forward component
+        disp = np.where(hit, 1.0 / np.where(hit, t, 1.0), 0.0).reshape(h, w)
+        hit2 = hit.reshape(h, w)
+        lo, hi = disp[hit2].min(), disp[hit2].max()
+        # pixels whose 3x3 neighbourhood changes hit status, or where inverse depth is not locally
+        # linear (second difference along a row or column: zero on a plane, large at a jump)
+        pad_h = np.pad(hit2, 1, mode="edge")
+        edge = np.zeros((h, w), bool)
+        for dy in (0, 1, 2):
+            for dx in (0, 1, 2):
+                edge |= pad_h[dy : dy + h, dx : dx + w] != hit2
+        pad_d = np.pad(disp, 1, mode="edge")
+        thr = opt.edge_jump * max(hi - lo, 1e-12)
+        d2x = np.abs(pad_d[1:-1, 2:] + pad_d[1:-1, :-2] - 2.0 * disp)
+        d2y = np.abs(pad_d[2:, 1:-1] + pad_d[:-2, 1:-1] - 2.0 * disp)
+        edge |= hit2 & ((d2x > thr) | (d2y > thr))
+        ss = int(opt.supersample)
+        sub = None
+        if ss > 1 and edge.any():
+            rows, cols = np.nonzero(edge)
+            g = (np.arange(ss) + 0.5) / ss - 0.5
+            off = np.stack(np.meshgrid(g, g, indexing="xy"), -1).reshape(-1, 2)  # (s, 2) (dp, dq)
+            right, up, fwd = camera.basis()
+            tanh = camera.tan_half_fov
+            x = (2.0 * (cols[:, None] + 0.5 + off[None, :, 0]) / w - 1.0) * tanh
+            y = (2.0 * (rows[:, None] + 0.5 + off[None, :, 1]) / h - 1.0) * tanh
+            dirs = fwd + x[..., None] * right - y[..., None] * up  # (e, s, 3)
+            f2, t2, _, _ = self.backend.intersect(np.asarray(camera.eye, np.float64), dirs.reshape(-1, 3))
+            hit_s = f2 >= 0
+            disp_s = np.where(hit_s, 1.0 / np.where(hit_s, t2, 1.0), 0.0)
+            if hit_s.any():
+                lo = min(lo, disp_s[hit_s].min())
+                hi = max(hi, disp_s[hit_s].max())
+            sub = (rows, cols, hit_s.reshape(len(rows), -1), disp_s.reshape(len(rows), -1))
+
+        def norm(dv, hv):
+            span = hi - lo
+            scaled = (dv - lo) / span if span > 0 else np.ones_like(dv)
+            val = (-1.0 + 2.0 * opt.gap) + (2.0 - 2.0 * opt.gap) * scaled
+            return np.where(hv, val, -1.0)
+
+        out = norm(disp, hit2)
+        if sub is not None:
+            rows, cols, hs, ds = sub
+            out[rows, cols] = norm(ds, hs).mean(axis=1)
+        return out.astype(np.float32)
+
+    def visible_fraction(self, cameras, points: np.ndarray, normals: np.ndarray | None = None) -> float:
+        """Fraction of ``points`` (n, 3) on the surface seen by at least one camera.
+
+        A point is seen when it projects inside the image and the ray from the eye towards it
+        first hits the surface within 1e-4 (normalized units) of it.
+        """
+        seen = self.visibility(cameras, points)
+        return float(seen.any(axis=0).mean())
+
+    def visibility(self, cameras, points: np.ndarray) -> np.ndarray:
+        """(len(cameras), n) bool: which camera sees which surface point."""
+        pts = np.asarray(points, np.float64)
+        out = np.zeros((len(cameras), len(pts)), bool)
+        for i, cam in enumerate(cameras):
+            pq, z = cam.project(pts, 2, 2)
+            inside = (z > 0) & (pq[:, 0] >= 0) & (pq[:, 0] <= 2) & (pq[:, 1] >= 0) & (pq[:, 1] <= 2)
+            idx = np.flatnonzero(inside)
+            if idx.size == 0:
+                continue
+            eye = np.asarray(cam.eye, np.float64)
+            d = pts[idx] - eye
+            face, t, _, _ = self.backend.intersect(eye, d)
+            out[i, idx] = (face >= 0) & (np.abs(t - 1.0) * np.linalg.norm(d, axis=1) < 1e-4)
+        return out
+
+
+def _scatter(n: int, pix: np.ndarray, vals: np.ndarray, c: int) -> np.ndarray:
+    out = np.zeros((n, c), np.float32)
+    out[pix] = vals
+    return out
+
+
+def sample_surface(vertices: np.ndarray, faces: np.ndarray, count: int, rng: np.random.Generator):
+    """Area-uniform random surface points. Returns points (count, 3) float64 and face (count,) int64."""
+    from .mesh import triangle_areas
+
+    tri = np.asarray(vertices, np.float64)[faces]
+    area = triangle_areas(tri)
+    face = rng.choice(len(faces), size=count, p=area / area.sum())
+    r1, r2 = rng.random(count), rng.random(count)
+    s = np.sqrt(r1)
+    b = np.stack([1 - s, s * (1 - r2), s * r2], axis=-1)
+    return np.einsum("kj,kjc->kc", b, tri[face]), face
