@@ -52,6 +52,10 @@ class EmbreeBackend:
         self._v = np.ascontiguousarray(vertices, np.float32)
         self._f = np.ascontiguousarray(faces, np.int32)
         TriangleMesh(self._scene, self._v, self._f)
+        tri = np.asarray(vertices, np.float64)[np.asarray(faces)]
+        self._p0 = tri[:, 0]
+        self._e1 = tri[:, 1] - tri[:, 0]
+        self._e2 = tri[:, 2] - tri[:, 0]
 
     def intersect(self, origins, directions):
         o = np.ascontiguousarray(np.broadcast_to(origins, directions.shape), np.float32)
@@ -59,7 +63,27 @@ class EmbreeBackend:
         res = self._scene.run(o, d, output=1)
         face = res["primID"].astype(np.int64)
         face[res["geomID"] < 0] = -1
-        return face, res["tfar"].astype(np.float64), res["u"].astype(np.float64), res["v"].astype(np.float64)
+        t = res["tfar"].astype(np.float64)
+        u = res["u"].astype(np.float64)
+        v = res["v"].astype(np.float64)
+        # Embree picks the face in float32; recompute t, u, v on that face in float64 so that
+        # barycentrics do not lose precision on small triangles far from the ray origin.
+        k = np.flatnonzero(face >= 0)
+        if k.size:
+            f = face[k]
+            dk = np.asarray(directions, np.float64).reshape(-1, 3)[k]
+            ok = np.broadcast_to(np.asarray(origins, np.float64), (len(face), 3))[k]
+            e1, e2 = self._e1[f], self._e2[f]
+            pvec = np.cross(dk, e2)
+            det = np.einsum("kc,kc->k", pvec, e1)
+            good = np.abs(det) > 1e-300
+            inv = 1.0 / np.where(good, det, 1.0)
+            tvec = ok - self._p0[f]
+            qvec = np.cross(tvec, e1)
+            u[k] = np.where(good, np.einsum("kc,kc->k", tvec, pvec) * inv, u[k])
+            v[k] = np.where(good, np.einsum("kc,kc->k", dk, qvec) * inv, v[k])
+            t[k] = np.where(good, np.einsum("kc,kc->k", e2, qvec) * inv, t[k])
+        return face, t, u, v
 
 
 class NumpyBackend:
