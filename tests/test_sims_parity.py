@@ -75,14 +75,15 @@ def _sims_quad(eps_fn, x_T, schedule, eta, seed):
 
 
 def _injected_noise(seed, schedule):
-    """Replay SIMS's documented draw order on a full-frame quad: per step eps_i (H*W, C), then
-    (no background) varepsilon (C, h, w)."""
-    r = np.random.default_rng(seed)
-    out = []
-    for _ in range(schedule.steps):
-        r.standard_normal((SIZE[0] * SIZE[1], C), dtype=np.float32)
-        out.append(r.standard_normal((C,) + SIZE, dtype=np.float32))
-    return out
+    """Replay SIMS's documented draws on a full-frame quad: one integer from the run's generator,
+    then per step s the view's child generator (seed, s, 1) gives varepsilon as (k, C) for the
+    hit pixels grouped by texel, which on the 1:1 quad is every pixel in ascending order."""
+    from texfusion_rt.sims import child_rng
+
+    base = int(np.random.default_rng(seed).integers(0, 2**63))
+    n = SIZE[0] * SIZE[1]
+    return [child_rng(base, s, 1).standard_normal((n, C), dtype=np.float32).T.reshape((C,) + SIZE)
+            for s in range(schedule.steps)]
 
 
 def _scheduler():

@@ -84,22 +84,65 @@ class NullDenoiser:
         return x * np.float32(1.0 / np.sqrt(1.0 - float(self.abar_train[int(t)])))
 
 
+class PlaneWaveField:
+    """A smooth random latent field on the UV square, defined at any texture size: per channel a
+    sum of ``waves`` plane waves ``cos(2 pi (f_u u + f_v v) + phi)`` with integer frequencies in
+    [-max_freq, max_freq] (not both 0), scaled by sqrt(2 / waves) to about unit variance.
+    Draws (channels, waves, 2) integers, then (channels, waves) phases, from ``rng``."""
+
+    def __init__(self, channels: int, rng: np.random.Generator, waves: int = 12, max_freq: int = 4):
+        f = rng.integers(-max_freq, max_freq + 1, size=(channels, waves, 2))
+        zero = np.all(f == 0, axis=-1)
+        f[zero, 0] = 1
+        self.freqs = f
+        self.phase = rng.uniform(0.0, 2.0 * np.pi, size=(channels, waves))
+        self.scale = float(np.sqrt(2.0 / waves))
+
+    def at(self, uv: np.ndarray) -> np.ndarray:
+        """Field values at UVs: uv (..., 2) -> (..., C) float64."""
+        uv = np.asarray(uv, np.float64)
+        arg = 2.0 * np.pi * (uv[..., None, None, 0] * self.freqs[..., 0] + uv[..., None, None, 1] * self.freqs[..., 1])
+        return self.scale * np.cos(arg + self.phase).sum(-1)
+
+    def texture(self, tex_shape: tuple[int, int]) -> np.ndarray:
+        """The field at the texel centers: (H, W, C) float32."""
+        return self.at(texel_centers_uv(tex_shape)).astype(np.float32)
+
+
 def smooth_field(
     tex_shape: tuple[int, int], channels: int, rng: np.random.Generator, waves: int = 12, max_freq: int = 4
 ) -> np.ndarray:
-    """A smooth random latent texture on the UV square: per channel a sum of ``waves`` plane waves
-    ``cos(2 pi (f_u u + f_v v) + phi)`` with integer frequencies in [-max_freq, max_freq],
-    standardized to mean 0 and standard deviation 1. Returns (H, W, C) float32.
-    Draws (channels, waves, 2) integers, then (channels, waves) phases, from ``rng``."""
-    uv = texel_centers_uv(tex_shape)
-    freqs = rng.integers(-max_freq, max_freq + 1, size=(channels, waves, 2))
-    phase = rng.uniform(0.0, 2.0 * np.pi, size=(channels, waves))
-    out = np.empty(tuple(tex_shape) + (channels,), np.float64)
-    for c in range(channels):
-        arg = 2.0 * np.pi * (uv[..., 0, None] * freqs[c, :, 0] + uv[..., 1, None] * freqs[c, :, 1]) + phase[c]
-        f = np.cos(arg).sum(-1)
-        out[..., c] = (f - f.mean()) / max(f.std(), 1e-12)
-    return out.astype(np.float32)
+    """``PlaneWaveField(channels, rng, waves, max_freq).texture(tex_shape)``: (H, W, C) float32."""
+    return PlaneWaveField(channels, rng, waves, max_freq).texture(tex_shape)
+
+
+class FieldOracle:
+    """:class:`OracleDenoiser` whose ground truth is a field on the UV square, so one denoiser
+    serves textures of any size (both rounds): for a view on an (H, W) texture, mu is the field at
+    that texture's texel centers. field : object with ``texture(tex_shape) -> (H, W, C)``."""
+
+    def __init__(self, field, s: float, abar_train: np.ndarray):
+        self.field = field
+        self.s = float(s)
+        self.abar_train = abar_train
+        self._by_shape: dict[tuple[int, int], OracleDenoiser] = {}
+        self._cur: OracleDenoiser | None = None
+
+    @property
+    def unet_calls(self) -> int:
+        return sum(o.unet_calls for o in self._by_shape.values())
+
+    def observe_view(self, buf: ViewBuffers) -> None:
+        key = tuple(buf.tex_shape)
+        if key not in self._by_shape:
+            self._by_shape[key] = OracleDenoiser(self.field.texture(key), self.s, self.abar_train)
+        self._cur = self._by_shape[key]
+        self._cur.observe_view(buf)
+
+    def __call__(self, x: np.ndarray, t: int, depth: np.ndarray, prompts: Sequence[str]) -> np.ndarray:
+        if self._cur is None:
+            raise ValueError("oracle: call observe_view(buf) first")
+        return self._cur(x, t, depth, prompts)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -99,61 +99,90 @@ def plan_view(buf: ViewBuffers) -> ViewPlan:
     )
 
 
-class PlanPrefetcher:
-    """Computes the view plans of a known camera sequence ahead, on one worker thread.
+@dataclass(frozen=True, eq=False)
+class ViewWork:
+    """Everything one camera-step needs that does not depend on texture values.
 
-    source : camera -> ViewBuffers (e.g. ``RayCaster(...).buffers`` with the texture size bound).
-    cameras : the flat sequence of cameras in the order :func:`sims` will ask for them.
-    ahead : how many positions to keep submitted ahead of the current one (0: compute inline).
-    A camera that occurs several times (fixed cameras of round 2) is computed once and kept
-    until its last use. ``wait_s`` accumulates the time the sampler spent blocked on plans.
+    plan : the view's :class:`ViewPlan`.
+    step_eps : (H*W, C) float32 eps_i of the step on the step's first view with
+        ``renoise="shared"``, else None.
+    fresh : (m, C) float32 noise for the view's texels (``renoise="fresh"``; rows of the texels
+        it re-noises are used), else None.
+    background : (b, C) float32 N(0, 1) for the background pixels, or None when b = 0.
+    ddim : (k, C) float32 varepsilon_{i,n} at the hit pixels (``plan.pix_sorted`` order) when
+        tau * sigma_i > 0, else None (background pixels of x_{i-1,n} are never read: no noise).
     """
 
-    def __init__(self, source: BufferSource, cameras: Sequence[Camera], ahead: int = 24):
-        self._source = source
-        self._cams = list(cameras)
+    plan: ViewPlan
+    step_eps: np.ndarray | None
+    fresh: np.ndarray | None
+    background: np.ndarray | None
+    ddim: np.ndarray | None
+
+
+class Prefetcher:
+    """Runs ``work(pos)`` for pos = 0, 1, ... in order on one worker thread, ``ahead`` positions
+    ahead of the consumer (0: inline, on the caller's thread). ``wait_s`` accumulates the time
+    :meth:`get` spent blocked."""
+
+    def __init__(self, work: Callable[[int], ViewWork], n: int, ahead: int = 24):
+        self._work = work
+        self._n = int(n)
         self._ahead = max(int(ahead), 0)
-        self._last_use = {c: pos for pos, c in enumerate(self._cams)}
-        self._pending: dict[Camera, Future | ViewPlan] = {}
+        self._futures: dict[int, Future] = {}
         self._next = 0
-        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="sims-buffers") if self._ahead else None
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="sims-ahead") if self._ahead else None
         self.wait_s = 0.0
 
-    def _make(self, cam: Camera) -> ViewPlan:
-        return plan_view(self._source(cam))
-
     def _submit_until(self, end: int) -> None:
-        end = min(end, len(self._cams))
-        while self._next < end:
-            cam = self._cams[self._next]
-            if cam not in self._pending:
-                self._pending[cam] = self._pool.submit(self._make, cam)
+        while self._next < min(end, self._n):
+            self._futures[self._next] = self._pool.submit(self._work, self._next)
             self._next += 1
 
-    def get(self, pos: int) -> ViewPlan:
-        """The plan of the camera at flat position ``pos`` (blocks until it is ready)."""
-        cam = self._cams[pos]
+    def get(self, pos: int) -> ViewWork:
         t0 = time.perf_counter()
         if self._pool is None:
-            item = self._pending.get(cam)
-            plan = item if item is not None else self._make(cam)
-            if self._last_use[cam] > pos:
-                self._pending[cam] = plan
+            out = self._work(pos)
         else:
             self._submit_until(pos + 1)
-            plan = self._pending[cam].result()
-        if self._last_use[cam] == pos:
-            self._pending.pop(cam, None)
-        self.wait_s += time.perf_counter() - t0
-        if self._pool is not None:
+            out = self._futures.pop(pos).result()
             self._submit_until(pos + 1 + self._ahead)
-        return plan
+        self.wait_s += time.perf_counter() - t0
+        return out
 
     def close(self) -> None:
         if self._pool is not None:
             self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
-        self._pending.clear()
+        self._futures.clear()
+
+
+class _PlanCache:
+    """Plans of a flat camera sequence, each distinct camera computed once and dropped after its
+    last use (the 9 fixed cameras of round 2 are ray cast once per run). Used by one thread."""
+
+    def __init__(self, source: BufferSource, cameras: Sequence[Camera]):
+        self._source = source
+        self._last = {c: pos for pos, c in enumerate(cameras)}
+        self._memo: dict[Camera, ViewPlan] = {}
+        self._cams = cameras
+
+    def __call__(self, pos: int) -> ViewPlan:
+        cam = self._cams[pos]
+        plan = self._memo.get(cam)
+        if plan is None:
+            plan = plan_view(self._source(cam))
+        if self._last[cam] > pos:
+            self._memo[cam] = plan
+        else:
+            self._memo.pop(cam, None)
+        return plan
+
+
+def child_rng(seed: int, step: int, slot: int) -> np.random.Generator:
+    """The generator of one (step, slot) of a SIMS run: ``default_rng([seed, step, slot])``;
+    slot 0 is the step's eps_i, slot 1 + n view n's draws."""
+    return np.random.default_rng([int(seed), int(step), int(slot)])
 
 
 @dataclass(frozen=True, eq=False)
@@ -197,6 +226,7 @@ class SimsStats:
     total_s: float = 0.0
     denoise_s: float = 0.0
     wait_s: float = 0.0
+    camera_step_s: list = field(default_factory=list)  # per camera-step critical time, no denoise/wait
 
     @property
     def critical_s(self) -> float:
@@ -260,12 +290,16 @@ def sims(
     buffers : camera -> :class:`ViewBuffers` with ``tex_shape == (H, W)``; called on a worker
         thread ahead of need (``prefetch`` positions ahead; 0 computes inline).
     schedule : levels t_T .. t_0 and their alpha (see :mod:`texfusion_rt.schedule`).
-    rng : the run's generator. Draw order, exactly: for each step i = T .. 1: (1) with
-        ``renoise="shared"``, eps_i as (H*W, C) float32; then for each view n = 1 .. N:
-        (2) with ``renoise="fresh"`` and some texel to re-noise, (r, C) float32 for those r texels
-        in ascending texel order; (3) background noise (b, C) float32 for the b pixels that miss,
-        ascending pixel order, when b > 0; (4) when tau * sigma_i > 0, varepsilon_{i,n} as
-        (C, h, w) float32. Nothing else draws (camera jitter is drawn by the caller).
+    rng : the run's generator. sims draws exactly one integer from it,
+        ``seed = rng.integers(0, 2**63)``; every noise array then comes from a child generator
+        :func:`child_rng` ``(seed, step, slot)`` (step 0 is the first, noisiest step), drawn on the
+        worker thread ahead of need, so the bytes out do not depend on threading or ``prefetch``.
+        Slot 0 of a step: with ``renoise="shared"``, eps_i as (H*W, C) float32. Slot 1 + n, view
+        n, in this order: with ``renoise="fresh"``, (m, C) float32 for the m texels the view sees
+        (ascending; the rows of the texels it re-noises are used); when b > 0 pixels miss, the
+        background (b, C) float32 in ascending pixel order; when tau * sigma_i > 0,
+        varepsilon_{i,n} as (k, C) float32 for the k hit pixels in ``ViewPlan.pix_sorted`` order
+        (grouped by texel, texels ascending).
     prompt : text prompt; with ``view_prompts`` each view gets ``"<prompt>, <label> view"``.
     eta, tau : DDIM noise scale and temperature (appendix: eta 1; tau 0.5 round 1, 0 round 2).
     renoise : "shared" draws eps_i once per step as Algorithm 1 does (a texel re-noised twice in
@@ -290,11 +324,36 @@ def sims(
         raise ConfigError(f"sims: z_T must be (H, W, C), got shape {z_T.shape}")
     H, W, C = z_T.shape
     HW = H * W
+    if any(len(c) == 0 for c in cameras):
+        raise ConfigError("sims: every step needs at least one camera")
     stats = SimsStats()
     t_start = time.perf_counter()
     observe = getattr(denoiser, "observe_view", None)
     flat_cams = [cam for step_cams in cameras for cam in step_cams]
-    fetch = PlanPrefetcher(buffers, flat_cams, ahead=prefetch)
+    flat_step = np.repeat(np.arange(len(cameras)), [len(c) for c in cameras])
+    flat_view = np.concatenate([np.arange(len(c)) for c in cameras])
+    coefs = [
+        ddim_coefficients(float(schedule.abar[i]), float(schedule.abar[i - 1]), eta=eta, tau=tau)
+        for i in range(schedule.steps, 0, -1)
+    ]
+    seed = int(rng.integers(0, 2**63))
+    plans = _PlanCache(buffers, flat_cams)
+
+    def work(pos: int) -> ViewWork:
+        """Texture-independent part of camera-step ``pos`` (worker thread)."""
+        step, view = int(flat_step[pos]), int(flat_view[pos])
+        plan = plans(pos)
+        step_eps = None
+        if view == 0 and renoise == "shared":
+            step_eps = child_rng(seed, step, 0).standard_normal((HW, C), dtype=np.float32)
+        g = child_rng(seed, step, 1 + view)
+        fresh = g.standard_normal((plan.texels.size, C), dtype=np.float32) if renoise == "fresh" else None
+        nb = plan.background.size
+        bg = g.standard_normal((nb, C), dtype=np.float32) if nb else None
+        dd = g.standard_normal((plan.pix_sorted.size, C), dtype=np.float32) if coefs[step].prev_noise > 0 else None
+        return ViewWork(plan=plan, step_eps=step_eps, fresh=fresh, background=bg, ddim=dd)
+
+    fetch = Prefetcher(work, len(flat_cams), ahead=prefetch)
     pos = 0
 
     z = np.array(z_T, dtype=np.float32).reshape(HW, C)  # z_T ~ N(0, I) (or encoded round-1 texture)
@@ -306,66 +365,67 @@ def sims(
         for step in range(schedule.steps):
             i = schedule.steps - step  # paper's level index, T .. 1
             t, t_prev = int(schedule.timesteps[i]), int(schedule.timesteps[i - 1])
-            abar_i, abar_prev = float(schedule.abar[i]), float(schedule.abar[i - 1])
-            a, b = renoise_coefficients(abar_i, abar_prev)
-            coef = ddim_coefficients(abar_i, abar_prev, eta=eta, tau=tau)
+            a, b = renoise_coefficients(float(schedule.abar[i]), float(schedule.abar[i - 1]))
+            coef = coefs[step]
             last = i == 1
             step_cams = cameras[step]
             N = len(step_cams)
-            # Step init: M_i = 0, Q_i = -inf, z_{i-1,0} = z_i, forward noise eps_i.
+            # Step init: M_i = 0, Q_i = -inf, z_{i-1,0} = z_i; eps_i arrives with the first view.
             z_lvl = z
             z = z_lvl.copy()
             visited = np.zeros(HW, bool)
             Q = np.full(HW, -np.inf, np.float32)
-            eps_i = rng.standard_normal((HW, C), dtype=np.float32) if renoise == "shared" else None
+            eps_i = None
 
             for n, cam in enumerate(step_cams):
-                plan = fetch.get(pos)
+                job = fetch.get(pos)
                 pos += 1
+                t_cs = time.perf_counter()
+                plan = job.plan
                 buf = plan.buf
                 if buf.tex_shape != (H, W):
                     raise ConfigError(f"sims: buffers have tex_shape {buf.tex_shape}, texture is {(H, W)}")
+                if job.step_eps is not None:
+                    eps_i = job.step_eps
                 tx = plan.texels
-                hw = buf.height * buf.width
+                h, w = buf.height, buf.width
 
                 # Compose (Eq. 3, corrected ratio): z_{i,n} = M_i (a z_{i-1,n-1} + b eps_i) + (1 - M_i) z_i,
                 # evaluated only at the texels this view sees.
                 seen_before = visited[tx]
-                z_in = z_lvl[tx]
+                z_in = np.take(z_lvl, tx, axis=0)
                 if seen_before.any():
                     tv = tx[seen_before]
-                    noise = eps_i[tv] if eps_i is not None else rng.standard_normal((tv.size, C), dtype=np.float32)
-                    z_in[seen_before] = a * z[tv] + b * noise
+                    noise = np.take(eps_i, tv, axis=0) if eps_i is not None else job.fresh[seen_before]
+                    z_in[seen_before] = a * np.take(z, tv, axis=0) + b * noise
 
                 # Render R(z_{i,n}; C_n) by nearest texel; background ~ N(0, 1), the variance-preserving
                 # marginal of unit-variance latents at any t (the oracle's background prior).
-                x = np.empty((C, hw), np.float32)
-                if plan.background.size:
-                    x[:, plan.background] = rng.standard_normal((plan.background.size, C), dtype=np.float32).T
-                x[:, buf.pix] = z_in[plan.inverse].T
+                x = np.empty((C, h * w), np.float32)
+                if job.background is not None:
+                    x[:, plan.background] = job.background.T
+                x[:, buf.pix] = np.take(z_in, plan.inverse, axis=0).T
 
                 # Denoise with guidance, the view's prompt and depth.
                 if observe is not None:
                     observe(buf)
                 t0 = time.perf_counter()
                 eps = denoiser(
-                    x.reshape(1, C, buf.height, buf.width),
-                    t,
-                    plan.depth,
-                    [view_prompt(prompt, cam) if view_prompts else prompt],
+                    x.reshape(1, C, h, w), t, plan.depth, [view_prompt(prompt, cam) if view_prompts else prompt]
                 )
-                stats.denoise_s += time.perf_counter() - t0
+                t1 = time.perf_counter()
+                stats.denoise_s += t1 - t0
+                t_cs += t1 - t0
                 stats.denoiser_calls += 1
-                eps = np.asarray(eps, np.float32).reshape(C, hw)
+                eps = np.asarray(eps, np.float32).reshape(C, h * w)
 
-                # DDIM step with eta and temperature tau (Algorithm 1, "Perform denoising").
-                var_noise = (
-                    rng.standard_normal((C, hw), dtype=np.float32) if coef.prev_noise > 0.0 else None
-                )
-                x_prev, x0 = ddim_step(x, eps, coef, var_noise)
-
-                # Inverse render: z'_{i-1,n} = per-texel mean of the pixels that hit it; Q_{i,n} precomputed.
-                z_new = (np.add.reduceat(x_prev[:, plan.pix_sorted], plan.starts, axis=1).T / plan.count)
+                # DDIM step with eta and temperature tau (Algorithm 1, "Perform denoising"), then
+                # inverse render: z'_{i-1,n} = per-texel mean of the hit pixels (grouped by texel).
+                x_hit = np.take(x, plan.pix_sorted, axis=1)
+                e_hit = np.take(eps, plan.pix_sorted, axis=1)
+                noise_hit = job.ddim.T if job.ddim is not None else None  # in pix_sorted order
+                x_prev, x0_hit = ddim_step(x_hit, e_hit, coef, noise_hit)
+                z_new = np.add.reduceat(x_prev, plan.starts, axis=1).T / plan.count
 
                 # Aggregate (Eq. 4): update where M_{i,n} > 0 and Q_{i,n} > Q_i; then M_i, Q_i.
                 q_old = Q[tx]
@@ -375,19 +435,20 @@ def sims(
                 Q[tx] = np.maximum(q_old, plan.quality)
 
                 if last:  # x0 predictions are the outputs; aggregate them by the same rule.
-                    x0_views.append(x0.reshape(C, buf.height, buf.width))
+                    x0_img = coef.x0_x * x + coef.x0_eps * eps
+                    x0_views.append(x0_img.reshape(C, h, w))
                     last_bufs.append(buf)
-                    x0_mean = np.add.reduceat(x0[:, plan.pix_sorted], plan.starts, axis=1).T / plan.count
+                    x0_mean = np.add.reduceat(x0_hit, plan.starts, axis=1).T / plan.count
                     x0_tex[tx[upd]] = x0_mean[upd]
                     x0_seen[tx] = True
                 stats.camera_steps += 1
+                stats.camera_step_s.append(time.perf_counter() - t_cs)
                 if callback is not None:
                     callback(
                         SimsEvent(
                             round=round_label, step=step, steps=schedule.steps, level=i, t=t, t_prev=t_prev,
                             view=n, views=N, camera=cam, plan=plan, z_in=z_in, renoised=seen_before,
-                            written=upd, x_in=x.reshape(C, buf.height, buf.width),
-                            eps=eps.reshape(C, buf.height, buf.width),
+                            written=upd, x_in=x.reshape(C, h, w), eps=eps.reshape(C, h, w),
                         )
                     )
             # z_{i-1} = z_{i-1,N}
