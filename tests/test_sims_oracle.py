@@ -1,0 +1,220 @@
+"""Instruments 2 and 3 on real meshes (bunny, suzanne) with the Foundation's ray caster, and the
+two-round driver end to end with a field oracle.
+
+Camera choice: instrument 2's statistics use the object preset's nine cameras without jitter (at
+round 1's FOV and texture size) so that every seen texel is visited at every step. With round 1's
+jitter most texels are missed by every view of some step (a J > 1 view reads only part of the
+texels it covers) and, as Algorithm 1 prescribes, keep z_i there: they stay one level behind and
+their standardized spread grows to about 1.06 (bunny, 50 steps); bench/bench_sims.py prints that
+table. Point-mass recovery (s = 0) is exact either way and is tested with jitter.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from texfusion_rt.cameras import jitter_cameras, object_cameras
+from texfusion_rt.oracle import FieldOracle, NullDenoiser, OracleDenoiser, PlaneWaveField, smooth_field
+from texfusion_rt.schedule import alphas_cumprod, ddim_schedule
+from texfusion_rt.sims import sims
+
+raycast = pytest.importorskip("texfusion_rt.raycast")
+texsize = pytest.importorskip("texfusion_rt.texsize")
+mesh_mod = pytest.importorskip("texfusion_rt.mesh")
+
+MESHES = Path(__file__).resolve().parents[1].parent / "shared" / "meshes"
+SD2 = {"num_train_timesteps": 1000, "beta_start": 0.00085, "beta_end": 0.012, "beta_schedule": "scaled_linear"}
+AB = alphas_cumprod(SD2)
+C = 4
+_CACHE: dict = {}
+
+
+@pytest.fixture(autouse=True)
+def _session_meshes(request):
+    """Reuse the suite's per-session prepared meshes (conftest ``prepared``) when there is one,
+    so bunny's atlas is built once per test run."""
+    try:
+        _CACHE.setdefault("_prepared", request.getfixturevalue("prepared"))
+    except pytest.FixtureLookupError:
+        pass
+
+
+def _scene(name):
+    """(mesh, layout, ray caster) of a shared mesh, once per session."""
+    if name not in _CACHE:
+        path = MESHES / name
+        if not path.exists():
+            pytest.skip(f"shared mesh {path} not present")
+        loader = _CACHE.get("_prepared")
+        m = loader(name) if loader is not None else mesh_mod.load_mesh(path)
+        _CACHE[name] = (m, texsize.round_layout(m), raycast.RayCaster.from_mesh(m))
+    return _CACHE[name]
+
+
+class Tracker:
+    """Per texel: ``clean`` = visited at every step and only ever written from a single pixel;
+    ``writes`` = number of views that wrote it in the last step."""
+
+    def __init__(self, n_texels):
+        self.clean = np.ones(n_texels, bool)
+        self.writes = np.zeros(n_texels, int)
+
+    def __call__(self, ev):
+        tx = ev.plan.texels
+        if ev.view == 0:
+            self._w = np.zeros_like(self.writes)
+            self._seen = np.zeros_like(self.clean)
+        self._w[tx[ev.written]] += 1
+        self._seen[tx] = True
+        self.clean[tx[ev.written & (ev.plan.count[:, 0] > 1)]] = False
+        if ev.view == ev.views - 1:
+            self.clean &= self._seen
+            self.writes = self._w
+
+
+def run_oracle(name, s, renoise, steps, jitter, tau=1.0, seed=0):
+    m, lay, rc = _scene(name)
+    tex = lay.tex_shape1
+    base = object_cameras(lay.fov1_deg)
+    sched = ddim_schedule(AB, steps=steps)
+    cam_rng = np.random.default_rng(seed)
+    plan = [jitter_cameras(base, cam_rng) for _ in range(steps)] if jitter else [base] * steps
+    mu = smooth_field(tex, C, np.random.default_rng(seed + 1))
+    track = Tracker(tex[0] * tex[1])
+    z_T = np.random.default_rng(seed + 2).standard_normal(tex + (C,)).astype(np.float32)
+    res = sims(OracleDenoiser(mu, s, AB), z_T, plan, lambda cam: rc.buffers(cam, tex, 64), sched,
+               np.random.default_rng(seed + 3), eta=1.0, tau=tau, renoise=renoise, callback=track)
+    a0 = sched.abar[0]
+    zs = (res.texture.reshape(-1, C) - np.sqrt(a0) * mu.reshape(-1, C)) / np.sqrt(a0 * s * s + 1 - a0)
+    return res, mu, zs, track
+
+
+@pytest.mark.parametrize("name", ["bunny.ply", "suzanne.ply"])
+def test_point_mass_oracle_recovers_mu_with_jitter(name):
+    """s = 0, round-1 cameras (18 jittered per step, 10 steps: recovery is exact at any count)."""
+    res, mu, _, _ = run_oracle(name, 0.0, "shared", steps=10, jitter=True, tau=0.5)
+    seen = res.x0_seen.reshape(-1)
+    assert seen.sum() > 1000
+    err = np.abs(res.x0_texture.reshape(-1, C)[seen] - mu.reshape(-1, C)[seen]).max()
+    assert err <= 1e-3
+    # x0 predictions of all views agree on pixels that map to the same texel.
+    n_tex = mu.shape[0] * mu.shape[1]
+    lo = np.full((n_tex, C), np.inf)
+    hi = np.full((n_tex, C), -np.inf)
+    shared = np.zeros(n_tex, int)
+    for n, buf in enumerate(res.views):
+        vals = res.x0_views[n].reshape(C, -1)[:, buf.pix].T
+        np.minimum.at(lo, buf.pix_texel, vals)
+        np.maximum.at(hi, buf.pix_texel, vals)
+        shared[np.unique(buf.pix_texel)] += 1
+    multi = shared >= 2
+    assert multi.sum() > 100  # views do overlap
+    assert np.max(hi[multi] - lo[multi]) <= 1e-3
+
+
+@pytest.mark.parametrize("name", ["bunny.ply", "suzanne.ply"])
+def test_gaussian_oracle_fresh_renoise_is_calibrated(name):
+    """s = 0.5, eta = 1, tau = 1, renoise = fresh, 50 steps: standardized texture at t = 300 over
+    clean texels has mean within 0.05 of 0 and std within 5 % of 1, in every write-count group."""
+    _, _, zs, track = run_oracle(name, 0.5, "fresh", steps=50, jitter=False)
+    ok = track.clean
+    assert ok.sum() > 3000
+    assert abs(zs[ok].mean()) < 0.05
+    assert abs(zs[ok].std() - 1) < 0.05
+    for k in range(1, 6):
+        sel = ok & (track.writes == k)
+        if sel.sum() >= 200:
+            assert abs(zs[sel].std() - 1) < 0.05, (k, zs[sel].std())
+
+
+@pytest.mark.parametrize("name", ["bunny.ply", "suzanne.ply"])
+def test_gaussian_oracle_shared_renoise_table(name):
+    """The paper's eps_i once per step: report std by writes per texel in the last step; single
+    writes are calibrated (more writes re-add the same noise; see the closing note's table)."""
+    _, _, zs, track = run_oracle(name, 0.5, "shared", steps=50, jitter=False)
+    ok = track.clean
+    table = {k: (int((ok & (track.writes == k)).sum()), float(zs[ok & (track.writes == k)].std()))
+             for k in range(1, 5) if (ok & (track.writes == k)).sum() >= 20}
+    print(f"\n{name} shared renoise: writes -> (texels, std) {table}")
+    assert abs(table[1][1] - 1) < 0.05
+
+
+def test_marginals_on_bunny():
+    """Instrument 3 on a real mesh: null data distribution, nine cameras, renoise = fresh:
+    re-noised texels have the variance of unvisited ones at the same step, within 2 %."""
+    m, lay, rc = _scene("bunny.ply")
+    tex = lay.tex_shape1
+    base = object_cameras(lay.fov1_deg)
+    sched = ddim_schedule(AB, steps=25)
+    acc = {True: [0.0, 0], False: [0.0, 0]}
+
+    def cb(ev):
+        v = 1.0 - sched.abar[ev.level]
+        for key in (True, False):
+            vals = ev.z_in[ev.renoised == key].astype(np.float64)
+            acc[key][0] += float(np.sum(vals**2) / v)
+            acc[key][1] += vals.size
+
+    z_T = np.random.default_rng(0).standard_normal(tex + (C,)).astype(np.float32)
+    sims(NullDenoiser(AB), z_T, [base] * sched.steps, lambda cam: rc.buffers(cam, tex, 64), sched,
+         np.random.default_rng(1), eta=1.0, tau=1.0, renoise="fresh", callback=cb)
+    re = acc[True][0] / acc[True][1]
+    un = acc[False][0] / acc[False][1]
+    assert acc[True][1] > 10_000 and acc[False][1] > 10_000
+    assert abs(re / un - 1) < 0.02, (re, un)
+
+
+def test_two_rounds_with_field_oracle():
+    from texfusion_rt.rounds import RoundsConfig, round_schedules, texfusion_rounds, upsample_nearest
+
+    m, lay, rc = _scene("suzanne.ply")
+    field = PlaneWaveField(C, np.random.default_rng(5))
+    oracle = FieldOracle(field, 0.0, AB)
+    events = []
+    cfg = RoundsConfig(steps=10)
+    out = texfusion_rounds(oracle, m, "a monkey", AB, np.random.default_rng(6), cfg, raycaster=rc, layout=lay,
+                           callback=lambda ev: events.append((ev.round, ev.step, ev.view)))
+    s1, s2 = out.schedules
+    assert s2.timesteps[-1] == 500 and s2.timesteps[0] == 300 and s2.steps == 3
+    assert oracle.unet_calls == 10 * 18 + 3 * 9 == len(events)
+    assert events[0] == (1, 0, 0) and events[-1] == (2, 2, 8)
+    # Round 2's outputs are the field at round 2's texels, in every view.
+    mu2 = field.texture(lay.tex_shape2)
+    assert out.x0_views.shape == (9, C, 64, 64)
+    for n, buf in enumerate(out.views):
+        got = out.x0_views[n].reshape(C, -1)[:, buf.pix].T
+        assert np.abs(got - mu2.reshape(-1, C)[buf.pix_texel]).max() <= 1e-3
+    # The round-2 start is the upsampled round-1 x0 texture encoded with q(z_500 | z_0).
+    r1 = out.round1
+    z0 = np.where(r1.x0_seen[..., None], r1.x0_texture, 0.0)
+    up = upsample_nearest(z0, lay.tex_shape2)
+    a = s2.abar[-1]
+    assert a == pytest.approx(AB[500])
+    std = (out.round2_start - np.sqrt(a) * up) / np.sqrt(1 - a)
+    assert abs(std.mean()) < 0.02 and abs(std.std() - 1) < 0.02
+    # Default configuration: 50 x 18 + 14 x 9 denoiser calls.
+    d1, d2 = round_schedules(AB, RoundsConfig())
+    assert (d1.steps, d2.steps) == (50, 14) and d1.steps * 18 + d2.steps * 9 == 1026
+
+
+def test_human_preset_rounds():
+    from texfusion_rt.rounds import RoundsConfig, guidance_for, texfusion_rounds
+
+    assert guidance_for("human") == {"guidance": "joint+text", "w_joint": 5.0, "w_text": 3.0}
+    assert guidance_for("object") == {"guidance": "joint", "w_joint": 5.0}
+    m, _, rc = _scene("suzanne.ply")
+    prompts = []
+
+    class Spy(NullDenoiser):
+        def __call__(self, x, t, depth, p):
+            prompts.extend(p)
+            return super().__call__(x, t, depth, p)
+
+    out = texfusion_rounds(Spy(AB), m, "a bust", AB, np.random.default_rng(0), RoundsConfig(preset="human", steps=3),
+                           raycaster=rc)
+    assert len(out.round1.cameras) == 24 and len(out.round2.cameras) == 24
+    assert len(prompts) == 3 * 24 + 1 * 24
+    assert {p.split(", ")[-1] for p in prompts} <= {"front view", "side view", "rear view"}
