@@ -53,37 +53,53 @@ class EmbreeBackend:
         self._f = np.ascontiguousarray(faces, np.int32)
         TriangleMesh(self._scene, self._v, self._f)
         tri = np.asarray(vertices, np.float64)[np.asarray(faces)]
-        self._p0 = tri[:, 0]
-        self._e1 = tri[:, 1] - tri[:, 0]
-        self._e2 = tri[:, 2] - tri[:, 0]
+        # per face: p0, e1, e2 in one table so a hit gathers them with one fancy index
+        self._tri = np.ascontiguousarray(np.concatenate([tri[:, 0], tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]], 1))
 
-    def intersect(self, origins, directions):
-        o = np.ascontiguousarray(np.broadcast_to(origins, directions.shape), np.float32)
-        d = np.ascontiguousarray(directions, np.float32)
-        res = self._scene.run(o, d, output=1)
+    def intersect(self, origins, directions, refine: bool = True):
+        """See :class:`RayBackend`. ``refine`` recomputes t, u, v of the hit face in float64."""
+        d64 = np.asarray(directions, np.float64).reshape(-1, 3)
+        o = np.empty(d64.shape, np.float32)
+        o[:] = origins
+        res = self._scene.run(o, d64.astype(np.float32), output=1)
         face = res["primID"].astype(np.int64)
         face[res["geomID"] < 0] = -1
         t = res["tfar"].astype(np.float64)
         u = res["u"].astype(np.float64)
         v = res["v"].astype(np.float64)
-        # Embree picks the face in float32; recompute t, u, v on that face in float64 so that
-        # barycentrics do not lose precision on small triangles far from the ray origin.
-        k = np.flatnonzero(face >= 0)
-        if k.size:
-            f = face[k]
-            dk = np.asarray(directions, np.float64).reshape(-1, 3)[k]
-            ok = np.broadcast_to(np.asarray(origins, np.float64), (len(face), 3))[k]
-            e1, e2 = self._e1[f], self._e2[f]
-            pvec = np.cross(dk, e2)
-            det = np.einsum("kc,kc->k", pvec, e1)
-            good = np.abs(det) > 1e-300
-            inv = 1.0 / np.where(good, det, 1.0)
-            tvec = ok - self._p0[f]
-            qvec = np.cross(tvec, e1)
-            u[k] = np.where(good, np.einsum("kc,kc->k", tvec, pvec) * inv, u[k])
-            v[k] = np.where(good, np.einsum("kc,kc->k", dk, qvec) * inv, v[k])
-            t[k] = np.where(good, np.einsum("kc,kc->k", e2, qvec) * inv, t[k])
+        if refine:
+            # Embree picks the face in float32; Moller-Trumbore on that face in float64 keeps the
+            # barycentrics exact on small triangles far from the ray origin.
+            k = np.flatnonzero(face >= 0)
+            if k.size:
+                tri = self._tri[face[k]]
+                p0, e1, e2 = tri[:, 0:3], tri[:, 3:6], tri[:, 6:9]
+                dk = d64[k]
+                ok = np.broadcast_to(np.asarray(origins, np.float64), d64.shape)[k]
+                pvec = _cross(dk, e2)
+                det = _dot(pvec, e1)
+                good = np.abs(det) > 1e-300
+                inv = 1.0 / np.where(good, det, 1.0)
+                tvec = ok - p0
+                qvec = _cross(tvec, e1)
+                u[k] = np.where(good, _dot(tvec, pvec) * inv, u[k])
+                v[k] = np.where(good, _dot(dk, qvec) * inv, v[k])
+                t[k] = np.where(good, _dot(e2, qvec) * inv, t[k])
         return face, t, u, v
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cross product of (k, 3) arrays (np.cross has a large fixed overhead)."""
+    out = np.empty_like(a)
+    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
+    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
+    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    return out
+
+
+def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise dot product of (k, 3) arrays."""
+    return a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1] + a[:, 2] * b[:, 2]
 
 
 class NumpyBackend:
@@ -138,7 +154,7 @@ class DepthOptions:
     farthest surface and the background (normalized units), ``edge_jump`` second difference of inverse
     depth, relative to the view's inverse-depth range, that marks a depth discontinuity."""
 
-    supersample: int = 3
+    supersample: int = 2
     gap: float = 0.1
     edge_jump: float = 0.05
 
@@ -161,18 +177,22 @@ class RayCaster:
         else:
             raise ValueError(f"unknown ray backend {backend!r}; expected 'embree' or 'numpy'")
         tri = self.vertices[self.faces]
-        self.p0 = tri[:, 0]
         e1 = tri[:, 1] - tri[:, 0]
         e2 = tri[:, 2] - tri[:, 0]
         n = np.cross(e1, e2)
         self.normals = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
-        # UV map per face: duv = M (dX), M = T (E^T E)^-1 E^T  (2 x 3), E = [e1 e2], T = [t1 t2]
+        # UV map per face: duv = M dX, M = T (E^T E)^-1 E^T (2 x 3), E = [e1 e2], T = [t1 t2]
         E = np.stack([e1, e2], axis=-1)  # (m, 3, 2)
         uvt = self.uv[self.faces]
         T = np.stack([uvt[:, 1] - uvt[:, 0], uvt[:, 2] - uvt[:, 0]], axis=-1)  # (m, 2, 2)
-        G = np.linalg.pinv(E)  # (m, 2, 3) = (E^T E)^-1 E^T
-        self.uv_map = T @ G  # (m, 2, 3)
+        self.uv_map = T @ np.linalg.pinv(E)  # (m, 2, 3)
         self.uv_tri = uvt
+        # one gather table per hit: normal (3), uv0 (2), uv edges t1, t2 (4), M rows (6)
+        self._face_table = np.ascontiguousarray(
+            np.concatenate(
+                [self.normals, uvt[:, 0], T[:, :, 0], T[:, :, 1], self.uv_map.reshape(-1, 6)], axis=1
+            )
+        )
 
     @classmethod
     def from_mesh(cls, mesh, backend: str = "embree") -> "RayCaster":
@@ -182,6 +202,12 @@ class RayCaster:
     def intersect(self, origins: np.ndarray, directions: np.ndarray):
         """Backend hits for rays: see :class:`RayBackend`."""
         return self.backend.intersect(origins, directions.reshape(-1, 3))
+
+    def _intersect_coarse(self, origins: np.ndarray, directions: np.ndarray):
+        """Hits where float32 t is enough (depth supersamples)."""
+        if isinstance(self.backend, EmbreeBackend):
+            return self.backend.intersect(origins, directions, refine=False)
+        return self.backend.intersect(origins, directions)
 
     def buffers(
         self,
@@ -201,28 +227,35 @@ class RayCaster:
         hit_flat = face >= 0
         pix = np.flatnonzero(hit_flat)
         f = face[pix]
-        b = np.stack([1.0 - bu[pix] - bv[pix], bu[pix], bv[pix]], axis=-1)
-        corners = self.vertices[self.faces[f]]  # (k, 3, 3)
-        xyz_k = np.einsum("kj,kjc->kc", b, corners)
-        uv_k = np.einsum("kj,kjc->kc", b, self.uv_tri[f])
+        tk, uk, vk = t[pix], bu[pix], bv[pix]
+        b = np.empty((pix.size, 3))
+        b[:, 0] = 1.0 - uk - vk
+        b[:, 1] = uk
+        b[:, 2] = vk
         d = dirs.reshape(-1, 3)[pix]
-        nrm = self.normals[f]
-        nd = np.einsum("kc,kc->k", nrm, d)
-        nrm_out = np.where((nd > 0)[:, None], -nrm, nrm)
+        xyz_k = eye + tk[:, None] * d
+        tab = self._face_table[f]
+        nrm = tab[:, 0:3]
+        uv_k = tab[:, 3:5] + uk[:, None] * tab[:, 5:7] + vk[:, None] * tab[:, 7:9]
+        nd = _dot(nrm, d)
+        nrm_out = nrm * np.where(nd > 0, -1.0, 1.0)[:, None]
 
-        # --- Jacobian (texels per pixel) from ray differentials ---
+        # --- Jacobian (texels per pixel) from ray differentials (module docstring) ---
+        # X(p, q) = o + s d with s = t; dX/dp = t (d_p - d (n.d_p) / (n.d)); duv/dp = M dX/dp
         right, up, _ = camera.basis()
         tanh = camera.tan_half_fov
         d_p = (2.0 * tanh / w) * right  # dd/dp
         d_q = -(2.0 * tanh / h) * up  # dd/dq
-        s = np.einsum("kc,kc->k", nrm, self.p0[f] - eye) / np.where(np.abs(nd) > 1e-300, nd, 1e-300)
+        M = tab[:, 9:15].reshape(-1, 2, 3)
+        Md = np.einsum("kij,kj->ki", M, d)  # (k, 2)
+        Mpq = M.reshape(-1, 3) @ np.stack([d_p, d_q], axis=1)  # (2k, 2): rows (M d_p, M d_q) per uv axis
+        Mpq = Mpq.reshape(-1, 2, 2)
         nd_safe = np.where(np.abs(nd) > 1e-300, nd, 1e-300)
-        dX_dp = s[:, None] * (d_p[None] - d * ((nrm @ d_p) / nd_safe)[:, None])
-        dX_dq = s[:, None] * (d_q[None] - d * ((nrm @ d_q) / nd_safe)[:, None])
-        M = self.uv_map[f]  # (k, 2, 3)
-        duv_dp = np.einsum("kij,kj->ki", M, dX_dp)
-        duv_dq = np.einsum("kij,kj->ki", M, dX_dq)
-        jac_k = W * H * np.abs(duv_dp[:, 0] * duv_dq[:, 1] - duv_dq[:, 0] * duv_dp[:, 1])
+        a = (nrm @ d_p) / nd_safe
+        c = (nrm @ d_q) / nd_safe
+        duv_dp = Mpq[:, :, 0] - Md * a[:, None]
+        duv_dq = Mpq[:, :, 1] - Md * c[:, None]
+        jac_k = (W * H) * tk * tk * np.abs(duv_dp[:, 0] * duv_dq[:, 1] - duv_dq[:, 0] * duv_dp[:, 1])
 
         n = h * w
         hit = hit_flat.reshape(h, w)
@@ -288,7 +321,7 @@ class RayCaster:
             x = (2.0 * (cols[:, None] + 0.5 + off[None, :, 0]) / w - 1.0) * tanh
             y = (2.0 * (rows[:, None] + 0.5 + off[None, :, 1]) / h - 1.0) * tanh
             dirs = fwd + x[..., None] * right - y[..., None] * up  # (e, s, 3)
-            f2, t2, _, _ = self.backend.intersect(np.asarray(camera.eye, np.float64), dirs.reshape(-1, 3))
+            f2, t2, _, _ = self._intersect_coarse(np.asarray(camera.eye, np.float64), dirs.reshape(-1, 3))
             hit_s = f2 >= 0
             disp_s = np.where(hit_s, 1.0 / np.where(hit_s, t2, 1.0), 0.0)
             if hit_s.any():
