@@ -341,6 +341,19 @@ class RayCaster:
             out[rows, cols] = norm(ds, hs).mean(axis=1)
         return out.astype(np.float32)
 
+    def surface_points(self, camera: Camera, resolution: int | tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+        """Surface point of every pixel center, for decoded views (paper 4.2.2).
+
+        Returns xyz (h, w, 3) float32 (zeros on background) and hit (h, w) bool.
+        """
+        h, w = (resolution, resolution) if np.isscalar(resolution) else tuple(resolution)
+        eye, dirs = camera.pixel_rays(h, w)
+        face, t, _, _ = self.intersect(eye, dirs)
+        hit = face >= 0
+        xyz = np.zeros((h * w, 3), np.float32)
+        xyz[hit] = eye + t[hit, None] * dirs.reshape(-1, 3)[hit]
+        return xyz.reshape(h, w, 3), hit.reshape(h, w)
+
     def visible_fraction(self, cameras, points: np.ndarray, normals: np.ndarray | None = None) -> float:
         """Fraction of ``points`` (n, 3) on the surface seen by at least one camera.
 

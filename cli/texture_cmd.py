@@ -1,0 +1,131 @@
+"""``texfusion-rt texture MESH -p PROMPT -m MODEL -o OUT``: the main job."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+from texfusion_rt.errors import ConfigError, OutputError
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("texture", help="texture a mesh from a text prompt (TexFusion)",
+                       description="Texture MESH from PROMPT with TexFusion; writes OUT.glb, OUT.obj/.mtl/.png, "
+                                   "OUT.views.png, OUT.preview.png and OUT.json.")
+    p.add_argument("mesh", help="mesh file (OBJ, PLY, STL, OFF, GLB, glTF)")
+    p.add_argument("-p", "--prompt", required=True, help="what the texture should show")
+    p.add_argument("-m", "--model", required=True, help="model folder (e.g. models/tiny-sd2-depth)")
+    p.add_argument("-o", "--output", required=True, help="output path stem OUT (OUT.glb, OUT.obj, ...)")
+    p.add_argument("--seed", type=int, default=0, help="seed of every random draw (default 0)")
+    p.add_argument("--preset", choices=("object", "human"), help="camera preset (default object)")
+    p.add_argument("--negative-prompt", help="prompt for the unconditional guidance branch")
+    p.add_argument("--config", help="TOML file with settings (sections: mesh, rounds, guidance, colorfield, "
+                                    "bake, output, runtime)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one setting, e.g. --set rounds.steps=20 (repeatable)")
+    p.add_argument("--texture-size", type=int, help="output texture side in texels (default 1024)")
+    p.add_argument("--steps", type=int, help="round-1 DDIM steps (default 50)")
+    p.add_argument("--provider", choices=("cpu", "cuda"), help="onnxruntime execution provider")
+    p.add_argument("--threads", type=int, help="onnxruntime intra-op threads")
+    p.add_argument("--up", help="input axis that points up (default +y)")
+    p.add_argument("--front", help="input axis that faces front (default +x)")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress output")
+    p.set_defaults(func=run)
+
+
+def build_config(args: argparse.Namespace):
+    from texfusion_rt.config import load_config
+
+    overrides = list(args.overrides)
+    for flag, key in (("preset", "rounds.preset"), ("texture_size", "bake.texture_size"),
+                      ("steps", "rounds.steps"), ("provider", "runtime.provider"),
+                      ("threads", "runtime.threads"), ("up", "mesh.up"), ("front", "mesh.front")):
+        value = getattr(args, flag)
+        if value is not None:
+            overrides.append(f"{key}={value!r}" if isinstance(value, str) else f"{key}={value}")
+    if args.negative_prompt is not None:
+        overrides.append(f"guidance.negative_prompt={_toml_str(args.negative_prompt)}")
+    return load_config(args.config, overrides)
+
+
+def _toml_str(s: str) -> str:
+    return '"' + s.replace("\\", "\\\\").replace('"', '\\"') + '"'
+
+
+class Progress:
+    """A one-line progress bar on a terminal (stage, round, step, view, ETA); plain log lines
+    otherwise (one per stage and per step); nothing when quiet."""
+
+    def __init__(self, quiet: bool, stream=sys.stderr):
+        self.quiet = quiet
+        self.stream = stream
+        self.tty = stream.isatty()
+        self.stage = ""
+        self.t0 = time.perf_counter()
+        self.round_t0: dict[int, float] = {}
+        self.last_step = None
+
+    def __call__(self, ev: dict) -> None:
+        if self.quiet:
+            return
+        if "stage" in ev:
+            self.stage = ev["stage"]
+            self._emit(f"[{time.perf_counter() - self.t0:6.1f}s] {self.stage}", final=True)
+            return
+        r, step, steps, view, views = ev["round"], ev["step"], ev["steps"], ev["view"], ev["views"]
+        now = time.perf_counter()
+        t0 = self.round_t0.setdefault(r, now)
+        done = (step - 1) * views + view
+        total = steps * views
+        eta = (now - t0) / done * (total - done) if done else 0.0
+        if self.tty:
+            width = 24
+            fill = int(width * done / total)
+            bar = "#" * fill + "-" * (width - fill)
+            self._emit(f"round {r} [{bar}] step {step}/{steps} view {view}/{views}  ETA {eta:5.0f}s")
+        elif view == views and (step == steps or step % 10 == 0 or step == 1):
+            self._emit(f"round {r}: step {step}/{steps} done, ETA {eta:.0f}s", final=True)
+
+    def _emit(self, text: str, final: bool = False) -> None:
+        if self.tty:
+            self.stream.write("\r\x1b[2K" + text + ("\n" if final else ""))
+        else:
+            self.stream.write("texfusion-rt: " + text + "\n")
+        self.stream.flush()
+
+    def close(self) -> None:
+        if self.tty and not self.quiet:
+            self.stream.write("\r\x1b[2K")
+            self.stream.flush()
+
+
+def run(args: argparse.Namespace) -> int:
+    from texfusion_rt.pipeline import texture_mesh
+
+    cfg = build_config(args)
+    out = Path(args.output)
+    folder = out.parent if str(out.parent) else Path(".")
+    if not folder.is_dir():
+        raise OutputError(f"cannot write {out}: folder {folder} does not exist")
+    if not os.access(folder, os.W_OK):
+        raise OutputError(f"cannot write {out}: folder {folder} is not writable")
+    model = Path(args.model)
+    if not model.is_dir():
+        raise ConfigError(f"{model.name}: model folder not found ({model})")
+    progress = Progress(args.quiet)
+    try:
+        asset = texture_mesh(args.mesh, args.prompt, str(model), config=cfg, seed=args.seed, progress=progress)
+        progress({"stage": "write"})
+        written = asset.save(out, cfg)
+    finally:
+        progress.close()
+    if not args.quiet:
+        rep = asset.report
+        print(f"textured {Path(args.mesh).name}: {rep['unet_calls']} UNet calls, "
+              f"coverage {rep['texture_coverage']:.1%}, {rep['timings_s']['total']:.1f} s")
+        for p in written:
+            print(f"  {p}")
+    return 0

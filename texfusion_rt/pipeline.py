@@ -1,0 +1,247 @@
+"""The whole TexFusion run, stage by stage in the order of the paper's Figure 2 (DESIGN.md).
+
+    mesh file -> prepare (1) -> UV atlas (2) -> cameras and texture sizes (3) -> geometry
+    buffers (4, computed ahead inside SIMS) -> text (5) -> SIMS round 1 (6) -> SIMS round 2 (7)
+    -> decode views (8) -> colour field (9) -> bake and write (10)
+
+``texture_mesh`` returns a :class:`TexturedAsset` (mesh, texture array, decoded views, report)
+whose ``save(path)`` writes every output atomically. The CLI's ``texfusion-rt texture`` is a thin
+wrapper around it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import os
+import platform
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from . import __version__
+from .config import TextureConfig
+from .errors import ConfigError, OutputError
+
+log = logging.getLogger(__name__)
+
+ProgressFn = Callable[[dict], None]
+
+
+@dataclass(eq=False)
+class TexturedAsset:
+    """Result of :func:`texture_mesh`.
+
+    mesh : the :class:`~texfusion_rt.mesh.PreparedMesh` (normalized frame, UV atlas).
+    texture : (S, S, 3) float32 in [0, 1], row 0 at the top (v = 1).
+    views : (N, 8h, 8w, 3) float32 in [0, 1], the decoded round-2 views.
+    report : dict (config, seed, model hash, coverage, UNet calls, timings, versions).
+    """
+
+    mesh: object
+    texture: np.ndarray
+    views: np.ndarray
+    report: dict = field(default_factory=dict)
+
+    def save(self, path: str | os.PathLike, config: TextureConfig | None = None) -> list[Path]:
+        """Write ``OUT.glb``, ``OUT.obj`` (+ ``.mtl`` and texture), ``OUT.views.png``,
+        ``OUT.preview.png`` and ``OUT.json`` for ``path`` = ``OUT`` (a ``.glb``/``.obj`` suffix is
+        dropped). Each file is written to a temporary name and renamed."""
+        from . import outputs
+
+        cfg = config or TextureConfig()
+        stem = Path(path)
+        if stem.suffix.lower() in (".glb", ".obj", ".json"):
+            stem = stem.with_suffix("")
+        folder = stem.parent
+        if not folder.exists():
+            raise OutputError(f"cannot write {stem}: folder {folder} does not exist")
+        if not os.access(folder, os.W_OK):
+            raise OutputError(f"cannot write {stem}: folder {folder} is not writable")
+        t0 = time.perf_counter()
+        written: list[Path] = []
+        m = self.mesh
+        fmt = cfg.output.texture_format
+        ext, bits = {"png": (".png", 8), "png16": (".png", 16), "exr": (".exr", 32)}[fmt]
+        if "glb" in cfg.output.formats:
+            written.append(outputs.write_glb(stem.with_name(stem.name + ".glb"), m.vertices, m.faces, m.uv, self.texture))
+        if "obj" in cfg.output.formats:
+            written.extend(outputs.write_obj(
+                stem.with_name(stem.name + ".obj"), m.vertices, m.faces, m.uv, self.texture,
+                texture_name=stem.name + ext, bits=bits,
+            ))
+        elif fmt:
+            written.append(outputs.write_texture(stem.with_name(stem.name + ext), self.texture, bits=bits))
+        if cfg.output.views and len(self.views):
+            written.append(outputs.write_views_grid(stem.with_name(stem.name + ".views.png"), list(self.views)))
+        if cfg.output.preview:
+            from .preview import TexturedPart, render_turntable
+
+            part = TexturedPart(m.vertices, m.faces, m.uv, self.texture)
+            grid = render_turntable([part], n_views=8, size=cfg.output.preview_size)
+            written.append(outputs.write_texture(stem.with_name(stem.name + ".preview.png"), grid, bits=8))
+        self.report.setdefault("timings_s", {})["write"] = round(time.perf_counter() - t0, 3)
+        self.report["outputs"] = [p.name for p in written] + [stem.name + ".json"]
+        written.append(outputs.write_json(stem.with_name(stem.name + ".json"), self.report))
+        return written
+
+
+class _Timer:
+    def __init__(self, progress: ProgressFn | None):
+        self.times: dict[str, float] = {}
+        self.progress = progress
+
+    @contextmanager
+    def stage(self, name: str):
+        if self.progress:
+            self.progress({"stage": name})
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.times[name] = round(time.perf_counter() - t0, 3)
+
+
+def _check_config(cfg: TextureConfig) -> None:
+    r = cfg.rounds
+    if r.steps < 1:
+        raise ConfigError(f"rounds.steps = {r.steps}; expected at least 1")
+    if not 0 <= r.t_min < r.t_max <= 1000:
+        raise ConfigError(f"rounds.t_min, t_max = {r.t_min}, {r.t_max}; expected 0 <= t_min < t_max <= 1000")
+    if not (r.eta >= 0 and 0 <= r.tau1 <= 1 and 0 <= r.tau2 <= 1):
+        raise ConfigError("rounds.eta must be >= 0 and rounds.tau1, tau2 in [0, 1]")
+    if r.resolution < 8 or r.resolution % 8:
+        raise ConfigError(f"rounds.resolution = {r.resolution}; expected a multiple of 8, at least 8")
+    if not 16 <= cfg.bake.texture_size <= 4096:
+        raise ConfigError(f"bake.texture_size = {cfg.bake.texture_size}; expected 16..4096")
+    if cfg.bake.pad_texels < 0:
+        raise ConfigError(f"bake.pad_texels = {cfg.bake.pad_texels}; expected >= 0")
+    if not 0.2 <= cfg.bake.round2_fov_scale <= 1.0:
+        raise ConfigError(f"bake.round2_fov_scale = {cfg.bake.round2_fov_scale}; expected 0.2..1")
+    if not cfg.output.formats:
+        raise ConfigError("output.formats is empty; expected glb and/or obj")
+
+
+def texture_mesh(
+    mesh,
+    prompt: str,
+    model,
+    config: TextureConfig | None = None,
+    seed: int = 0,
+    progress: ProgressFn | None = None,
+) -> TexturedAsset:
+    """Texture ``mesh`` from ``prompt`` with TexFusion.
+
+    mesh : a path to a mesh file or a :class:`~texfusion_rt.mesh.PreparedMesh`.
+    model : a model folder path or a loaded :class:`~texfusion_rt.models.Model`.
+    config : :class:`~texfusion_rt.config.TextureConfig` (paper defaults). seed : the one seed of
+    the run; every random draw comes from ``np.random.default_rng(seed)`` in a fixed order (round
+    1, round 2, colour field), so the same seed, inputs and provider give the same bytes.
+    progress : called with dicts ``{"stage": ...}`` and per-view ``{"round", "step", "steps",
+    "view", "views"}`` events.
+    """
+    from .bake import bake_texture, rasterize_uv, seen_by_samples
+    from .colorfield import fit_color_field
+    from .mesh import PreparedMesh, load_mesh
+    from .models import Model, load_model
+    from .raycast import RayCaster
+    from .rounds import guidance_for, texfusion_rounds
+    from .schedule import alphas_cumprod
+    from .texsize import round_layout
+
+    cfg = config or TextureConfig()
+    _check_config(cfg)
+    if not isinstance(prompt, str) or not prompt.strip():
+        raise ConfigError("the prompt is empty; say what the texture should look like")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ConfigError(f"seed {seed!r} must be a non-negative integer")
+    timer = _Timer(progress)
+    t_start = time.perf_counter()
+    rng = np.random.default_rng(int(seed))
+
+    with timer.stage("prepare mesh"):
+        if isinstance(mesh, PreparedMesh):
+            prepared = mesh
+        else:
+            mc = cfg.mesh
+            prepared = load_mesh(mesh, up=mc.up, front=mc.front, uv=mc.uv, max_faces=mc.max_faces)
+        caster = RayCaster.from_mesh(prepared)
+        layout = round_layout(prepared, cfg.rounds.preset, cfg.rounds.resolution, cfg.bake.round2_fov_scale)
+
+    with timer.stage("load model"):
+        mdl = model if isinstance(model, Model) else load_model(
+            model, provider=cfg.runtime.provider, threads=cfg.runtime.threads)
+        g = cfg.guidance
+        preset_g = guidance_for(cfg.rounds.preset)
+        mode = g.mode or preset_g["guidance"]
+        denoiser = mdl.make_denoiser(guidance=mode, w_joint=g.w_joint, w_text=g.w_text,
+                                     negative_prompt=g.negative_prompt)
+        abar = alphas_cumprod(mdl.scheduler_config, source=f"{mdl.folder}/manifest.json")
+
+    def on_event(ev) -> None:
+        if progress:
+            progress({"round": ev.round, "step": ev.step + 1, "steps": ev.steps, "view": ev.view + 1,
+                      "views": ev.views})
+
+    with timer.stage("sims"):
+        two = texfusion_rounds(denoiser, prepared, prompt, abar, rng, cfg.rounds, raycaster=caster,
+                               layout=layout, channels=mdl.latent_channels, callback=on_event)
+
+    with timer.stage("decode"):
+        x0 = np.ascontiguousarray(two.x0_views, np.float32)
+        images = mdl.vae_decode(x0)  # (N, 3, 8h, 8w) in [-1, 1]
+        views = np.clip((np.transpose(images, (0, 2, 3, 1)) + 1.0) * 0.5, 0.0, 1.0).astype(np.float32)
+
+    with timer.stage("colour field"):
+        xyz, masks = [], []
+        for buf in two.views:
+            pts, hit = caster.surface_points(buf.camera, views.shape[1:3])
+            xyz.append(pts)
+            masks.append(hit)
+        if not any(m.any() for m in masks):
+            raise ConfigError("no camera sees the mesh; check --up/--front and the mesh scale")
+        field_ = fit_color_field(xyz, list(views), masks, cfg.colorfield, rng)
+
+    with timer.stage("bake"):
+        S = cfg.bake.texture_size
+        raster = rasterize_uv(prepared.vertices, prepared.faces, prepared.uv, (S, S))
+        colors = field_.query(raster.xyz)
+        samples = np.concatenate([p[m] for p, m in zip(xyz, masks)])
+        seen = seen_by_samples(raster.xyz, samples)
+        texture = bake_texture(raster, colors, seen=seen, pad_texels=cfg.bake.pad_texels)
+        texture = np.clip(texture, 0.0, 1.0).astype(np.float32)
+
+    report = {
+        "texfusion_rt": __version__,
+        "mesh": {"source": str(prepared.source), "faces": prepared.n_faces, "vertices": prepared.n_vertices,
+                 "uv": prepared.uv_source, "atlas_utilization": round(prepared.atlas_utilization, 4)},
+        "prompt": prompt,
+        "seed": int(seed),
+        "model": {"folder": str(mdl.folder), "manifest_sha256": mdl.manifest_sha256,
+                  "backbone": mdl.manifest.backbone, "provider": mdl.provider},
+        "config": cfg.to_dict(),
+        "layout": dataclasses.asdict(layout),
+        "unet_calls": int(denoiser.unet_calls),
+        "views": int(views.shape[0]),
+        "texture_size": S,
+        "texture_coverage": round(float(seen.mean()) if seen.size else 0.0, 4),
+        "atlas_texels": int(raster.n_covered),
+        "timings_s": dict(timer.times, total=round(time.perf_counter() - t_start, 3)),
+        "versions": _versions(),
+    }
+    return TexturedAsset(mesh=prepared, texture=texture, views=views, report=report)
+
+
+def _versions() -> dict:
+    out = {"python": platform.python_version(), "numpy": np.__version__}
+    for name in ("onnxruntime", "trimesh", "embreex", "xatlas", "OpenImageIO", "tokenizers"):
+        try:
+            mod = __import__(name)
+            out[name] = str(getattr(mod, "__version__", "unknown"))
+        except ImportError:
+            out[name] = None
+    return out
