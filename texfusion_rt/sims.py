@@ -9,8 +9,9 @@ inside (row-major texel index ``row * W + col``, see :mod:`texfusion_rt.gbuffer`
 for the denoiser are (V, C, h, w) float32 channel-first, depth (V, 1, h, w) float32.
 
 Speed rule (DESIGN.md): geometry buffers depend on cameras only, so a worker thread computes them
-(and every texture-independent per-view array: unique texels, pixel grouping, quality ``Q_n``)
-ahead of the sampler. A camera-step on the critical path touches only the texels its view sees.
+(and every texture-independent per-view array: unique texels, pixel grouping, quality ``Q_n``,
+and the view's random draws) ahead of the sampler. A camera-step on the critical path touches only
+the texels its view sees; per step, the texture is copied once (z_{i-1,0} = z_i).
 """
 
 from __future__ import annotations
@@ -314,7 +315,8 @@ def sims(
     z_{i-1,n} (being aggregated), ``visited`` -> M_i > 0, ``Q`` -> Q_i, ``plan.quality`` ->
     Q_{i,n}, ``plan.count`` -> M_{i,n}, ``(a, b)`` -> re-noising coefficients
     (sqrt(alpha_i/alpha_{i-1}), sqrt(1 - alpha_i/alpha_{i-1})), ``coef`` -> DDIM scalars,
-    ``x`` -> x'_{i,n}, ``x_prev`` -> x_{i-1,n}, ``x0`` -> hat x_{0,n}.
+    ``x`` -> x'_{i,n} (rendered, (C, h*w)), ``x_prev`` -> x_{i-1,n} at the hit pixels,
+    ``x0_hit`` / ``x0_img`` -> hat x_{0,n} at the hit pixels / on the whole view.
     """
     if renoise not in ("shared", "fresh"):
         raise ConfigError(f"sims: renoise must be 'shared' or 'fresh', got {renoise!r}")
