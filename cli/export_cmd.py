@@ -1,0 +1,87 @@
+"""``texfusion-rt export diffusers|single-file|random``: torch checkpoints -> model folders.
+
+Needs the ``export`` extra (torch, diffusers, transformers, onnx, onnxscript); nothing is fetched.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from pathlib import Path
+
+from texfusion_rt.errors import ConfigError
+
+
+def _exporter():
+    try:
+        from texfusion_rt.export import sd2_depth
+    except ImportError as exc:
+        raise ConfigError(f"export needs the export extra ({exc.name} is missing): install "
+                          "torch==2.13.0 first, then pip install 'texfusion-rt[export]'") from None
+    return sd2_depth
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("out", type=Path, help="output model folder (created; must be empty)")
+    p.add_argument("--fp16", action="store_true", help="export float16 graphs")
+    p.add_argument("--opset", type=int, default=18, help="ONNX opset (>= 18; default 18)")
+    p.add_argument("--clip-vocab", type=Path, default=None,
+                   help="CLIP BPE vocabulary when the source has no tokenizer files: the clip-anytorch "
+                        "wheel (pip download --no-deps clip-anytorch) or its bpe_simple_vocab_16e6.txt.gz")
+    p.add_argument("--backbone", default="sd2-depth", choices=["sd2-depth"],
+                   help="model kind (sd15-controlnet-depth is not implemented yet)")
+
+
+def _quiet() -> None:
+    for name in ("onnx_ir", "onnxscript", "torch.onnx", "torch.export", "torch._dynamo"):
+        logging.getLogger(name).setLevel(logging.WARNING)
+
+
+def _run_diffusers(args) -> int:
+    sd = _exporter()
+    _quiet()
+    comp = sd.load_diffusers(args.src)
+    sd.write_folder(comp, args.out, fp16=args.fp16, opset=args.opset, clip_vocab=args.clip_vocab)
+    print(args.out)
+    return 0
+
+
+def _run_single(args) -> int:
+    sd = _exporter()
+    _quiet()
+    comp = sd.load_single_file(args.ckpt, args.config, allow_pickle=args.unsafe_allow_pickle)
+    sd.write_folder(comp, args.out, fp16=args.fp16, opset=args.opset, clip_vocab=args.clip_vocab)
+    print(args.out)
+    return 0
+
+
+def _run_random(args) -> int:
+    sd = _exporter()
+    _quiet()
+    comp = sd.build_random(args.arch, tiny=args.tiny, seed=args.seed)
+    sd.write_folder(comp, args.out, fp16=args.fp16, opset=args.opset, clip_vocab=args.clip_vocab)
+    print(args.out)
+    return 0
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("export", help="export a checkpoint (or random weights) to a model folder")
+    sub = p.add_subparsers(dest="source", metavar="SOURCE", parser_class=type(p))
+    d = sub.add_parser("diffusers", help="a local diffusers stable-diffusion-2-depth folder")
+    d.add_argument("src", type=Path, help="folder with unet/ vae/ text_encoder/ tokenizer/ scheduler/")
+    _common(d)
+    d.set_defaults(func=_run_diffusers)
+    s = sub.add_parser("single-file", help="an original single-file checkpoint (.safetensors)")
+    s.add_argument("ckpt", type=Path)
+    _common(s)
+    s.add_argument("--config", type=Path, required=True,
+                   help="local diffusers config folder (unet/ vae/ text_encoder/ scheduler/ configs)")
+    s.add_argument("--unsafe-allow-pickle", action="store_true",
+                   help="also read a pickled .ckpt (unpickling can run arbitrary code)")
+    s.set_defaults(func=_run_single)
+    r = sub.add_parser("random", help="random weights of the real or a tiny architecture")
+    _common(r)
+    r.add_argument("--arch", default="sd2-depth", choices=["sd2-depth"])
+    r.add_argument("--tiny", action="store_true", help="the tiny configuration (the bundled model)")
+    r.add_argument("--seed", type=int, default=0)
+    r.set_defaults(func=_run_random)

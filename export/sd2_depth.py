@@ -1,0 +1,235 @@
+"""Stable Diffusion 2 depth -> a texfusion-rt model folder (torch side).
+
+Three sources, one writer:
+
+* :func:`load_diffusers` — a local diffusers folder (``unet/ vae/ text_encoder/ tokenizer/
+  scheduler/``), read with ``local_files_only`` (nothing is fetched);
+* :func:`load_single_file` — the original single-file checkpoint (safetensors; a pickled
+  ``.ckpt`` only with ``allow_pickle=True``) plus a local diffusers config folder;
+* :func:`build_random` — random weights of the real or the tiny architecture (:mod:`.configs`),
+  drawn from ``torch.Generator`` seeded with ``seed``.
+
+:func:`write_folder` exports the four graphs, the tokenizer and ``manifest.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import platform
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+
+from texfusion_rt.errors import ModelError
+from texfusion_rt.models.graphs import sd2_depth_graphs
+from texfusion_rt.models.manifest import FORMAT_NAME, FORMAT_VERSION, MANIFEST_NAME, sha256_file
+
+from . import configs
+from .graphs import (MIN_OPSET, TextEncoderGraph, UNetGraph, VaeDecoderGraph, VaeEncoderGraph,
+                     export_graph)
+from .tokenizer import write_tokenizer
+
+log = logging.getLogger(__name__)
+
+# The "no depth" value of the joint unconditional branch (paper appendix, classifier-free
+# guidance): SD2-depth was never trained with depth dropped, so there is no learned null depth;
+# we use 0, the middle of the [-1, 1] depth range (a flat mid-distance plane), the customary
+# "dropped" value for concatenated conditioning. The runtime reads it from the manifest.
+UNCONDITIONAL_DEPTH = 0.0
+
+
+@dataclass
+class Components:
+    """The torch modules of one SD2-depth model and its facts."""
+
+    text_encoder: torch.nn.Module
+    unet: torch.nn.Module
+    vae: torch.nn.Module
+    scheduler: dict
+    source: dict
+    tokenizer_dir: Path | None = None  # diffusers tokenizer/ folder, when the source has one
+    extra: dict = field(default_factory=dict)
+
+
+def build_random(arch: str = "sd2-depth", tiny: bool = False, seed: int = 0) -> Components:
+    """Random-weight SD2-depth of the real (``tiny=False``) or tiny configuration.
+
+    Each module is initialised by its own default initialisers under ``torch.manual_seed(seed +
+    k)`` inside ``fork_rng`` (global torch RNG state is restored afterwards).
+    """
+    from diffusers import AutoencoderKL, UNet2DConditionModel
+    from transformers import CLIPTextConfig, CLIPTextModel
+
+    cfg = configs.architecture(arch, tiny)
+    mods = []
+    for k, make in enumerate((
+        lambda: CLIPTextModel(CLIPTextConfig(**cfg["text_encoder"])),
+        lambda: UNet2DConditionModel(**cfg["unet"]),
+        lambda: AutoencoderKL(**cfg["vae"]),
+    )):
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed + k)
+            mods.append(make().eval())
+    te, unet, vae = mods
+    return Components(te, unet, vae, dict(cfg["scheduler"]),
+                      {"kind": "random", "arch": arch, "tiny": tiny, "seed": seed})
+
+
+def _read_json(path: Path) -> dict:
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ModelError(f"{path}: cannot read JSON ({exc})") from None
+
+
+def load_diffusers(src: str | Path) -> Components:
+    """Load a local diffusers-layout SD2-depth folder. Raises ModelError naming what is missing."""
+    from diffusers import AutoencoderKL, UNet2DConditionModel
+    from transformers import CLIPTextModel
+
+    src = Path(src)
+    for sub in ("unet", "vae", "text_encoder", "tokenizer", "scheduler"):
+        if not (src / sub).is_dir():
+            raise ModelError(f"{src}: not a diffusers stable-diffusion-2-depth folder (no {sub}/)")
+    ucfg = _read_json(src / "unet" / "config.json")
+    if ucfg.get("in_channels") != 5:
+        raise ModelError(f"{src / 'unet' / 'config.json'}: in_channels is {ucfg.get('in_channels')}, "
+                         "a depth UNet has 5 (4 latent + depth)")
+    kw = {"local_files_only": True}
+    unet = UNet2DConditionModel.from_pretrained(src, subfolder="unet", **kw).eval()
+    vae = AutoencoderKL.from_pretrained(src, subfolder="vae", **kw).eval()
+    te = CLIPTextModel.from_pretrained(src, subfolder="text_encoder", **kw).eval()
+    sched = _read_json(src / "scheduler" / "scheduler_config.json")
+    sched = {k: v for k, v in sched.items() if not k.startswith("_")}
+    return Components(te.float(), unet.float(), vae.float(), sched,
+                      {"kind": "diffusers", "path": src.name}, tokenizer_dir=src / "tokenizer")
+
+
+def load_single_file(ckpt: str | Path, config_dir: str | Path, allow_pickle: bool = False) -> Components:
+    """Original single-file SD2-depth checkpoint + a local diffusers config folder (the
+    ``unet/ vae/ text_encoder/ scheduler/`` configs, optionally ``tokenizer/``).
+
+    Only ``.safetensors`` is read unless ``allow_pickle`` (``--unsafe-allow-pickle``): unpickling a
+    ``.ckpt`` can run arbitrary code.
+    """
+    from diffusers import AutoencoderKL, UNet2DConditionModel
+    from diffusers.loaders.single_file_utils import (convert_ldm_unet_checkpoint,
+                                                     convert_ldm_vae_checkpoint,
+                                                     convert_open_clip_checkpoint)
+    from transformers import CLIPTextConfig, CLIPTextModel
+
+    ckpt, config_dir = Path(ckpt), Path(config_dir)
+    if not ckpt.is_file():
+        raise ModelError(f"{ckpt}: checkpoint not found")
+    if ckpt.suffix == ".safetensors":
+        from safetensors.torch import load_file
+
+        state = load_file(str(ckpt))
+    elif allow_pickle:
+        state = torch.load(str(ckpt), map_location="cpu", weights_only=False)
+        state = state.get("state_dict", state)
+    else:
+        raise ModelError(f"{ckpt}: only .safetensors is read; a pickled checkpoint can run code when "
+                         "loaded — convert it, or pass --unsafe-allow-pickle if you trust it")
+    for sub in ("unet", "vae", "text_encoder", "scheduler"):
+        if not (config_dir / sub).is_dir():
+            raise ModelError(f"{config_dir}: config folder needs {sub}/ (diffusers layout)")
+    unet = UNet2DConditionModel.from_config(_read_json(config_dir / "unet" / "config.json"))
+    unet.load_state_dict(convert_ldm_unet_checkpoint(state, unet.config))
+    vae = AutoencoderKL.from_config(_read_json(config_dir / "vae" / "config.json"))
+    vae.load_state_dict(convert_ldm_vae_checkpoint(state, vae.config))
+    te = CLIPTextModel(CLIPTextConfig.from_pretrained(str(config_dir / "text_encoder"),
+                                                      local_files_only=True))
+    te_state = convert_open_clip_checkpoint(te, state)
+    te.load_state_dict(te_state, strict=False)
+    sched = _read_json(config_dir / "scheduler" / "scheduler_config.json")
+    sched = {k: v for k, v in sched.items() if not k.startswith("_")}
+    tok = config_dir / "tokenizer" if (config_dir / "tokenizer").is_dir() else None
+    return Components(te.eval(), unet.eval(), vae.eval(), sched,
+                      {"kind": "single-file", "path": ckpt.name}, tokenizer_dir=tok)
+
+
+def _versions() -> dict:
+    import importlib.metadata as md
+
+    out = {"python": platform.python_version()}
+    for name in ("torch", "diffusers", "transformers", "onnx", "onnxscript", "tokenizers"):
+        try:
+            out[name] = md.version(name)
+        except md.PackageNotFoundError:
+            pass
+    return out
+
+
+def write_folder(comp: Components, out: str | Path, *, fp16: bool = False, opset: int = MIN_OPSET,
+                 clip_vocab: Path | None = None, example_latent: int = 8) -> Path:
+    """Export ``comp`` to the model folder ``out`` (created; must be empty or absent).
+
+    Graph example inputs use batch 2 and ``example_latent`` x ``example_latent`` latents (batch,
+    height and width are dynamic axes). Returns the manifest path.
+    """
+    from texfusion_rt.errors import OutputError
+
+    out = Path(out)
+    if out.exists() and any(out.iterdir()):
+        raise OutputError(f"{out}: output folder exists and is not empty")
+    out.mkdir(parents=True, exist_ok=True)
+    dtype = torch.float16 if fp16 else torch.float32
+    te, unet, vae = ((m.to(dtype) if fp16 else m).eval() for m in (comp.text_encoder, comp.unet, comp.vae))
+    hidden = int(te.config.hidden_size)
+    if int(unet.config.cross_attention_dim) != hidden:
+        raise ModelError(f"UNet cross_attention_dim {unet.config.cross_attention_dim} != text "
+                         f"encoder hidden_size {hidden}")
+    n_latent = int(vae.config.latent_channels)
+    scale = 2 ** (len(vae.config.block_out_channels) - 1)
+    specs = sd2_depth_graphs(hidden, latent_channels=n_latent,
+                             float_dtype="float16" if fp16 else "float32")
+
+    text = write_tokenizer(out, diffusers_tokenizer=comp.tokenizer_dir, clip_vocab=clip_vocab)
+    text["hidden_size"] = hidden
+
+    b, h = 2, example_latent
+    g = torch.Generator().manual_seed(0)
+    examples = {
+        "text_encoder": (TextEncoderGraph(te), (torch.randint(0, 49408, (b, 77), generator=g),)),
+        "unet": (UNetGraph(unet), (torch.randn(b, n_latent + 1, h, h, generator=g).to(dtype),
+                                   torch.tensor([999, 500]), torch.randn(b, 77, hidden, generator=g).to(dtype))),
+        "vae_encoder": (VaeEncoderGraph(vae), (torch.randn(b, 3, h * scale, h * scale, generator=g).to(dtype),)),
+        "vae_decoder": (VaeDecoderGraph(vae), (torch.randn(b, n_latent, h, h, generator=g).to(dtype),)),
+    }
+    graphs = {}
+    for role, (module, example) in examples.items():
+        spec = specs[role]
+        export_graph(module, example, spec, out / spec.file, opset=opset)
+        graphs[role] = {"file": spec.file,
+                        "inputs": [t.to_json() for t in spec.inputs],
+                        "outputs": [t.to_json() for t in spec.outputs]}
+
+    files = {p.name: sha256_file(p) for p in sorted(out.iterdir())
+             if p.is_file() and p.name != MANIFEST_NAME}
+    sched = dict(comp.scheduler)
+    manifest = {
+        "format": FORMAT_NAME,
+        "format_version": FORMAT_VERSION,
+        "backbone": "sd2-depth",
+        "precision": "fp16" if fp16 else "fp32",
+        "latent_channels": n_latent,
+        "vae_scale_factor": scale,
+        "scaling_factor": float(vae.config.scaling_factor),
+        "prediction_type": sched.get("prediction_type", "epsilon"),
+        "scheduler": sched,
+        "text": text,
+        "depth": {"channels": 1, "position": "last", "range": [-1.0, 1.0],
+                  "near": "high", "background": -1.0,
+                  "unconditional_value": UNCONDITIONAL_DEPTH},
+        "graphs": graphs,
+        "files": files,
+        "exporter": {"name": "texfusion-rt export", "opset": opset, "dynamo": True,
+                     "source": comp.source, "libraries": _versions()},
+    }
+    mpath = out / MANIFEST_NAME
+    mpath.write_text(json.dumps(manifest, indent=2, sort_keys=False) + "\n", encoding="utf-8")
+    log.info("wrote %s", mpath)
+    return mpath

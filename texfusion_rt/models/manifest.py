@@ -1,0 +1,229 @@
+"""``manifest.json`` of a model folder: schema, parsing and validation (no onnxruntime).
+
+The format is documented in ``models/README.md``. :func:`read_manifest` refuses, each with a
+:class:`~texfusion_rt.errors.ModelError` whose message names the file: a missing or unparsable
+manifest, an unknown ``format_version``, a missing key, a file name that leaves the folder, a
+missing file, and a sha256 mismatch. Graph signatures are checked later against the ONNX sessions
+(:mod:`texfusion_rt.models.session`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from ..errors import ModelError
+from .graphs import GRAPH_ROLES, GraphSpec, TensorSpec
+
+FORMAT_NAME = "texfusion-rt-model"
+FORMAT_VERSION = 1
+MANIFEST_NAME = "manifest.json"
+
+# backbone kind -> graph roles it must name
+BACKBONE_GRAPHS = {"sd2-depth": GRAPH_ROLES}
+
+_REQUIRED = {
+    "format": str,
+    "format_version": int,
+    "backbone": str,
+    "precision": str,
+    "latent_channels": int,
+    "vae_scale_factor": int,
+    "scaling_factor": (int, float),
+    "prediction_type": str,
+    "scheduler": dict,
+    "text": dict,
+    "depth": dict,
+    "graphs": dict,
+    "files": dict,
+    "exporter": dict,
+}
+_REQUIRED_TEXT = {"tokenizer": str, "max_length": int, "hidden_size": int, "bos_id": int,
+                  "eos_id": int, "pad_id": int}
+_REQUIRED_DEPTH = {"channels": int, "position": str, "range": list, "unconditional_value": (int, float)}
+_REQUIRED_SCHEDULER = {"num_train_timesteps": int, "beta_start": (int, float), "beta_end": (int, float),
+                       "beta_schedule": str, "prediction_type": str}
+
+
+@dataclass(frozen=True)
+class Manifest:
+    """Parsed, validated ``manifest.json``.
+
+    ``graphs`` maps a role (``text_encoder``, ``unet``, ``vae_encoder``, ``vae_decoder``) to its
+    :class:`GraphSpec`; ``files`` maps each file name (relative to the folder) to its sha256 hex
+    digest; ``raw`` is the whole JSON object; ``sha256`` is the digest of the manifest file itself.
+    """
+
+    folder: Path
+    format_version: int
+    backbone: str
+    precision: str
+    latent_channels: int
+    vae_scale_factor: int
+    scaling_factor: float
+    prediction_type: str
+    scheduler: dict
+    text: dict
+    depth: dict
+    graphs: dict[str, GraphSpec]
+    files: dict[str, str]
+    exporter: dict
+    sha256: str
+    raw: dict = field(repr=False)
+
+    def __getitem__(self, key: str) -> Any:  # dict-like access to the raw JSON
+        return self.raw[key]
+
+    def get(self, key: str, default: Any = None) -> Any:
+        return self.raw.get(key, default)
+
+    def path_of(self, name: str) -> Path:
+        """Absolute path of a file named in the manifest (already checked to stay inside)."""
+        return self.folder / name
+
+
+def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
+    """Hex sha256 of a file, read in 1 MiB chunks."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        while True:
+            block = fh.read(chunk)
+            if not block:
+                break
+            h.update(block)
+    return h.hexdigest()
+
+
+def _check_keys(obj: dict, required: dict, where: str, mpath: Path) -> None:
+    for key, typ in required.items():
+        if key not in obj:
+            raise ModelError(f"{mpath}: missing key {where}{key!r}")
+        val = obj[key]
+        if isinstance(val, bool) or not isinstance(val, typ):
+            names = typ.__name__ if isinstance(typ, type) else "/".join(t.__name__ for t in typ)
+            raise ModelError(f"{mpath}: {where}{key!r} should be {names}, got {type(val).__name__}")
+
+
+def _inside(folder: Path, name: str, mpath: Path) -> Path:
+    """Resolve ``name`` relative to ``folder``; refuse absolute paths and paths leaving it."""
+    if not isinstance(name, str) or not name:
+        raise ModelError(f"{mpath}: file name {name!r} is not a non-empty string")
+    p = Path(name)
+    if p.is_absolute() or "\\" in name:
+        raise ModelError(f"{mpath}: file {name!r} is not a path relative to the model folder")
+    resolved = (folder / p).resolve()
+    if resolved != folder and folder not in resolved.parents:
+        raise ModelError(f"{mpath}: file {name!r} points outside the model folder {folder}")
+    return resolved
+
+
+def _tensor_specs(items: Any, where: str, mpath: Path) -> tuple[TensorSpec, ...]:
+    if not isinstance(items, list) or not items:
+        raise ModelError(f"{mpath}: {where} should be a non-empty list of tensors")
+    out = []
+    for i, it in enumerate(items):
+        if not isinstance(it, dict) or not {"name", "dtype", "shape"} <= set(it):
+            raise ModelError(f"{mpath}: {where}[{i}] needs 'name', 'dtype' and 'shape'")
+        shape = it["shape"]
+        if not isinstance(shape, list) or not all(isinstance(d, (int, str)) and not isinstance(d, bool)
+                                                  for d in shape):
+            raise ModelError(f"{mpath}: {where}[{i}] shape {shape!r} should list ints and axis names")
+        out.append(TensorSpec(str(it["name"]), str(it["dtype"]), tuple(shape)))
+    return tuple(out)
+
+
+def read_manifest(folder: str | Path, verify_checksums: bool = True) -> Manifest:
+    """Read and validate ``folder/manifest.json``.
+
+    With ``verify_checksums`` every file listed under ``files`` is hashed and compared (a 3.4 GB
+    fp32 UNet takes a few seconds). Raises :class:`ModelError` naming the offending file.
+    """
+    folder = Path(folder).resolve()
+    mpath = folder / MANIFEST_NAME
+    if not folder.is_dir():
+        raise ModelError(f"{folder}: model folder does not exist or is not a directory")
+    if not mpath.is_file():
+        raise ModelError(f"{mpath}: not found; a model folder needs a manifest.json")
+    data_bytes = mpath.read_bytes()
+    try:
+        raw = json.loads(data_bytes.decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ModelError(f"{mpath}: not valid JSON ({exc})") from None
+    if not isinstance(raw, dict):
+        raise ModelError(f"{mpath}: top level should be a JSON object")
+    if raw.get("format") != FORMAT_NAME:
+        raise ModelError(f"{mpath}: 'format' is {raw.get('format')!r}, expected {FORMAT_NAME!r}")
+    version = raw.get("format_version")
+    if version != FORMAT_VERSION:
+        raise ModelError(f"{mpath}: format_version {version!r} is not supported "
+                         f"(this runtime reads version {FORMAT_VERSION})")
+    _check_keys(raw, _REQUIRED, "", mpath)
+    _check_keys(raw["text"], _REQUIRED_TEXT, "text.", mpath)
+    _check_keys(raw["depth"], _REQUIRED_DEPTH, "depth.", mpath)
+    _check_keys(raw["scheduler"], _REQUIRED_SCHEDULER, "scheduler.", mpath)
+    backbone = raw["backbone"]
+    if backbone not in BACKBONE_GRAPHS:
+        raise ModelError(f"{mpath}: backbone {backbone!r} is not supported "
+                         f"(known: {', '.join(sorted(BACKBONE_GRAPHS))})")
+    if raw["prediction_type"] != "epsilon":
+        raise ModelError(f"{mpath}: prediction_type {raw['prediction_type']!r} is not supported "
+                         "(SD2-depth predicts 'epsilon')")
+    if raw["depth"]["position"] != "last":
+        raise ModelError(f"{mpath}: depth.position {raw['depth']['position']!r}; only 'last' is supported")
+
+    files: dict[str, str] = {}
+    for name, digest in raw["files"].items():
+        _inside(folder, name, mpath)
+        if not isinstance(digest, str) or len(digest) != 64:
+            raise ModelError(f"{mpath}: files[{name!r}] should be a 64-digit sha256 hex digest")
+        files[name] = digest.lower()
+
+    graphs: dict[str, GraphSpec] = {}
+    for role in BACKBONE_GRAPHS[backbone]:
+        g = raw["graphs"].get(role)
+        if not isinstance(g, dict):
+            raise ModelError(f"{mpath}: missing key 'graphs.{role}'")
+        if "file" not in g:
+            raise ModelError(f"{mpath}: missing key 'graphs.{role}.file'")
+        _inside(folder, g["file"], mpath)
+        if g["file"] not in files:
+            raise ModelError(f"{mpath}: graphs.{role}.file {g['file']!r} has no sha256 under 'files'")
+        graphs[role] = GraphSpec(role, g["file"],
+                                 _tensor_specs(g.get("inputs"), f"graphs.{role}.inputs", mpath),
+                                 _tensor_specs(g.get("outputs"), f"graphs.{role}.outputs", mpath))
+    tok = raw["text"]["tokenizer"]
+    _inside(folder, tok, mpath)
+    if tok not in files:
+        raise ModelError(f"{mpath}: text.tokenizer {tok!r} has no sha256 under 'files'")
+
+    for name, digest in files.items():
+        path = _inside(folder, name, mpath)
+        if not path.is_file():
+            raise ModelError(f"{path}: listed in {MANIFEST_NAME} but missing")
+        if verify_checksums:
+            actual = sha256_file(path)
+            if actual != digest:
+                raise ModelError(f"{path}: sha256 mismatch (manifest {digest[:12]}..., "
+                                 f"file {actual[:12]}...); the file was changed or corrupted")
+
+    return Manifest(
+        folder=folder,
+        format_version=version,
+        backbone=backbone,
+        precision=raw["precision"],
+        latent_channels=raw["latent_channels"],
+        vae_scale_factor=raw["vae_scale_factor"],
+        scaling_factor=float(raw["scaling_factor"]),
+        prediction_type=raw["prediction_type"],
+        scheduler=dict(raw["scheduler"]),
+        text=dict(raw["text"]),
+        depth=dict(raw["depth"]),
+        graphs=graphs,
+        files=files,
+        exporter=dict(raw["exporter"]),
+        sha256=hashlib.sha256(data_bytes).hexdigest(),
+        raw=raw,
+    )

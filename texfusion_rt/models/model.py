@@ -1,0 +1,185 @@
+"""A loaded model folder: text encoder, depth-conditioned UNet with guidance, VAE.
+
+See ``models/README.md`` for the folder format and :mod:`texfusion_rt.guidance` for the guidance
+formulas. Shapes are channel-first: latents ``(B, 4, h, w)``, images ``(B, 3, H, W)`` with
+``H = vae_scale_factor * h``.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from .. import guidance as cfg
+from ..errors import ConfigError
+from .manifest import Manifest, read_manifest
+from .session import Graph, resolve_provider
+from .text import PromptTokenizer
+
+log = logging.getLogger(__name__)
+
+
+class Model:
+    """A texfusion-rt model folder under onnxruntime.
+
+    Attributes: ``manifest`` (:class:`Manifest`), ``scheduler_config`` (diffusers-style dict:
+    ``num_train_timesteps``, ``beta_start``, ``beta_end``, ``beta_schedule``, ``prediction_type``,
+    ...), ``latent_channels`` (4), ``vae_scale_factor`` (8), ``scaling_factor`` (e.g. 0.18215,
+    from the manifest), ``manifest_sha256``, ``provider`` (``"cpu"``/``"cuda"``), ``graphs``
+    (role -> :class:`Graph`).
+    """
+
+    def __init__(self, manifest: Manifest, provider: str, threads: int | None = None):
+        self.manifest = manifest
+        self.folder = manifest.folder
+        self.provider = provider
+        self.threads = threads
+        self.scheduler_config = dict(manifest.scheduler)
+        self.scheduler_config.setdefault("prediction_type", manifest.prediction_type)
+        self.latent_channels = manifest.latent_channels
+        self.vae_scale_factor = manifest.vae_scale_factor
+        self.scaling_factor = manifest.scaling_factor
+        self.manifest_sha256 = manifest.sha256
+        self.text_length = int(manifest.text["max_length"])
+        self.hidden_size = int(manifest.text["hidden_size"])
+        self.unconditional_depth = float(manifest.depth["unconditional_value"])
+        self.graphs = {role: Graph(manifest.path_of(spec.file), spec, provider, threads)
+                       for role, spec in manifest.graphs.items()}
+        self.tokenizer = PromptTokenizer(manifest.path_of(manifest.text["tokenizer"]), manifest.text)
+        self._text_cache: dict[str, np.ndarray] = {}
+
+    def __repr__(self) -> str:
+        return (f"Model({str(self.folder)!r}, backbone={self.manifest.backbone!r}, "
+                f"precision={self.manifest.precision!r}, provider={self.provider!r})")
+
+    # ---- text -------------------------------------------------------------------------------
+    def encode_text(self, prompts: Sequence[str]) -> np.ndarray:
+        """CLIP embeddings ``(B, 77, D)`` float32 of ``prompts`` (the text encoder's last hidden
+        state). Cached per distinct prompt; prompts not seen before go through one batched call."""
+        if isinstance(prompts, str):
+            raise ConfigError("encode_text takes a sequence of prompts, not one string")
+        new = list(dict.fromkeys(p for p in prompts if p not in self._text_cache))
+        if new:
+            ids = self.tokenizer.encode(new)
+            (emb,) = self.graphs["text_encoder"].run({"input_ids": ids})
+            for p, e in zip(new, emb.astype(np.float32)):
+                self._text_cache[p] = e
+        if not prompts:
+            return np.zeros((0, self.text_length, self.hidden_size), np.float32)
+        return np.stack([self._text_cache[p] for p in prompts])
+
+    # ---- VAE --------------------------------------------------------------------------------
+    def vae_decode(self, latents: np.ndarray, batch: int | None = None) -> np.ndarray:
+        """Latents ``(B, 4, h, w)`` float32 (scaled, as the sampler holds them) -> images
+        ``(B, 3, 8h, 8w)`` float32 clipped to [-1, 1]. Decodes ``batch`` latents per call (None:
+        all in one call). Implements x = D(z / scaling_factor)."""
+        latents = self._check_latents(latents, "vae_decode")
+        step = len(latents) if not batch else int(batch)
+        out = []
+        for i in range(0, len(latents), max(step, 1)):
+            z = latents[i:i + step] / np.float32(self.scaling_factor)
+            (img,) = self.graphs["vae_decoder"].run({"latent": z})
+            out.append(img.astype(np.float32))
+        if not out:
+            s = self.vae_scale_factor
+            return np.zeros((0, 3, latents.shape[2] * s, latents.shape[3] * s), np.float32)
+        return np.clip(np.concatenate(out), -1.0, 1.0)
+
+    def vae_encode(self, images: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Images ``(B, 3, H, W)`` float32 in [-1, 1], H and W multiples of 8 -> latents
+        ``(B, 4, H/8, W/8)`` float32 = scaling_factor * (mean + exp(logvar / 2) * n), n ~ N(0, I)
+        drawn from ``rng`` (a sample of the VAE posterior, already scaled)."""
+        images = np.asarray(images, dtype=np.float32)
+        s = self.vae_scale_factor
+        if images.ndim != 4 or images.shape[1] != 3 or images.shape[2] % s or images.shape[3] % s:
+            raise ConfigError(f"vae_encode: images have shape {images.shape}, expected (B, 3, H, W) "
+                              f"with H and W multiples of {s}")
+        mean, logvar = self.graphs["vae_encoder"].run({"image": images})
+        mean, logvar = mean.astype(np.float32), logvar.astype(np.float32)
+        noise = rng.standard_normal(mean.shape, dtype=np.float32)
+        return (mean + np.exp(0.5 * logvar) * noise) * np.float32(self.scaling_factor)
+
+    def _check_latents(self, latents: np.ndarray, where: str) -> np.ndarray:
+        latents = np.asarray(latents, dtype=np.float32)
+        if latents.ndim != 4 or latents.shape[1] != self.latent_channels:
+            raise ConfigError(f"{where}: latents have shape {latents.shape}, expected "
+                              f"(B, {self.latent_channels}, h, w)")
+        return latents
+
+    # ---- UNet -------------------------------------------------------------------------------
+    def make_denoiser(self, guidance: cfg.GuidanceMode = "joint", w_joint: float = 5.0,
+                      w_text: float = 3.0, negative_prompt: str = "",
+                      unconditional_depth: float | None = None) -> "Denoiser":
+        """A guided epsilon predictor (see :mod:`texfusion_rt.guidance`).
+        ``unconditional_depth`` overrides the manifest's "no depth" value."""
+        return Denoiser(self, guidance, w_joint, w_text, negative_prompt,
+                        self.unconditional_depth if unconditional_depth is None else unconditional_depth)
+
+
+class Denoiser:
+    """``eps = denoiser(x, t, depth, prompts)``: all guidance branches of all views in ONE UNet
+    call.
+
+    Batch layout of that call: branch-major, ``[branch 0: views 0..V-1, branch 1: views
+    0..V-1, ...]``; each sample is ``concat(x_v, depth channel)`` along channels, depth LAST.
+    ``unet_calls`` counts UNet session runs.
+    """
+
+    def __init__(self, model: Model, mode: str, w_joint: float, w_text: float,
+                 negative_prompt: str, unconditional_depth: float):
+        self.model = model
+        self.mode = mode
+        self.branches = cfg.branches(mode)
+        self.coeffs = cfg.coefficients(mode, w_joint, w_text)
+        self.w_joint, self.w_text = float(w_joint), float(w_text)
+        self.negative_prompt = negative_prompt
+        self.unconditional_depth = float(unconditional_depth)
+        self.unet_calls = 0
+
+    def __call__(self, x: np.ndarray, t: int, depth: np.ndarray, prompts: Sequence[str]) -> np.ndarray:
+        """Guided epsilon.
+
+        ``x``: ``(V, 4, h, w)`` float32 noisy latents x_{i,n}; ``t``: the integer training
+        timestep t_i; ``depth``: ``(V, 1, h, w)`` float32 in [-1, 1] (near high); ``prompts``: V
+        prompts (one per view; repeats are encoded once). Returns ``(V, 4, h, w)`` float32.
+        """
+        x = np.asarray(x, dtype=np.float32)
+        depth = np.asarray(depth, dtype=np.float32)
+        c = self.model.latent_channels
+        if x.ndim != 4 or x.shape[1] != c:
+            raise ConfigError(f"denoiser: x has shape {x.shape}, expected (V, {c}, h, w)")
+        v, _, h, w = x.shape
+        if depth.shape != (v, 1, h, w):
+            raise ConfigError(f"denoiser: depth has shape {depth.shape}, expected {(v, 1, h, w)}")
+        if isinstance(prompts, str) or len(prompts) != v:
+            raise ConfigError(f"denoiser: {v} views need {v} prompts, got "
+                              f"{1 if isinstance(prompts, str) else len(prompts)}")
+        cond = self.model.encode_text(list(prompts))                   # (V, 77, D)
+        neg = self.model.encode_text([self.negative_prompt])          # (1, 77, D)
+        no_depth = np.full_like(depth, self.unconditional_depth)
+        k = len(self.branches)
+        sample = np.empty((k * v, c + 1, h, w), np.float32)
+        context = np.empty((k * v,) + cond.shape[1:], np.float32)
+        for b, br in enumerate(self.branches):
+            rows = slice(b * v, (b + 1) * v)
+            sample[rows, :c] = x
+            sample[rows, c:] = depth if br.depth else no_depth
+            context[rows] = cond if br.text else neg
+        timestep = np.full((k * v,), int(t), dtype=np.int64)
+        (eps,) = self.model.graphs["unet"].run(
+            {"sample": sample, "timestep": timestep, "encoder_hidden_states": context})
+        self.unet_calls += 1
+        return cfg.combine(eps.astype(np.float32).reshape(k, v, c, h, w), self.coeffs)
+
+
+def load_model(path: str | Path, provider: str | None = None, threads: int | None = None,
+               verify_checksums: bool = True) -> Model:
+    """Load a model folder: validate ``manifest.json`` (version, keys, paths, sha256 of every
+    file), open one session per graph on ``provider`` (None: CUDA when available, else CPU)
+    with ``threads`` intra-op threads (None: onnxruntime's default), and check each session's
+    inputs/outputs against the manifest. Raises :class:`~texfusion_rt.errors.ModelError`."""
+    manifest = read_manifest(path, verify_checksums=verify_checksums)
+    return Model(manifest, resolve_provider(provider), threads)
