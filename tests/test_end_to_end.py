@@ -1,0 +1,145 @@
+"""End to end with the bundled tiny model: every shared mesh textured at a fast test config,
+outputs re-opened and checked; determinism; bad inputs through the CLI leave nothing behind."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+from conftest import MESH_FILES, REPO, shared_mesh_path
+from test_outputs import validate_gltf
+
+MODEL = REPO / "models" / "tiny-sd2-depth"
+FAST = [
+    "rounds.steps=2",
+    "rounds.round2_steps=1",
+    "rounds.resolution=32",
+    "colorfield.iterations=8",
+    "bake.texture_size=128",
+    "bake.pad_texels=8",
+    "output.preview_size=64",
+]
+
+
+@pytest.fixture(scope="module")
+def model():
+    from texfusion_rt.models import load_model
+
+    return load_model(MODEL)
+
+
+def _fast_config(extra=()):
+    from texfusion_rt.config import load_config
+
+    return load_config(None, FAST + list(extra))
+
+
+@pytest.mark.parametrize("name", MESH_FILES)
+def test_every_shared_mesh_end_to_end(tmp_path, model, prepared, name):
+    from texfusion_rt.bake import rasterize_uv
+    from texfusion_rt.pipeline import texture_mesh
+
+    cfg = _fast_config()
+    mesh = prepared(name)
+    asset = texture_mesh(mesh, "a colourful toy", model, config=cfg, seed=1)
+    out = tmp_path / "asset"
+    written = asset.save(out, cfg)
+    names = {p.name for p in written}
+    for suffix in (".glb", ".obj", ".mtl", ".png", ".views.png", ".preview.png", ".json"):
+        assert "asset" + suffix in names, suffix
+    tex = asset.texture
+    assert tex.shape == (128, 128, 3) and np.all(np.isfinite(tex)) and tex.min() >= 0 and tex.max() <= 1
+    # every atlas texel holds a finite colour (texels no camera saw are filled by the bake)
+    raster = rasterize_uv(mesh.vertices, mesh.faces, mesh.uv, (128, 128))
+    assert raster.n_covered > 0
+    inside = tex.reshape(-1, 3)[raster.texel]
+    assert np.all(np.isfinite(inside))
+    rep = json.loads((tmp_path / "asset.json").read_text())
+    assert rep["unet_calls"] > 0 and rep["seed"] == 1 and 0 < rep["texture_coverage"] <= 1
+    assert rep["model"]["manifest_sha256"] and rep["config"]["rounds"]["steps"] == 2
+    for stage in ("prepare mesh", "sims", "decode", "colour field", "bake", "total"):
+        assert stage in rep["timings_s"]
+    # re-open: GLB and OBJ come back with UVs and an image
+    for fname in ("asset.glb", "asset.obj"):
+        loaded = trimesh.load(tmp_path / fname, force="mesh")
+        assert loaded.visual.uv is not None and len(loaded.visual.uv) == len(loaded.vertices)
+        img = getattr(loaded.visual.material, "baseColorTexture", None) or getattr(loaded.visual.material, "image", None)
+        assert img is not None and img.size == (128, 128)
+        assert len(loaded.faces) == mesh.n_faces
+    report = validate_gltf(tmp_path / "asset.glb")
+    assert report["issues"]["numErrors"] == 0, report["issues"]["messages"][:3]
+
+
+def test_same_seed_same_bytes_and_other_seed_differs(model, prepared, tmp_path):
+    from texfusion_rt.pipeline import texture_mesh
+
+    cfg = _fast_config()
+    mesh = prepared("rabbit.obj")
+    a = texture_mesh(mesh, "a wooden rabbit", model, config=cfg, seed=7)
+    b = texture_mesh(mesh, "a wooden rabbit", model, config=cfg, seed=7)
+    c = texture_mesh(mesh, "a wooden rabbit", model, config=cfg, seed=8)
+    assert a.texture.tobytes() == b.texture.tobytes()
+    assert a.views.tobytes() == b.views.tobytes()
+    assert a.texture.tobytes() != c.texture.tobytes()
+    a.save(tmp_path / "a", cfg)
+    b.save(tmp_path / "b", cfg)
+    assert (tmp_path / "a.png").read_bytes() == (tmp_path / "b.png").read_bytes()
+
+
+def _cli(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "texfusion_rt.cli.main", *args], capture_output=True, text=True,
+                          cwd=cwd, timeout=600)
+
+
+def test_cli_texture_writes_outputs(tmp_path):
+    mesh = shared_mesh_path("rabbit.obj")
+    sets = [x for s in FAST for x in ("--set", s)]
+    r = _cli("texture", str(mesh), "-p", "a stone rabbit", "-m", str(MODEL), "-o", str(tmp_path / "rabbit"),
+             "--seed", "3", *sets)
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "rabbit.glb").exists() and (tmp_path / "rabbit.json").exists()
+    assert "Traceback" not in r.stderr
+
+
+@pytest.mark.parametrize(
+    "case",
+    ["bad_mesh", "missing_model", "bad_model", "bad_option", "bad_set", "unwritable", "empty_prompt"],
+)
+def test_cli_bad_inputs_exit_2_and_leave_nothing(tmp_path, case):
+    mesh = str(shared_mesh_path("rabbit.obj"))
+    model = str(MODEL)
+    out_dir = tmp_path / "out"
+    out_dir.mkdir()
+    out = str(out_dir / "x")
+    extra: list[str] = []
+    prompt = "a rabbit"
+    if case == "bad_mesh":
+        bad = tmp_path / "broken.ply"
+        bad.write_text("not a mesh")
+        mesh = str(bad)
+    elif case == "missing_model":
+        model = str(tmp_path / "nowhere")
+    elif case == "bad_model":
+        bad = tmp_path / "model"
+        bad.mkdir()
+        (bad / "manifest.json").write_text("{not json")
+        model = str(bad)
+    elif case == "bad_option":
+        extra = ["--texture-size", "5"]
+    elif case == "bad_set":
+        extra = ["--set", "rounds.steps=lots"]
+    elif case == "unwritable":
+        out = str(tmp_path / "no" / "such" / "dir" / "x")
+    elif case == "empty_prompt":
+        prompt = "  "
+    r = _cli("texture", mesh, "-p", prompt, "-m", model, "-o", out, *extra)
+    assert r.returncode == 2, r.stderr
+    lines = [ln for ln in r.stderr.splitlines() if ln.startswith("texfusion-rt: error")]
+    assert len(lines) == 1 and "Traceback" not in r.stderr
+    assert list(out_dir.iterdir()) == []
