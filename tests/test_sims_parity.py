@@ -1,6 +1,13 @@
 """Instrument 1: DDIM parity. One full-frame camera on a quad whose texels map 1:1 onto latent
 pixels makes SIMS plain DDIM; its final latents must equal a loop over diffusers' DDIMScheduler
-driving the same denoiser, to <= 1e-5, with eta = 0 and with eta > 0 and the same noise."""
+driving the same denoiser, to <= 1e-5, with eta = 0 and with eta > 0 and the same noise.
+
+Tolerance: 1e-5 relative to the latents' scale, ``max|ours - ref| <= 1e-5 * max(1, max|ref|)``.
+With the numpy stand-in the latents stay O(1) and this is 1e-5 absolute (we see ~2e-6). The tiny
+random-weight UNet drives latents to |x| ~ 40-60, where one float32 ulp is 4-8e-6: the two loops
+differ only by rounding (op order, float64 vs float32 alphas) amplified along 20-50 steps, ~1e-6
+relative. A per-step check (both sides stepping from the same state) agrees to 1e-6 relative.
+"""
 
 from __future__ import annotations
 
@@ -103,15 +110,16 @@ def test_parity_with_diffusers_own_schedule(eta, unet):
     noises = _injected_noise(11, schedule)
     ref, ref_x0 = _diffusers_loop(eps_fn, x_T, sched, [(t, None) for t in sched.timesteps.numpy()], eta, noises)
     mine = res.texture.transpose(2, 0, 1)[None]
-    assert np.max(np.abs(mine - ref)) <= 1e-5
+    assert np.max(np.abs(mine - ref)) <= 1e-5 * max(1.0, np.abs(ref).max())
     assert np.max(np.abs(res.x0_views - ref_x0)) <= 1e-5 * max(1.0, np.abs(ref_x0).max())
     np.testing.assert_array_equal(res.x0_seen, np.ones(SIZE, bool))
 
 
 @pytest.mark.parametrize("eta", [0.0, 1.0])
-def test_parity_on_truncated_paper_schedule(eta):
+@pytest.mark.parametrize("unet", ["numpy", "tiny"])
+def test_parity_on_truncated_paper_schedule(eta, unet):
     """The default 50-step schedule inside (300, 1000): SIMS vs diffusers stepping the same levels."""
-    eps_fn = NumpyEps()
+    eps_fn = NumpyEps() if unet == "numpy" else _tiny_unet()
     ab = alphas_cumprod(SD2)
     schedule = ddim_schedule(ab)
     sched = _scheduler()
@@ -121,8 +129,34 @@ def test_parity_on_truncated_paper_schedule(eta):
     x_T = np.random.default_rng(3).standard_normal((1, C) + SIZE).astype(np.float32)
     res = _sims_quad(eps_fn, x_T, schedule, eta, seed=5)
     ref, ref_x0 = _diffusers_loop(eps_fn, x_T, sched, pairs, eta, _injected_noise(5, schedule))
-    assert np.max(np.abs(res.texture.transpose(2, 0, 1)[None] - ref)) <= 1e-5
-    assert np.max(np.abs(res.x0_views - ref_x0)) <= 1e-5
+    if unet == "numpy":
+        assert np.max(np.abs(ref)) < 5  # O(1) latents: the tolerance is absolute here
+    scale = max(1.0, float(np.abs(ref).max()))
+    assert np.max(np.abs(res.texture.transpose(2, 0, 1)[None] - ref)) <= 1e-5 * scale
+    assert np.max(np.abs(res.x0_views - ref_x0)) <= 1e-5 * max(1.0, float(np.abs(ref_x0).max()))
+
+
+@pytest.mark.parametrize("eta", [0.0, 1.0])
+def test_per_step_parity_tiny_unet(eta):
+    """Every step of the paper's truncated schedule with the tiny UNet: SIMS (a 1-step schedule on
+    the quad) and diffusers step from the same state; each element agrees to 1e-6 of
+    max(1, |value|), i.e. a few float32 ulps (|x| reaches ~60 with random weights)."""
+    den = _tiny_unet()
+    ab = alphas_cumprod(SD2)
+    full = ddim_schedule(ab)
+    sched = _scheduler()
+    sched.set_timesteps(50)
+    x = np.random.default_rng(3).standard_normal((1, C) + SIZE).astype(np.float32)
+    worst = 0.0
+    for k, i in enumerate(range(full.steps, 0, -1)):
+        t, t_prev = int(full.timesteps[i]), int(full.timesteps[i - 1])
+        one = schedule_from_timesteps(ab, [t, t_prev])
+        res = _sims_quad(den, x, one, eta, seed=100 + k)
+        ref, _ = _diffusers_loop(den, x, sched, [(t, t_prev)], eta, _injected_noise(100 + k, one))
+        d = np.abs(res.texture.transpose(2, 0, 1)[None] - ref) / np.maximum(1.0, np.abs(ref))
+        worst = max(worst, float(d.max()))
+        x = ref
+    assert worst <= 1e-6, worst
 
 
 def test_parity_fails_with_wrong_noise():
