@@ -73,7 +73,7 @@ def test_every_shared_mesh_end_to_end(tmp_path, model, prepared, name):
         assert img is not None and img.size == (128, 128)
         assert len(loaded.faces) == mesh.n_faces
     report = validate_gltf(tmp_path / "asset.glb")
-    assert report["issues"]["numErrors"] == 0, report["issues"]["messages"][:3]
+    assert report["numErrors"] == 0, [m for m in report["messages"] if m["severity"] == 0][:3]
 
 
 def test_same_seed_same_bytes_and_other_seed_differs(model, prepared, tmp_path):
