@@ -100,11 +100,11 @@ def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
 def _check_keys(obj: dict, required: dict, where: str, mpath: Path) -> None:
     for key, typ in required.items():
         if key not in obj:
-            raise ModelError(f"{mpath}: missing key {where}{key!r}")
+            raise ModelError(f"{mpath}: missing key '{where}{key}'")
         val = obj[key]
         if isinstance(val, bool) or not isinstance(val, typ):
             names = typ.__name__ if isinstance(typ, type) else "/".join(t.__name__ for t in typ)
-            raise ModelError(f"{mpath}: {where}{key!r} should be {names}, got {type(val).__name__}")
+            raise ModelError(f"{mpath}: '{where}{key}' should be {names}, got {type(val).__name__}")
 
 
 def _inside(folder: Path, name: str, mpath: Path) -> Path:
