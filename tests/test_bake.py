@@ -139,7 +139,7 @@ def test_bad_inputs_raise_project_errors():
         bake.rasterize_uv(bad, f, uv, (16, 16))
 
 
-def test_pad_islands_nearest_within_radius():
+def test_pad_islands_nearest_within_chessboard_radius():
     H, W = 64, 80
     mask = np.zeros((H, W), bool)
     mask[10:20, 10:25] = True  # island A
@@ -149,8 +149,8 @@ def test_pad_islands_nearest_within_radius():
     out, filled = bake.pad_islands(tex, mask, pad_texels=8)
     rr, cc = np.mgrid[0:H, 0:W]
     ir, ic = np.nonzero(mask)
-    d2 = (rr[..., None] - ir) ** 2 + (cc[..., None] - ic) ** 2
-    dist = np.sqrt(d2.min(-1))
+    d2 = np.maximum(np.abs(rr[..., None] - ir), np.abs(cc[..., None] - ic))  # chessboard
+    dist = d2.min(-1)
     np.testing.assert_array_equal(filled, dist <= 8)
     np.testing.assert_array_equal(out[mask], tex[mask])  # islands untouched
     far = dist > 8
@@ -173,12 +173,19 @@ def test_fill_unseen_takes_nearest_seen_surface_point():
     xyz = rng.normal(size=(500, 3))
     colors = rng.random((500, 3)).astype(np.float32)
     seen = xyz[:, 0] > 0.3
-    out = bake.fill_unseen(colors, xyz, seen)
+    out = bake.fill_unseen(colors, xyz, seen, eps=0.0)
     np.testing.assert_array_equal(out[seen], colors[seen])
     src = np.flatnonzero(seen)
     for k in np.flatnonzero(~seen):
         j = src[np.argmin(np.linalg.norm(xyz[src] - xyz[k], axis=1))]
         np.testing.assert_array_equal(out[k], colors[j])
+    # default: approximate search, the source is at most (1 + eps) times as far as the nearest
+    approx = bake.fill_unseen(colors, xyz, seen)
+    np.testing.assert_array_equal(approx[seen], colors[seen])
+    for k in np.flatnonzero(~seen):
+        d = np.linalg.norm(xyz[src] - xyz[k], axis=1)
+        used = src[np.flatnonzero(np.all(colors[src] == approx[k], axis=1))]
+        assert used.size and np.linalg.norm(xyz[used[0]] - xyz[k]) <= (1 + bake.HOLE_FILL_EPS) * d.min() + 1e-12
     # nothing seen: nothing to copy from, colours unchanged
     np.testing.assert_array_equal(bake.fill_unseen(colors, xyz, np.zeros(500, bool)), colors)
 
@@ -210,7 +217,7 @@ def test_bake_real_atlas_padding_reaches_every_filter_footprint(rabbit_atlas):
     assert img.shape == (S, S, 3) and img.dtype == np.float32 and np.all(np.isfinite(img))
     _, filled = bake.pad_islands(img, r.mask, 16)
     # bilinear lookups at random points inside every triangle read only filled texels, and so
-    # does each 8 x 8 block (mipmap level 3) that contains a covered texel
+    # does each 16 x 16 block (mipmap level 4) that contains a covered texel
     rng = np.random.default_rng(0)
     b = rng.dirichlet(np.ones(3), size=len(f))
     q = np.einsum("kc,kcd->kd", b, uv[f])
@@ -221,8 +228,8 @@ def test_bake_real_atlas_padding_reaches_every_filter_footprint(rabbit_atlas):
             rows = np.minimum(np.floor(y).astype(int) + dy, S - 1)
             cols = np.minimum(np.floor(x).astype(int) + dx, S - 1)
             assert filled[rows, cols].all()
-    blocks_cov = r.mask.reshape(S // 8, 8, S // 8, 8).any(axis=(1, 3))
-    blocks_full = filled.reshape(S // 8, 8, S // 8, 8).all(axis=(1, 3))
+    blocks_cov = r.mask.reshape(S // 16, 16, S // 16, 16).any(axis=(1, 3))
+    blocks_full = filled.reshape(S // 16, 16, S // 16, 16).all(axis=(1, 3))
     assert np.all(blocks_full[blocks_cov])
     # seen surface: the texture gives the colour function back at surface points (bilinear)
     p = np.einsum("kc,kcd->kd", b, v[f])

@@ -17,7 +17,8 @@ searches, imported lazily):
    jump across a thin gap in space (between two fingers), which is a better failure than black.
 4. :func:`pad_islands` -- dilate every UV island by ``pad_texels`` (default 16, at least 8 is
    what bilinear filtering and the first mipmap levels need) with the colour of the nearest
-   island texel in texture space, so filtering at an island border never reads background.
+   island texel in texture space (chessboard distance), so filtering at an island border never
+   reads background.
 5. :func:`bake_texture` -- 3 then the scatter into the image, then 4, then a flat fill of what is
    left (the mean colour), in that order.
 
@@ -49,6 +50,8 @@ DEFAULT_CHUNK = 1 << 21
 # A texel center this far outside a triangle (in barycentric weight) still counts as inside, so
 # centers exactly on a shared edge are never lost to rounding; the "most inside" rule then picks one.
 _EDGE_EPS = 1e-7
+#: Hole fill copies from a seen point at most (1 + this) times as far as the nearest one.
+HOLE_FILL_EPS = 0.25
 
 
 @dataclass(frozen=True, eq=False)
@@ -210,42 +213,43 @@ def rasterize_uv(
     best = np.full(H * W, -np.inf, dtype=np.float32)  # "most inside" score of the owner so far
     owner = np.full(H * W, -1, dtype=np.int32)
     claim = np.zeros(H * W, dtype=np.int32)  # scratch: some candidate of each texel, per chunk
+    bary12 = np.zeros((H * W, 2), dtype=np.float32)  # (b1, b2) of the owner
     ends = np.cumsum(it_cnt)
     start = 0
     while start < it_face.size:
         # Items [start, stop) hold at most `chunk` candidates (at least one item).
         base = ends[start] - it_cnt[start]
         stop = max(int(np.searchsorted(ends, base + chunk, side="right")), start + 1)
-        texel, score, fi = _chunk_candidates(
+        texel, score, fi, b12 = _chunk_candidates(
             it_face[start:stop], it_r0[start:stop], it_nr[start:stop], it_c0[start:stop], it_nc[start:stop],
             W, x0, y0, i00, i01, i10, i11,
         )
-        texel, score, fi = _best_per_texel(texel, score, fi, claim)
+        texel, score, fi, b12 = _best_per_texel(texel, score, fi, b12, claim)
         # Against the owners from earlier chunks: faces there are lower, so ties go to this chunk.
         win = score >= best[texel]
         best[texel[win]] = score[win]
         owner[texel[win]] = fi[win]
+        bary12[texel[win]] = b12[win]
         start = stop
     del best, claim
 
     texel = np.flatnonzero(owner >= 0).astype(np.int64)
     texel_face = owner[texel]
     bary = np.empty((texel.size, 3), dtype=np.float32)
+    bary[:, 1:] = bary12[texel]
+    del bary12
+    bary[:, 0] = 1.0 - bary[:, 1] - bary[:, 2]
+    np.clip(bary, 0.0, None, out=bary)  # centers on an edge may be -_EDGE_EPS outside
+    bary /= bary.sum(1, keepdims=True)
+    # Surface point p0 + b1 (p1 - p0) + b2 (p2 - p0), per-face terms in float32 (the output's type).
+    p0 = v[f[:, 0]]
+    e1 = (v[f[:, 1]] - p0).astype(np.float32)
+    e2 = (v[f[:, 2]] - p0).astype(np.float32)
+    p0 = p0.astype(np.float32)
     xyz = np.empty((texel.size, 3), dtype=np.float32)
-    corners = v[f]  # (m, 3, 3) float64: the faces' 3D corners p0, p1, p2
     for s in range(0, texel.size, chunk):
-        tt, ff = texel[s : s + chunk], texel_face[s : s + chunk]
-        px = tt % W + 0.5 - x0[ff]
-        py = tt // W + 0.5 - y0[ff]
-        b = np.empty((tt.size, 3), dtype=np.float64)
-        b[:, 1] = i00[ff] * px + i01[ff] * py
-        b[:, 2] = i10[ff] * px + i11[ff] * py
-        b[:, 0] = 1.0 - b[:, 1] - b[:, 2]
-        np.clip(b, 0.0, None, out=b)
-        b /= b.sum(1, keepdims=True)
-        bary[s : s + chunk] = b
-        p = corners[ff]  # (n, 3, 3)
-        xyz[s : s + chunk] = b[:, 0:1] * p[:, 0] + b[:, 1:2] * p[:, 1] + b[:, 2:3] * p[:, 2]
+        ff, b = texel_face[s : s + chunk], bary[s : s + chunk]
+        xyz[s : s + chunk] = p0[ff] + b[:, 1:2] * e1[ff] + b[:, 2:3] * e2[ff]
     return UVRaster(
         tex_shape=(H, W),
         face=owner.reshape(H, W),
@@ -261,7 +265,7 @@ def _chunk_candidates(face, r0, nr, c0, nc, W, x0, y0, i00, i01, i10, i11):
 
     Items: face (j,) int64, rows ``r0 .. r0 + nr - 1``, cols ``c0 .. c0 + nc - 1`` (int64 each).
     Returns texel (n,) int64 flat index, score (n,) float32 smallest barycentric weight, face (n,)
-    int32, for the candidates with score >= -_EDGE_EPS (in item, row, col order).
+    int32 and (b1, b2) (n, 2) float32, for the candidates with score >= -_EDGE_EPS (in item, row, col order).
     """
     # Two-level expansion, no integer division: items -> rows -> cols.
     row_item = np.repeat(np.arange(face.size), nr)
@@ -280,10 +284,11 @@ def _chunk_candidates(face, r0, nr, c0, nc, W, x0, y0, i00, i01, i10, i11):
     score = np.minimum(np.minimum(b1, b2), 1.0 - b1 - b2)
     inside = np.flatnonzero(score >= -_EDGE_EPS)
     texel = rr[cand_row[inside]] * W + cc[inside]
-    return texel, score[inside].astype(np.float32), fc[inside].astype(np.int32)
+    b12 = np.stack([b1[inside], b2[inside]], axis=1).astype(np.float32)
+    return texel, score[inside].astype(np.float32), fc[inside].astype(np.int32), b12
 
 
-def _best_per_texel(texel, score, face, claim):
+def _best_per_texel(texel, score, face, b12, claim):
     """Keep one candidate per texel: max score, ties to the higher face.
 
     claim : (H*W,) int32 scratch array (any content). Sorting is limited to the few texels that
@@ -294,7 +299,7 @@ def _best_per_texel(texel, score, face, claim):
     claim[texel] = idx
     dup = claim[texel] != idx  # this candidate lost the write: its texel has several candidates
     if not dup.any():
-        return texel, score, face
+        return texel, score, face, b12
     claim[texel] = 0
     claim[texel[dup]] = 1
     contested = claim[texel] == 1
@@ -304,7 +309,7 @@ def _best_per_texel(texel, score, face, claim):
     last = np.ones(order.size, dtype=bool)
     last[:-1] = t_sorted[1:] != t_sorted[:-1]
     keep = np.concatenate([np.flatnonzero(~contested), order[last]])
-    return texel[keep], score[keep], face[keep]
+    return texel[keep], score[keep], face[keep], b12[keep]
 
 
 def seen_by_samples(
@@ -347,12 +352,16 @@ def seen_by_samples(
     radius = float(radius)
     if not np.isfinite(radius) or radius < 0:
         raise ConfigError(f"seen radius {radius} must be a finite distance >= 0")
-    d, _ = tree.query(q, k=1, distance_upper_bound=radius * (1.0 + 1e-9) + 1e-12)
+    d, _ = tree.query(q, k=1, distance_upper_bound=radius * (1.0 + 1e-9) + 1e-12, workers=-1)
     return np.isfinite(d)
 
 
-def fill_unseen(colors: np.ndarray, xyz: np.ndarray, seen: np.ndarray) -> np.ndarray:
+def fill_unseen(colors: np.ndarray, xyz: np.ndarray, seen: np.ndarray, *, eps: float = HOLE_FILL_EPS) -> np.ndarray:
     """Hole fill: every unseen texel takes the colour of the nearest seen surface point in 3D.
+
+    The search is approximate by a factor: the chosen seen point is at most ``1 + eps`` times as
+    far as the nearest one (scipy's cKDTree ``eps``). Exact search (``eps=0``) is several times
+    slower on large holes, whose texels are far from every seen point (the underside of a mesh).
 
     Parameters
     ----------
@@ -362,6 +371,8 @@ def fill_unseen(colors: np.ndarray, xyz: np.ndarray, seen: np.ndarray) -> np.nda
         Their surface points.
     seen : (k,) bool
         Seen by some camera (:func:`seen_by_samples`).
+    eps : float
+        Relative slack of the nearest-point search, >= 0.
 
     Returns
     -------
@@ -373,15 +384,16 @@ def fill_unseen(colors: np.ndarray, xyz: np.ndarray, seen: np.ndarray) -> np.nda
 
     out = np.array(colors, dtype=np.float32, copy=True)
     seen = np.asarray(seen, dtype=bool).reshape(-1)
-    pts = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
+    pts = np.asarray(xyz).reshape(-1, 3)
     if out.shape[0] != pts.shape[0] or seen.shape[0] != pts.shape[0]:
         raise ValueError(f"colors {out.shape}, xyz {pts.shape} and seen {seen.shape} disagree in length")
     if seen.all() or not seen.any():
         return out
     src = np.flatnonzero(seen)
     dst = np.flatnonzero(~seen)
-    tree = cKDTree(pts[src], balanced_tree=False, compact_nodes=False)
-    _, nearest = tree.query(pts[dst], k=1)
+    tree = cKDTree(pts[src].astype(np.float64), balanced_tree=False, compact_nodes=False)
+    _, nearest = tree.query(pts[dst].astype(np.float64), k=1, eps=float(eps), workers=-1)
+    del tree
     out[dst] = out[src[nearest]]
     return out
 
@@ -393,10 +405,12 @@ def pad_islands(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Dilate every UV island: background texels near an island take its nearest texel's colour.
 
-    A background texel within Euclidean distance ``pad_texels`` (in texels) of the nearest
-    island texel copies that texel's colour; between two islands the nearer one wins (a Voronoi
-    split of the gap). So a bilinear lookup or a mipmap level of up to ``pad_texels`` texels'
-    footprint at an island's border reads only island colours.
+    Distances are chessboard (Chebyshev) distances in texels, ``max(|d row|, |d col|)``: a
+    background texel within ``pad_texels`` of an island copies the colour of a nearest island
+    texel; between two islands the nearer one wins (a Voronoi split of the gap). So any square
+    block of up to ``pad_texels + 1`` texels that touches an island -- a bilinear footprint
+    (2 x 2), a mipmap texel of level ``log2(pad_texels)`` (16 x 16 for the default) -- reads
+    only island colours.
 
     Parameters
     ----------
@@ -414,9 +428,13 @@ def pad_islands(
     filled : (H, W) bool
         ``mask`` or padded.
     """
+    img = np.array(texture, dtype=np.float32, copy=True)
+    return _pad_islands_inplace(img, mask, pad_texels)
+
+
+def _pad_islands_inplace(img: np.ndarray, mask: np.ndarray, pad_texels: int | None) -> tuple[np.ndarray, np.ndarray]:
     from scipy import ndimage
 
-    img = np.array(texture, dtype=np.float32, copy=True)
     m = np.asarray(mask, dtype=bool)
     if img.ndim != 3 or m.shape != img.shape[:2]:
         raise ValueError(f"texture {img.shape} must be (H, W, C) and mask {m.shape} (H, W)")
@@ -432,8 +450,10 @@ def pad_islands(
     r0, r1 = max(rows[0] - g, 0), min(rows[-1] + g + 1, H)
     c0, c1 = max(cols[0] - g, 0), min(cols[-1] + g + 1, W)
     sub = m[r0:r1, c0:c1]
-    dist, (ir, ic) = ndimage.distance_transform_edt(~sub, return_indices=True)
-    grow = ~sub if pad_texels is None else (~sub) & (dist <= float(pad_texels))
+    # Chessboard distance (exact with a 3 x 3 chamfer, and about 6 x faster than the Euclidean
+    # transform at 4096^2), with the index of the nearest island texel.
+    dist, (ir, ic) = ndimage.distance_transform_cdt(~sub, metric="chessboard", return_indices=True)
+    grow = ~sub if pad_texels is None else (~sub) & (dist <= int(pad_texels))
     del dist
     view = img[r0:r1, c0:c1]
     view[grow] = view[ir[grow], ic[grow]]
@@ -486,5 +506,5 @@ def bake_texture(
     img = np.empty((H * W, C), dtype=np.float32)
     img[:] = bg
     img[raster.texel] = col
-    img, _ = pad_islands(img.reshape(H, W, C), raster.mask, pad_texels)
+    img, _ = _pad_islands_inplace(img.reshape(H, W, C), raster.mask, pad_texels)
     return img
