@@ -257,3 +257,21 @@ def test_bake_background_is_mean_colour():
     np.testing.assert_allclose(img[63, 63], col.mean(0), atol=1e-6)
     img2 = bake.bake_texture(r, col, pad_texels=4, background=0.0)
     np.testing.assert_array_equal(img2[63, 63], [0, 0, 0])
+
+
+def test_query_colors_in_chunks_matches_one_call():
+    rng = np.random.default_rng(4)
+    xyz = rng.normal(size=(1000, 3)).astype(np.float32)
+    calls = []
+
+    def field(p):
+        calls.append(len(p))
+        return np.concatenate([np.sin(p), p[:, :1] ** 2], axis=1)
+
+    got = bake.query_colors(field, xyz, chunk=300)
+    assert calls == [300, 300, 300, 100]
+    np.testing.assert_array_equal(got, field(xyz).astype(np.float32))
+    assert got.shape == (1000, 4) and got.dtype == np.float32
+    assert bake.query_colors(field, xyz[:0]).shape == (0, 4)
+    with pytest.raises(ValueError, match="shape"):
+        bake.query_colors(lambda p: p[:-1], xyz, chunk=300)

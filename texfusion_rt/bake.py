@@ -22,6 +22,10 @@ searches, imported lazily):
 5. :func:`bake_texture` -- 3 then the scatter into the image, then 4, then a flat fill of what is
    left (the mean colour), in that order.
 
+In a run: ``r = rasterize_uv(...)``; ``colors = query_colors(field, r.xyz)``;
+``seen = seen_by_samples(r.xyz, training_xyz)`` (report coverage = ``seen.mean()``);
+``texture = bake_texture(r, colors, seen=seen)``.
+
 Conventions (see :mod:`texfusion_rt.gbuffer`): ``u`` right, ``v`` up, origin at the bottom-left
 of the image; a texture is ``(H, W, C)`` with row 0 at the top; texel ``(row, col)`` has its
 center at ``u = (col + 0.5) / W``, ``v = 1 - (row + 0.5) / H``; flat texel index
@@ -37,6 +41,7 @@ UVs outside [0, 1] are not wrapped: texels are looked up only inside the image.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
@@ -508,3 +513,32 @@ def bake_texture(
     img[raster.texel] = col
     img, _ = _pad_islands_inplace(img.reshape(H, W, C), raster.mask, pad_texels)
     return img
+
+
+def query_colors(
+    field: Callable[[np.ndarray], np.ndarray],
+    xyz: np.ndarray,
+    *,
+    chunk: int = 1 << 18,
+) -> np.ndarray:
+    """The paper's "query f_phi to predict RGB values" at texel surface points, in chunks.
+
+    field : maps (n, 3) float32 surface points to (n, C) colours (the colour field's forward
+    pass). xyz : (k, 3) float32 (``UVRaster.xyz``). chunk : points per call, bounding the field's
+    activation memory (a 4096^2 texture has about 10 million covered texels). Returns (k, C)
+    float32.
+    """
+    pts = np.asarray(xyz, dtype=np.float32).reshape(-1, 3)
+    out: np.ndarray | None = None
+    for s in range(0, pts.shape[0], int(chunk)):
+        c = np.asarray(field(pts[s : s + chunk]), dtype=np.float32)
+        n = min(chunk, pts.shape[0] - s)
+        if c.ndim != 2 or c.shape[0] != n:
+            raise ValueError(f"colour field returned shape {c.shape} for {n} points; expected ({n}, C)")
+        if out is None:
+            out = np.empty((pts.shape[0], c.shape[1]), dtype=np.float32)
+        out[s : s + n] = c
+    if out is None:
+        probe = np.asarray(field(np.zeros((1, 3), np.float32)), dtype=np.float32)
+        out = np.empty((0, probe.shape[-1]), dtype=np.float32)
+    return out
