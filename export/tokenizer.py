@@ -117,7 +117,17 @@ def write_tokenizer(out_dir: Path, *, diffusers_tokenizer: Path | None = None,
     backend.no_padding()
     backend.no_truncation()
     out_dir.mkdir(parents=True, exist_ok=True)
-    backend.save(str(out_dir / "tokenizer.json"), pretty=False)
+    # Keep only begin/end as added tokens. transformers registers the pad token "!" as an added
+    # token too, and `tokenizers` then cuts every "!" out of a prompt before BPE: "toy!!!" would
+    # become three pad ids instead of CLIP's single "!!!</w>". The runtime pads by id itself.
+    data = json.loads(backend.to_str())
+    keep = {tok.bos_token, tok.eos_token}
+    data["added_tokens"] = [t for t in data["added_tokens"] if t["content"] in keep]
+    from tokenizers import Tokenizer
+
+    text_json = json.dumps(data, ensure_ascii=False, separators=(",", ":"))
+    Tokenizer.from_str(text_json)  # still a valid tokenizer
+    (out_dir / "tokenizer.json").write_text(text_json, encoding="utf-8")
     return {
         "tokenizer": "tokenizer.json",
         "max_length": TEXT_LENGTH,
