@@ -218,3 +218,24 @@ def test_human_preset_rounds():
     assert len(out.round1.cameras) == 24 and len(out.round2.cameras) == 24
     assert len(prompts) == 3 * 24 + 1 * 24
     assert {p.split(", ")[-1] for p in prompts} <= {"front view", "side view", "rear view"}
+
+
+def test_two_rounds_determinism():
+    """Instrument 4 at the driver level: same seed, same bytes (jitter, z_T, encode, both rounds);
+    another seed differs."""
+    from texfusion_rt.rounds import RoundsConfig, texfusion_rounds
+
+    m, lay, rc = _scene("suzanne.ply")
+    field = PlaneWaveField(C, np.random.default_rng(5))
+    cfg = RoundsConfig(steps=4)
+
+    def run(seed):
+        return texfusion_rounds(FieldOracle(field, 0.5, AB), m, "a monkey", AB, np.random.default_rng(seed), cfg,
+                                raycaster=rc, layout=lay)
+
+    a, b, c = run(1), run(1), run(2)
+    assert a.x0_views.tobytes() == b.x0_views.tobytes()
+    assert a.round2.texture.tobytes() == b.round2.texture.tobytes()
+    assert [cam.eye for cam in a.round1.cameras] == [cam.eye for cam in b.round1.cameras]
+    assert not np.array_equal(a.x0_views, c.x0_views)
+    assert [cam.eye for cam in a.round1.cameras] != [cam.eye for cam in c.round1.cameras]
