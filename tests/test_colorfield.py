@@ -1,0 +1,350 @@
+"""Colour field (paper 4.2.2): hash encoding properties, gradients, known-colour fit, determinism."""
+
+from __future__ import annotations
+
+import ast
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from texfusion_rt import colorfield as cf
+from texfusion_rt.cameras import fit_fov, object_cameras
+from texfusion_rt.colorfield import ColorFieldConfig, fit_color_field, hash_corners
+from texfusion_rt.errors import ConfigError, TexFusionError
+
+MESHES = Path(__file__).resolve().parents[1].parent / "shared" / "meshes"
+
+
+def known_colour(p: np.ndarray) -> np.ndarray:
+    """Smooth colour of position, (n, 3) -> (n, 3) float32 in [0.15, 0.85] (same as the benchmark)."""
+    p = np.asarray(p, np.float64)
+    r = 0.5 + 0.35 * np.sin(2 * np.pi * (1.3 * p[:, 0] + 0.4 * p[:, 1]) + 0.3)
+    g = 0.5 + 0.35 * np.sin(2 * np.pi * (1.1 * p[:, 1] - 0.7 * p[:, 2]) + 1.1)
+    b = 0.5 + 0.35 * np.cos(2 * np.pi * (0.9 * p[:, 2] + 0.8 * p[:, 0] - 0.5 * p[:, 1]))
+    return np.stack([r, g, b], axis=-1).astype(np.float32)
+
+
+def _views_of(mesh, cameras, size, offset=0.0):
+    xyz, mask = [], []
+    off = None if offset == 0 else np.array([[offset, offset]])
+    for cam in cameras:
+        origin, d = cam.pixel_rays(size, size, off)
+        d = d.reshape(-1, 3)
+        loc, ray, _ = mesh.ray.intersects_location(np.broadcast_to(origin, d.shape), d, multiple_hits=False)
+        x = np.zeros((size * size, 3), np.float32)
+        m = np.zeros(size * size, bool)
+        x[ray] = loc
+        m[ray] = True
+        xyz.append(x.reshape(size, size, 3))
+        mask.append(m.reshape(size, size))
+    return xyz, mask
+
+
+@pytest.fixture(scope="module")
+def bunny_views():
+    """9 object-preset views of the normalized bunny at 160x160, and held-out points.
+
+    Held-out points are the hits of rays through the pixel corners of the same cameras: surface
+    points that some camera sees but that are not training pixels.
+    """
+    trimesh = pytest.importorskip("trimesh")
+    path = MESHES / "bunny.ply"
+    if not path.exists():
+        pytest.skip(f"{path} not found")
+    mesh = trimesh.load(path, force="mesh")
+    v = np.asarray(mesh.vertices, np.float64)
+    v = v - (v.max(0) + v.min(0)) / 2
+    v = v / (v.max(0) - v.min(0)).max()
+    mesh = trimesh.Trimesh(v, mesh.faces, process=False)
+    cams = object_cameras(fit_fov(v, object_cameras(40.0)))
+    xyz, mask = _views_of(mesh, cams, 160)
+    hxyz, hmask = _views_of(mesh, cams, 160, offset=0.5)
+    rgb = []
+    for x, m in zip(xyz, mask):
+        c = np.zeros(x.shape, np.float32)
+        c[m] = known_colour(x[m])
+        rgb.append(c)
+    held = np.concatenate([x[m] for x, m in zip(hxyz, hmask)])
+    return xyz, rgb, mask, held
+
+
+def _psnr(a, b):
+    return 10 * np.log10(1.0 / float(np.mean((np.asarray(a, np.float64) - b) ** 2)))
+
+
+# ------------------------------------------------------------------ known colour, the must-show
+
+
+def test_known_colour_on_bunny_gives_psnr_above_30_db_at_held_out_points(bunny_views):
+    xyz, rgb, mask, held = bunny_views
+    config = ColorFieldConfig()
+    seen = []
+    field = fit_color_field(xyz, rgb, mask, config, np.random.default_rng(0),
+                            callback=lambda i, loss: seen.append((i, loss)))
+    assert [i for i, _ in seen] == list(range(config.iterations))
+    assert field.loss_history.shape == (config.iterations,)
+    assert np.allclose([loss for _, loss in seen], field.loss_history)
+    assert field.loss_history[-10:].mean() < 0.05 * field.loss_history[:3].mean()
+    pred = field.query(held)
+    assert pred.dtype == np.float32 and pred.shape == held.shape
+    assert pred.min() >= 0.0 and pred.max() <= 1.0
+    psnr = _psnr(pred, known_colour(held))
+    assert psnr >= 30.0, f"held-out PSNR {psnr:.2f} dB"
+
+
+def test_ssim_structure_term_also_fits(bunny_views):
+    xyz, rgb, mask, held = bunny_views
+    config = ColorFieldConfig(structure="ssim", patch=8, ssim_window=8, perceptual_weight=0.2, iterations=60,
+                              log2_table=16)
+    field = fit_color_field(xyz, rgb, mask, config, np.random.default_rng(1))
+    assert field.dssim_history[-1] < field.dssim_history[0]
+    assert _psnr(field.query(held), known_colour(held)) >= 30.0
+
+
+# ------------------------------------------------------------------ encoding properties
+
+
+def test_weights_are_trilinear_and_rows_stay_in_their_level():
+    config = ColorFieldConfig(levels=5, log2_table=12, base_resolution=4, finest_resolution=64)
+    rng = np.random.default_rng(3)
+    pts = rng.uniform(-0.6, 0.6, (5000, 3))  # some outside the cube: clamped
+    rows, w = hash_corners(pts, config)
+    L, T = config.levels, config.table_size
+    assert rows.shape == (8, L, 5000) and rows.dtype == np.int32
+    assert w.shape == (8, L, 5000) and w.dtype == np.float32
+    assert np.all(w >= 0) and np.allclose(w.sum(axis=0), 1.0, atol=1e-6)
+    level = np.arange(L)[None, :, None]
+    assert np.all(rows >= level * T) and np.all(rows < (level + 1) * T)
+    # dense levels ((N+1)^3 <= T): 4 and 8 here; the others hash
+    res = config.resolutions()
+    assert res[0] == 4 and res[-1] == 64
+    assert ((res + 1) ** 3 <= T).tolist() == [True, True, False, False, False]
+
+
+def test_dense_levels_reproduce_a_linear_function_exactly():
+    # Trilinear interpolation is exact for a function linear in x, y, z: fill a dense level's
+    # vertex rows with a*x + b*y + c*z and the encoding must return it at any point.
+    config = ColorFieldConfig(levels=2, features=1, log2_table=12, base_resolution=8, finest_resolution=12)
+    T = config.table_size
+    table = np.zeros((2 * T, 1), np.float64)
+    for l, res in enumerate(config.resolutions().tolist()):
+        g = np.arange(res + 1)
+        x, y, z = np.meshgrid(g, g, g, indexing="ij")
+        row = x + y * (res + 1) + z * (res + 1) ** 2
+        table[l * T + row.ravel(), 0] = (0.3 * x - 0.7 * y + 1.1 * z).ravel() / res
+    pts = np.random.default_rng(4).uniform(-0.5, 0.5, (1000, 3))
+    rows, w = hash_corners(pts, config)
+    feat = cf._encode(table, rows, w.astype(np.float64))
+    u = np.clip(pts.astype(np.float32) + 0.5, 0, 1)
+    expect = 0.3 * u[:, 0] - 0.7 * u[:, 1] + 1.1 * u[:, 2]
+    assert np.allclose(feat[:, 0], expect, atol=1e-5) and np.allclose(feat[:, 1], expect, atol=1e-5)
+
+
+def test_hashed_level_uses_the_instant_ngp_spatial_hash():
+    config = ColorFieldConfig(levels=1, log2_table=10, base_resolution=100, finest_resolution=100)
+    p = np.array([[0.1234, -0.2871, 0.4013]])  # away from cell boundaries
+    rows, _ = hash_corners(p, config)
+    cell = np.floor((p[0] + 0.5) * 100).astype(np.int64)
+    for k in range(8):
+        c = cell + [(k & 1), (k >> 1) & 1, (k >> 2) & 1]
+        h = (c[0] * 1) ^ ((c[1] * 2654435761) % 2**32) ^ ((c[2] * 805459861) % 2**32)
+        assert rows[k, 0, 0] == h % 1024
+
+
+# ------------------------------------------------------------------ gradients
+
+
+def _small_problem(structure, layers, seed=0):
+    """Two 12x12 views of a random patch of points, a tiny float64 field and one batch."""
+    rng = np.random.default_rng(seed)
+    config = ColorFieldConfig(levels=3, features=2, log2_table=7, base_resolution=3, finest_resolution=9,
+                              hidden=6, layers=layers, batch=64, patch=4, ssim_window=4,
+                              perceptual_weight=0.7, structure=structure, iterations=0)
+    xyz, rgb, mask = [], [], []
+    for _ in range(2):
+        g = np.linspace(-0.4, 0.4, 12)
+        x = np.stack(list(np.meshgrid(g, g, indexing="ij")) + [np.full((12, 12), rng.uniform(-0.3, 0.3))], -1)
+        x = (x + 0.02 * rng.standard_normal(x.shape)).astype(np.float32)
+        m = np.ones((12, 12), bool)
+        m[:3, :2] = False
+        xyz.append(x)
+        rgb.append(rng.uniform(0, 1, (12, 12, 3)).astype(np.float32))
+        mask.append(m)
+    views = cf._Views(xyz, rgb, mask, config)
+    batch = views.sample(config, rng)
+    p32 = cf._init_params(config, rng)
+    params = cf._Params(
+        rng.uniform(-0.5, 0.5, p32.table.shape),  # large enough that features matter
+        [w.astype(np.float64) for w in p32.weights],
+        [rng.uniform(-0.1, 0.1, b.shape) for b in p32.biases],
+    )
+    return config, params, batch
+
+
+@pytest.mark.parametrize("structure,layers", [("gradient", 1), ("gradient", 2), ("ssim", 1), ("gradient", 0)])
+def test_gradients_match_central_differences(structure, layers):
+    config, params, batch = _small_problem(structure, layers)
+    loss, l2, struct, (touched, g_rows), dWs, dbs = cf._loss_and_grads(params, batch, config)
+    assert struct > 0 and touched.size > 0
+    assert np.isclose(loss, l2 + config.perceptual_weight * struct)
+    eps = 1e-6
+
+    def numeric(arr, idx):
+        old = arr[idx]
+        arr[idx] = old + eps
+        up = cf._loss_and_grads(params, batch, config)[0]
+        arr[idx] = old - eps
+        down = cf._loss_and_grads(params, batch, config)[0]
+        arr[idx] = old
+        return (up - down) / (2 * eps)
+
+    rng = np.random.default_rng(1)
+    checks = []
+    for i in rng.choice(touched.size, size=min(12, touched.size), replace=False):
+        for f in range(params.table.shape[1]):
+            checks.append((numeric(params.table, (touched[i], f)), g_rows[i, f]))
+    # a row no batch pixel reaches has zero gradient
+    untouched = np.setdiff1d(np.arange(params.table.shape[0]), touched)[:3]
+    for r in untouched:
+        assert numeric(params.table, (r, 0)) == pytest.approx(0.0, abs=1e-12)
+    for W, dW, b, db in zip(params.weights, dWs, params.biases, dbs):
+        for _ in range(6):
+            idx = tuple(rng.integers(0, n) for n in W.shape)
+            checks.append((numeric(W, idx), dW[idx]))
+        idx = (int(rng.integers(0, b.shape[0])),)
+        checks.append((numeric(b, idx), db[idx]))
+    num, ana = np.array(checks).T
+    assert np.abs(ana).max() > 1e-6
+    np.testing.assert_allclose(ana, num, rtol=1e-5, atol=1e-9)
+
+
+def test_structure_losses_vanish_for_a_perfect_prediction():
+    rng = np.random.default_rng(2)
+    target = rng.uniform(0, 1, (3, 8, 8, 3))
+    mask = rng.uniform(size=(3, 8, 8)) > 0.2
+    target *= mask[..., None]
+    for fn in (lambda p: cf._gradient_loss(p, target, mask), lambda p: cf._ssim_loss(p, target, mask, 4)):
+        loss, g = fn(target.copy())
+        assert loss == pytest.approx(0.0, abs=1e-12) and np.abs(g).max() < 1e-9
+        loss, g = fn(target + 0.05 * rng.standard_normal(target.shape) * mask[..., None])
+        assert loss > 1e-4
+        assert np.all(g[~mask] == 0)  # background pixels get no gradient
+
+
+# ------------------------------------------------------------------ determinism, sparsity, chunking
+
+
+def _quick(views, **kw):
+    xyz, rgb, mask, _ = views
+    return replace(ColorFieldConfig(iterations=15, log2_table=16), **kw), xyz, rgb, mask
+
+
+def test_same_seed_gives_identical_bytes(bunny_views):
+    config, xyz, rgb, mask = _quick(bunny_views)
+    a = fit_color_field(xyz, rgb, mask, config, np.random.default_rng(11))
+    b = fit_color_field(xyz, rgb, mask, config, np.random.default_rng(11))
+    c = fit_color_field(xyz, rgb, mask, config, np.random.default_rng(12))
+    pts = bunny_views[3][:5000]
+    assert a.table.tobytes() == b.table.tobytes()
+    assert all(x.tobytes() == y.tobytes() for x, y in zip(a.weights + a.biases, b.weights + b.biases))
+    assert a.loss_history.tobytes() == b.loss_history.tobytes()
+    assert a.query(pts).tobytes() == b.query(pts).tobytes()
+    assert a.table.tobytes() != c.table.tobytes()
+
+
+def test_precomputed_and_per_batch_encodings_give_the_same_fit(bunny_views):
+    xyz, rgb, mask, _ = bunny_views
+    n = sum(int(m.sum()) for m in mask)
+    # iterations * batch >= 2n precomputes the encoding of every point; below, batches hash theirs
+    big = ColorFieldConfig(iterations=8, batch=-(-2 * n // 8))
+    small = replace(big, batch=big.batch - 1)
+    assert cf._Views(xyz, rgb, mask, big).rows is not None
+    assert cf._Views(xyz, rgb, mask, small).rows is None
+    va, vb = cf._Views(xyz, rgb, mask, big), cf._Views(xyz, rgb, mask, small)
+    ba = va.sample(big, np.random.default_rng(5))
+    bb = vb.sample(big, np.random.default_rng(5))
+    assert ba.rows.tobytes() == bb.rows.tobytes() and ba.w.tobytes() == bb.w.tobytes()
+    assert ba.target.tobytes() == bb.target.tobytes() and ba.slot.tobytes() == bb.slot.tobytes()
+
+
+def test_rows_no_training_point_reaches_keep_their_initial_value(bunny_views):
+    config, xyz, rgb, mask = _quick(bunny_views, iterations=10)
+    fitted = fit_color_field(xyz, rgb, mask, config, np.random.default_rng(3))
+    start = fit_color_field(xyz, rgb, mask, replace(config, iterations=0), np.random.default_rng(3))
+    pts = np.concatenate([x[m] for x, m in zip(xyz, mask)])
+    rows, _ = hash_corners(pts, config)
+    reachable = np.zeros(fitted.table.shape[0], bool)
+    reachable[rows.ravel()] = True
+    assert np.array_equal(fitted.table[~reachable], start.table[~reachable])
+    assert (fitted.table[reachable] != start.table[reachable]).any(axis=1).mean() > 0.5
+
+
+def test_query_is_chunk_independent_and_bounded(bunny_views):
+    config, xyz, rgb, mask = _quick(bunny_views, iterations=5)
+    field = fit_color_field(xyz, rgb, mask, config, np.random.default_rng(0))
+    pts = np.random.default_rng(1).uniform(-0.7, 0.7, (3001, 3))
+    full = field.query(pts)
+    assert full.shape == (3001, 3) and full.dtype == np.float32
+    # BLAS may round a row differently with another block height: equal to float32 precision
+    np.testing.assert_allclose(field.query(pts, chunk=7), full, rtol=0, atol=1e-6)
+    assert full.tobytes() == field.query(pts).tobytes()
+    assert np.all((full >= 0) & (full <= 1))
+    assert field.query(np.zeros((0, 3))).shape == (0, 3)
+
+
+# ------------------------------------------------------------------ bad input
+
+
+@pytest.mark.parametrize("kw", [
+    {"levels": 0}, {"features": 0}, {"log2_table": 30}, {"finest_resolution": 8}, {"lr": 0.0},
+    {"lr": float("nan")}, {"perceptual_weight": -1.0}, {"batch": 0}, {"iterations": 1.5},
+    {"structure": "vgg"}, {"structure": "ssim", "patch": 12, "ssim_window": 8}, {"layers": -1},
+    {"hidden": True},
+])
+def test_bad_config_raises_config_error(kw):
+    with pytest.raises(ConfigError, match="colorfield"):
+        ColorFieldConfig(**kw)
+
+
+def test_bad_views_raise_project_errors():
+    rng = np.random.default_rng(0)
+    cfg = ColorFieldConfig(iterations=1)
+    x = rng.uniform(-0.5, 0.5, (8, 8, 3)).astype(np.float32)
+    c = rng.uniform(0, 1, (8, 8, 3)).astype(np.float32)
+    m = np.ones((8, 8), bool)
+    with pytest.raises(TexFusionError, match="same number"):
+        fit_color_field([x], [c, c], [m], cfg, rng)
+    with pytest.raises(TexFusionError, match="shape"):
+        fit_color_field([x[:, :4]], [c], [m], cfg, rng)
+    with pytest.raises(TexFusionError, match="bool"):
+        fit_color_field([x], [c], [m.astype(np.uint8)], cfg, rng)
+    with pytest.raises(TexFusionError, match=r"\[0, 1\]"):
+        fit_color_field([x], [c * 2], [m], cfg, rng)
+    bad = x.copy()
+    bad[2, 2] = np.nan
+    with pytest.raises(TexFusionError, match="NaN"):
+        fit_color_field([bad], [c], [m], cfg, rng)
+    with pytest.raises(TexFusionError, match="no foreground"):
+        fit_color_field([x], [c], [~m], cfg, rng)
+    field = fit_color_field([x], [c], [m], cfg, rng)
+    with pytest.raises(TexFusionError, match="shape"):
+        field.query(np.zeros((4, 2)))
+    with pytest.raises(TexFusionError, match="NaN"):
+        field.query(np.full((4, 3), np.inf))
+
+
+def test_module_imports_numpy_and_stdlib_only():
+    import sys
+
+    tree = ast.parse(Path(cf.__file__).read_text())
+    names = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            names |= {a.name.split(".")[0] for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.level == 0:
+            names.add(node.module.split(".")[0])
+        elif isinstance(node, ast.ImportFrom):
+            assert node.module == "errors", "only the project's errors module may be imported"
+    assert names - {"numpy"} <= set(sys.stdlib_module_names), names

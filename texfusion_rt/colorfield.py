@@ -1,0 +1,718 @@
+"""Neural colour field: distil decoded views into a texture (paper 4.2.2, "From Latent to RGB Textures").
+
+TexFusion decodes the per-view latents of its second SIMS round into RGB images
+``{x_0,n}_{n=1..N}``, casts a ray per pixel to get its surface point ``xyz_n``, and fits a
+field ``rgb = f_phi(hash(xyz))``: a multiresolution hash encoding (instant-NGP, Mueller et al.
+2022) followed by a shallow MLP, with no view dependence, trained by Adam (lr 0.01, about 100
+iterations) on an L2 loss plus a perceptual term. The texture is then baked by querying the field
+at the surface point of every texel center. This module is that field, numpy only, float32, with a
+hand-written backward pass.
+
+Model (notation: code name -> paper / instant-NGP symbol)
+---------------------------------------------------------
+``xyz``      -> xyz, a surface point in the normalized mesh frame (inside [-0.5, 0.5]^3)
+``res[l]``   -> N_l = floor(N_min * b^l), ``b = exp((ln N_max - ln N_min) / (L - 1))``
+``table``    -> theta, the L hash tables of T feature vectors of F entries each
+``feat``     -> y = concat_l trilinear_l(theta_l, xyz), the encoding, (L * F) values
+``W, b``     -> the MLP weights of f_phi; ReLU hidden layers, sigmoid output
+``rgb``      -> f_phi(hash(xyz)) in [0, 1]
+
+Level ``l`` scales ``u = xyz + 0.5`` (clipped to [0, 1]^3) by ``N_l``; the 8 corners of the
+containing cell index the table densely (``x + y (N_l+1) + z (N_l+1)^2``) when ``(N_l + 1)^3 <= T``,
+else through the spatial hash ``(x * 1 XOR y * 2654435761 XOR z * 805459861) mod T`` of
+instant-NGP (eq. 4 there); the cell's feature is the trilinear blend of the corners' vectors.
+
+Loss (the paper: L2 + VGG perceptual, between f_phi and the views)
+-------------------------------------------------------------------
+``loss = mean_pixels,channels (rgb - x_0)^2 + perceptual_weight * mean_windows,channels (1 - SSIM)``
+
+The perceptual term here is a masked structural-similarity loss (SSIM, Wang et al. 2004) computed
+on square windows of image patches rendered by the field from the views themselves, as
+3D Gaussian Splatting pairs an L1 term with D-SSIM for the same job (multi-view photometric
+distillation). Why not VGG: no pretrained VGG weights can be fetched on our machines, running a
+feature network and its backward through onnxruntime would cost far more than our whole 10 s
+budget on 2 CPU cores, and this module must stay numpy-only. SSIM compares the local mean,
+contrast and correlation of predicted and target patches, which is what a VGG loss mostly
+rewards over L2 in this setting: L2 alone lets inconsistent views average into washed-out,
+low-contrast colour, while SSIM keeps local contrast and edges. Its gradient is closed-form and
+costs a few passes over the batch. Each iteration draws new patch positions, so the window grid
+moves over the image and no seam of windows is favoured.
+
+Training batches
+----------------
+The training points are fixed, so the corner rows and trilinear fractions of every foreground
+pixel at every level are computed once. Each iteration draws ``batch // patch^2`` patches of
+``patch x patch`` pixels around random foreground pixels (so a batch holds about ``batch`` pixel
+slots, of which only the foreground ones reach the field), evaluates the field on their
+foreground pixels, and takes one Adam step. Scatter-adds into the tables use ``np.bincount``.
+Hash-table rows whose gradient is exactly zero in an iteration skip their Adam step (as in
+instant-NGP, section 4), and each row's bias correction counts its own steps.
+
+Default configuration and why (fit of 9 views at 512x512, ~1.2 M pixels, on 2 CPU cores)
+------------------------------------------------------------------------------------------
+numpy's gathers and ``bincount`` run on one core at roughly 10-15 ns per element, so one
+iteration costs about ``batch_pixels * levels * 8 * (1 + features)`` such elements. The defaults
+keep 100 iterations plus a 1024^2 bake inside the 10 s budget of ``bench/bench_colorfield.py``:
+
+- ``levels=8, features=2``: the instant-NGP per-level width, half its 16 levels (each level is a
+  linear cost; the levels between N_min and N_max are still spaced by a factor b of 1.64).
+- ``base_resolution=16, finest_resolution=512``: 512 cells across the unit cube is about the
+  pixel footprint of a 512x512 view of the whole object, so a finer level only memorizes noise.
+- ``log2_table=18``: a level with more than 2^18 corners on the surface (N_l >= 256 on a
+  bunny-sized surface) shares rows by hash collisions, which the MLP resolves; doubling T costs
+  cache misses in every gather and gave no PSNR gain at 100 iterations.
+- ``batch=16384`` pixel slots per iteration, ``patch=32``, ``ssim_window=8``: 100 iterations then
+  see about one pass over the foreground pixels.
+- ``hidden=64, layers=1``: one hidden layer of 64 ReLU units as instant-NGP's small MLPs; the MLP
+  is a small part of the cost.
+- ``perceptual_weight=0.2``: the D-SSIM weight of 3D Gaussian Splatting.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields
+from typing import Callable, Literal, Sequence
+
+import numpy as np
+
+from .errors import ConfigError, TexFusionError
+
+__all__ = ["ColorFieldConfig", "ColorField", "fit_color_field", "hash_corners"]
+
+_PRIMES = (np.uint32(1), np.uint32(2654435761), np.uint32(805459861))
+_SSIM_C1 = 0.01**2  # (K1 L)^2 with K1 = 0.01 and data range L = 1 (Wang et al. 2004)
+_SSIM_C2 = 0.03**2  # (K2 L)^2 with K2 = 0.03
+_ADAM_BETAS = (0.9, 0.99)  # instant-NGP's Adam settings
+_ADAM_EPS = 1e-15
+_TABLE_INIT = 1e-4  # table entries start uniform in [-1e-4, 1e-4] (instant-NGP)
+_ENCODE_BLOCK = 65536  # points per block in hash_corners
+
+
+@dataclass(frozen=True)
+class ColorFieldConfig:
+    """Hash grid, MLP and optimizer settings of the colour field (see the module doc for defaults).
+
+    levels : L, number of resolution levels.
+    features : F, feature entries per table row.
+    log2_table : log2 of T, rows per level table.
+    base_resolution, finest_resolution : N_min and N_max, cells across [-0.5, 0.5] at the
+        coarsest and finest level; the growth factor b follows from them.
+    hidden, layers : width and number of hidden ReLU layers of the MLP (0 layers: linear + sigmoid).
+    iterations, lr : Adam steps and learning rate (the paper: about 100, 0.01).
+    perceptual_weight : weight of the D-SSIM term; 0 trains on L2 only.
+    batch : pixel slots per iteration (patches of ``patch x patch``; background slots are skipped).
+    patch, ssim_window : patch side and SSIM window side in pixels; ``patch`` is a multiple of
+        ``ssim_window``.
+    query_chunk : points per chunk in :meth:`ColorField.query`, bounding its memory.
+    """
+
+    levels: int = 8
+    features: int = 2
+    log2_table: int = 18
+    base_resolution: int = 16
+    finest_resolution: int = 512
+    hidden: int = 64
+    layers: int = 1
+    iterations: int = 100
+    lr: float = 0.01
+    perceptual_weight: float = 1.0
+    batch: int = 8192
+    patch: int = 4
+    ssim_window: int = 8
+    structure: Literal["gradient", "ssim"] = "gradient"
+    query_chunk: int = 65536
+
+    def __post_init__(self) -> None:
+        positive = ("levels", "features", "base_resolution", "finest_resolution", "hidden",
+                    "batch", "patch", "ssim_window", "query_chunk")
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if f.name == "structure":
+                if value not in ("gradient", "ssim"):
+                    raise ConfigError(f"colorfield.structure = {value!r}; expected 'gradient' or 'ssim'")
+                continue
+            if f.name in ("lr", "perceptual_weight"):
+                if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                    raise ConfigError(f"colorfield.{f.name} = {value!r}; expected a finite number")
+            elif isinstance(value, bool) or not isinstance(value, int):
+                raise ConfigError(f"colorfield.{f.name} = {value!r}; expected an integer")
+            if f.name in positive and value < 1:
+                raise ConfigError(f"colorfield.{f.name} = {value!r}; expected at least 1")
+        if not 4 <= self.log2_table <= 26:
+            raise ConfigError(f"colorfield.log2_table = {self.log2_table}; expected 4..26")
+        if self.levels * (1 << self.log2_table) >= 2**31:
+            raise ConfigError(
+                f"colorfield.levels * 2^log2_table = {self.levels << self.log2_table}; expected < 2^31 rows")
+        if self.finest_resolution < self.base_resolution:
+            raise ConfigError(
+                f"colorfield.finest_resolution = {self.finest_resolution} is below base_resolution = "
+                f"{self.base_resolution}")
+        if self.layers < 0 or self.iterations < 0:
+            raise ConfigError(f"colorfield.layers = {self.layers}, iterations = {self.iterations}; "
+                              "expected values >= 0")
+        if not self.lr > 0:
+            raise ConfigError(f"colorfield.lr = {self.lr}; expected > 0")
+        if self.perceptual_weight < 0:
+            raise ConfigError(f"colorfield.perceptual_weight = {self.perceptual_weight}; expected >= 0")
+        if self.structure == "ssim" and self.patch % self.ssim_window:
+            raise ConfigError(f"colorfield.patch = {self.patch} is not a multiple of ssim_window = "
+                              f"{self.ssim_window}")
+
+    @property
+    def table_size(self) -> int:
+        """T, rows per level."""
+        return 1 << self.log2_table
+
+    @property
+    def growth_factor(self) -> float:
+        """b of instant-NGP eq. 3: ``exp((ln N_max - ln N_min) / (L - 1))`` (1 for one level)."""
+        if self.levels == 1:
+            return 1.0
+        return math.exp((math.log(self.finest_resolution) - math.log(self.base_resolution)) / (self.levels - 1))
+
+    def resolutions(self) -> np.ndarray:
+        """N_l of every level: (L,) int64, ``floor(N_min * b^l)`` (instant-NGP eq. 2)."""
+        b = self.growth_factor
+        res = np.floor(self.base_resolution * b ** np.arange(self.levels) + 1e-6).astype(np.int64)
+        return np.minimum(res, self.finest_resolution)
+
+
+# --------------------------------------------------------------------------------------------
+# Encoding: corner rows and trilinear weights (corner-major layout)
+# --------------------------------------------------------------------------------------------
+
+
+def hash_corners(points: np.ndarray, config: ColorFieldConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Table rows and trilinear weights of the 8 cell corners at every level (instant-NGP eq. 4).
+
+    points : (n, 3) float, normalized mesh frame; coordinates outside [-0.5, 0.5] are clamped.
+    Returns, corner-major and point-contiguous,
+
+    - ``rows`` (8, L, n) int32: global row ``l * T + local`` into the stacked (L * T, F) table;
+      corner ``c`` sits at offset ``(c & 1, (c >> 1) & 1, (c >> 2) & 1)`` in (x, y, z) from the
+      cell's lowest vertex;
+    - ``weights`` (8, L, n) float32: the trilinear weight ``prod_axis (f if bit else 1 - f)`` of
+      each corner, ``f`` the point's position inside its cell; they sum to 1 over the corners.
+
+    Level ``l`` scales ``xyz + 0.5`` by ``N_l``. A dense level indexes vertex ``(x, y, z)`` as
+    ``x + y (N_l + 1) + z (N_l + 1)^2``; a hashed one as ``(x * 1 XOR y * 2654435761 XOR
+    z * 805459861) mod T`` with uint32 products wrapping modulo 2^32, as in instant-NGP.
+    """
+    pts = np.asarray(points)
+    n, L = pts.shape[0], config.levels
+    rows = np.empty((8, L, n), np.uint32)
+    weights = np.empty((8, L, n), np.float32)
+    # blocks of points keep every temporary in cache (one pass over all points at once runs
+    # about 4x slower, mostly page faults on fresh temporaries)
+    for s in range(0, n, _ENCODE_BLOCK):
+        e = min(n, s + _ENCODE_BLOCK)
+        _hash_block(pts[s:e], config, rows[:, :, s:e], weights[:, :, s:e])
+    return rows.view(np.int32), weights
+
+
+def _hash_block(pts: np.ndarray, config: ColorFieldConfig, rows: np.ndarray, weights: np.ndarray) -> None:
+    """:func:`hash_corners` of pts (b, 3) into rows (8, L, b) uint32 and weights (8, L, b) views."""
+    T = config.table_size
+    u = np.clip(pts.astype(np.float32).T + np.float32(0.5), 0.0, 1.0)  # (3, b), rows contiguous
+    u = np.ascontiguousarray(u)
+    tmask = np.uint32(T - 1)
+    for l, res in enumerate(config.resolutions().tolist()):
+        pos = u * np.float32(res)
+        cell = np.minimum(np.floor(pos), np.float32(res - 1))
+        f = pos - cell
+        g = 1.0 - f
+        c0 = cell.astype(np.uint32)  # (3, b)
+        c1 = c0 + np.uint32(1)
+        if (res + 1) ** 3 <= T:  # dense level: one row per grid vertex
+            mult = (np.uint32(1), np.uint32(res + 1), np.uint32((res + 1) ** 2))
+            op = np.add
+        else:
+            mult = _PRIMES
+            op = np.bitwise_xor
+        # per axis, the two corner coordinates times their multiplier, reduced mod T (T is a
+        # power of 2, so masking each term before XOR equals masking the result; dense terms
+        # never reach T); the row offset l * T lies above the mask bits and is added once
+        base = np.uint32(l * T)
+        ax = [(c[0] * mult[0]) & tmask for c in (c0, c1)]
+        ay = [(c[1] * mult[1]) & tmask for c in (c0, c1)]
+        az = [((c[2] * mult[2]) & tmask) + base for c in (c0, c1)]
+        axy = [op(ax[k & 1], ay[k >> 1]) for k in range(4)]
+        wxy = [(f if k & 1 else g)[0] * (f if k & 2 else g)[1] for k in range(4)]
+        wz = (g[2], f[2])
+        for k in range(8):
+            op(axy[k & 3], az[k >> 2], out=rows[k, l])
+            np.multiply(wxy[k & 3], wz[k >> 2], out=weights[k, l])
+
+
+def _gather(table: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """``table[rows]``: (M, F) float, rows (...) integer -> (..., F).
+
+    Rows of 8 or 16 bytes are moved as one int64 / complex128 item, which numpy gathers about
+    twice as fast as ``take(axis=0)``.
+    """
+    width = table.shape[1] * table.itemsize
+    item = {4: np.int32, 8: np.int64, 16: np.complex128}.get(width)
+    if item is None or not table.flags.c_contiguous:
+        return np.take(table, rows, axis=0)
+    flat = table.view(item).reshape(-1)
+    return np.take(flat, rows).view(table.dtype).reshape(*rows.shape, table.shape[1])
+
+
+# --------------------------------------------------------------------------------------------
+# Parameters, forward and backward
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class _Params:
+    """table (L*T, F); weights[i] (d_i, d_{i+1}); biases[i] (d_{i+1},). All one float dtype."""
+
+    table: np.ndarray
+    weights: list[np.ndarray]
+    biases: list[np.ndarray]
+
+
+def _init_params(config: ColorFieldConfig, rng: np.random.Generator) -> _Params:
+    L, F = config.levels, config.features
+    table = rng.uniform(-_TABLE_INIT, _TABLE_INIT, size=(L * config.table_size, F)).astype(np.float32)
+    dims = [L * F] + [config.hidden] * config.layers + [3]
+    weights, biases = [], []
+    for i in range(len(dims) - 1):
+        # He-uniform for ReLU layers, Glorot-uniform for the output layer
+        if i < len(dims) - 2:
+            bound = math.sqrt(6.0 / dims[i])
+        else:
+            bound = math.sqrt(6.0 / (dims[i] + dims[i + 1]))
+        weights.append(rng.uniform(-bound, bound, size=(dims[i], dims[i + 1])).astype(np.float32))
+        biases.append(np.zeros(dims[i + 1], np.float32))
+    return _Params(table, weights, biases)
+
+
+def _encode(table: np.ndarray, rows: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """y = concat_l sum_c w_c theta[row_c]: rows, w (8, L, n) -> (n, L * F), level-major features."""
+    _, L, n = rows.shape
+    F = table.shape[1]
+    vals = _gather(table, rows)  # (8, L, n, F)
+    if F == 2 and vals.dtype in (np.float32, np.float64):
+        # the two features as one complex number: real * complex scales both in one pass,
+        # about twice as fast as broadcasting over a trailing axis of 2 (and bit-identical)
+        vals = vals.view(np.complex64 if vals.dtype == np.float32 else np.complex128)[..., 0]
+        acc = w[0] * vals[0]
+        for c in range(1, 8):
+            acc += w[c] * vals[c]
+        acc = acc.view(table.dtype).reshape(L, n, F)
+    else:
+        acc = w[0][..., None] * vals[0]
+        for c in range(1, 8):
+            acc += w[c][..., None] * vals[c]
+    return acc.transpose(1, 0, 2).reshape(n, L * F)
+
+
+# OpenBLAS runs a GEMM on the calling thread when m * n * k <= 65536 * 4, and on all cores
+# above that; on a 2-core machine shared with other work its threaded path was measured 5-20x
+# slower than one thread for these thin products. Splitting them into blocks under that size
+# keeps every BLAS call single-threaded (and costs nothing measurable elsewhere).
+_GEMM_BLOCK = 65536 * 4
+
+
+def _matmul(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """``x @ y`` for x (m, k), y (k, n), in row blocks of at most _GEMM_BLOCK multiply-adds."""
+    m, k = x.shape
+    n = y.shape[1]
+    step = max(1, _GEMM_BLOCK // max(1, k * n))
+    if step >= m:
+        return x @ y
+    out = np.empty((m, n), np.result_type(x, y))
+    for s in range(0, m, step):
+        np.matmul(x[s:s + step], y, out=out[s:s + step])
+    return out
+
+
+def _matmul_tn(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """``x.T @ y`` for x (r, m), y (r, n), summed over blocks of rows (fixed order: deterministic)."""
+    r, m = x.shape
+    n = y.shape[1]
+    step = max(1, _GEMM_BLOCK // max(1, m * n))
+    out = x[:step].T @ y[:step]
+    for s in range(step, r, step):
+        out += x[s:s + step].T @ y[s:s + step]
+    return out
+
+
+def _mlp_forward(params: _Params, feat: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
+    """Returns rgb (n, 3) and the layer inputs [feat, h_1, ..., h_layers] for the backward."""
+    acts = [feat]
+    h = feat
+    last = len(params.weights) - 1
+    for i, (W, b) in enumerate(zip(params.weights, params.biases)):
+        z = _matmul(h, W)
+        z += b
+        if i < last:
+            h = np.maximum(z, 0, out=z)
+            acts.append(h)
+        else:
+            h = z
+    rgb = 0.5 + 0.5 * np.tanh(0.5 * h)  # sigmoid, without overflow
+    return rgb.astype(feat.dtype, copy=False), acts
+
+
+def _mlp_backward(params: _Params, acts: list[np.ndarray], rgb: np.ndarray, d_rgb: np.ndarray):
+    """Backward of :func:`_mlp_forward`: d_rgb (n, 3) -> (d_feat (n, L*F), dW list, db list)."""
+    dz = d_rgb * rgb * (1.0 - rgb)  # sigmoid'
+    dWs: list[np.ndarray] = [None] * len(params.weights)  # type: ignore[list-item]
+    dbs: list[np.ndarray] = [None] * len(params.weights)  # type: ignore[list-item]
+    for i in range(len(params.weights) - 1, -1, -1):
+        dWs[i] = _matmul_tn(acts[i], dz)
+        dbs[i] = dz.sum(axis=0)
+        dh = _matmul(dz, params.weights[i].T)
+        if i > 0:
+            dh *= acts[i] > 0  # ReLU'
+        dz = dh
+    return dz, dWs, dbs
+
+
+def _gradient_loss(pred: np.ndarray, target: np.ndarray, mask: np.ndarray):
+    """Gradient-difference structure loss on patches, and its gradient.
+
+    pred, target : (P, s, s, 3), mask (P, s, s) bool. Over every horizontal and vertical pair of
+    neighbouring pixels that are both foreground (``v_ij = m_i m_j``), with first differences
+    ``dx = x_j - x_i`` and ``dy = y_j - y_i`` (the gradient difference loss of Mathieu et al.
+    2016 with alpha = 2, on signed differences):
+
+        G = sum_pairs,channels v (dx - dy)^2 / (3 * number of pairs)
+
+    Returns G and dG/dpred (P, s, s, 3): ``+-2 v (dx - dy) / N`` on the pair's two pixels.
+    (0, zeros) when no pair is valid.
+    """
+    g = np.zeros_like(pred)
+    vh = (mask[:, :, 1:] & mask[:, :, :-1])[..., None]
+    vv = (mask[:, 1:, :] & mask[:, :-1, :])[..., None]
+    count = 3 * (int(vh.sum()) + int(vv.sum()))
+    if count == 0:
+        return 0.0, g
+    eh = ((pred[:, :, 1:] - pred[:, :, :-1]) - (target[:, :, 1:] - target[:, :, :-1])) * vh
+    ev = ((pred[:, 1:] - pred[:, :-1]) - (target[:, 1:] - target[:, :-1])) * vv
+    loss = float((np.sum(eh * eh) + np.sum(ev * ev)) / count)
+    eh *= pred.dtype.type(2.0 / count)
+    ev *= pred.dtype.type(2.0 / count)
+    g[:, :, 1:] += eh
+    g[:, :, :-1] -= eh
+    g[:, 1:] += ev
+    g[:, :-1] -= ev
+    return loss, g
+
+
+def _ssim_loss(pred: np.ndarray, target: np.ndarray, mask: np.ndarray, window: int):
+    """Masked D-SSIM on square windows and its gradient.
+
+    pred, target : (P, s, s, 3), zero outside ``mask`` (P, s, s) bool; ``s`` a multiple of
+    ``window``. Per window ``w`` and channel with ``n_w = sum m_i >= window^2 / 2`` foreground
+    pixels (Wang et al. 2004, with masked moments):
+
+        mu_x = sum m x / n, sigma_x^2 = sum m x^2 / n - mu_x^2, sigma_xy = sum m x y / n - mu_x mu_y
+        S = (2 mu_x mu_y + C1)(2 sigma_xy + C2) / ((mu_x^2 + mu_y^2 + C1)(sigma_x^2 + sigma_y^2 + C2))
+          = A1 A2 / (B1 B2)
+
+    Returns ``D = mean over valid windows and channels of (1 - S)`` and dD/dpred (P, s, s, 3);
+    ``dS/dx_i = (2 m_i / n) S (mu_y / A1 - mu_x / B1 + (y_i - mu_y) / A2 - (x_i - mu_x) / B2)``.
+    (0, zeros) when no window is valid.
+    """
+    P, s, _, C = pred.shape
+    a = s // window
+    shp = (P, a, window, a, window, C)
+    m = mask.astype(pred.dtype)[..., None]
+    x = pred.reshape(shp)
+    y = target.reshape(shp)
+    mm = np.broadcast_to(m, pred.shape).reshape(shp)
+    n = mm.sum(axis=(2, 4))  # (P, a, a, C)
+    valid = n >= 0.5 * window * window
+    count = int(valid.sum())
+    if count == 0:
+        return 0.0, np.zeros_like(pred)
+    inv_n = np.where(valid, 1.0 / np.maximum(n, 1.0), 0.0).astype(pred.dtype)
+    mu_x = x.sum(axis=(2, 4)) * inv_n
+    mu_y = y.sum(axis=(2, 4)) * inv_n
+    sxx = (x * x).sum(axis=(2, 4)) * inv_n - mu_x * mu_x
+    syy = (y * y).sum(axis=(2, 4)) * inv_n - mu_y * mu_y
+    sxy = (x * y).sum(axis=(2, 4)) * inv_n - mu_x * mu_y
+    A1 = 2 * mu_x * mu_y + _SSIM_C1
+    A2 = 2 * sxy + _SSIM_C2
+    B1 = mu_x * mu_x + mu_y * mu_y + _SSIM_C1
+    B2 = sxx + syy + _SSIM_C2
+    S = (A1 * A2) / (B1 * B2)
+    loss = float(np.sum(np.where(valid, 1.0 - S, 0.0)) / count)
+    # dD/dS = -1 / count on valid windows
+    scale = np.where(valid, -2.0 * inv_n * S / count, 0.0)
+    k0 = scale * (mu_y / A1 - mu_x / B1 - mu_y / A2 + mu_x / B2)
+    k1 = scale / A2
+    k2 = scale / B2
+    e = lambda t: t[:, :, None, :, None, :]  # noqa: E731  window value -> its pixels
+    grad = mm * (e(k0) + e(k1) * y - e(k2) * x)
+    return loss, grad.reshape(pred.shape).astype(pred.dtype, copy=False)
+
+
+@dataclass
+class _Batch:
+    """One iteration's pixels.
+
+    rows (8, L, k) int32 and w (8, L, k) float32 of the k foreground pixels, target (k, 3); for the
+    structure term: slot (k,) int64, flat index of each pixel into ``(P, s, s)`` patches,
+    patch_mask (P, s, s) bool (None without a structure term).
+    """
+
+    rows: np.ndarray
+    w: np.ndarray
+    target: np.ndarray
+    slot: np.ndarray | None
+    patch_mask: np.ndarray | None
+
+
+def _loss_and_grads(params: _Params, batch: _Batch, config: ColorFieldConfig):
+    """Total loss (module doc) and its gradient with respect to every parameter.
+
+    Works in the dtype of ``params`` (float32 in training; float64 for finite-difference tests).
+    Returns (loss, l2, dssim, (touched, g_rows), dWs, dbs): the table gradient is zero except on
+    rows ``touched`` (u,) int64, ascending, where it is ``g_rows`` (u, F).
+    """
+    dt = params.table.dtype
+    k = batch.rows.shape[2]
+    w = batch.w.astype(dt, copy=False)
+    feat = _encode(params.table, batch.rows, w)
+    rgb, acts = _mlp_forward(params, feat)
+    diff = rgb - batch.target.astype(dt, copy=False)
+    l2 = float(np.mean(diff * diff))
+    d_rgb = diff * dt.type(2.0 / diff.size)
+    dssim = 0.0
+    if config.perceptual_weight > 0 and batch.patch_mask is not None:
+        pm = batch.patch_mask
+        img = np.zeros(pm.shape + (3,), dt)
+        tgt = np.zeros(pm.shape + (3,), dt)
+        img.reshape(-1, 3)[batch.slot] = rgb
+        tgt.reshape(-1, 3)[batch.slot] = batch.target
+        if config.structure == "ssim":
+            dssim, g_img = _ssim_loss(img, tgt, pm, config.ssim_window)
+        else:
+            dssim, g_img = _gradient_loss(img, tgt, pm)
+        d_rgb += dt.type(config.perceptual_weight) * g_img.reshape(-1, 3)[batch.slot]
+    loss = l2 + config.perceptual_weight * dssim
+    d_feat, dWs, dbs = _mlp_backward(params, acts, rgb, d_rgb)
+    # encoding backward: d theta[row_c] += w_c * dy_l, scatter-added with bincount (which works
+    # in intp / float64: converting once here saves it a copy per feature)
+    L, F = config.levels, params.table.shape[1]
+    d_feat = d_feat.reshape(k, L, F).transpose(1, 0, 2)[None]  # (1, L, k, F)
+    flat_rows = batch.rows.reshape(-1).astype(np.intp)
+    cols = [np.bincount(flat_rows, weights=np.multiply(w, d_feat[..., f], dtype=np.float64).reshape(-1),
+                        minlength=params.table.shape[0]) for f in range(F)]
+    # rows this batch reaches (a scan of L*T booleans), then those whose gradient is non-zero
+    reached = np.zeros(params.table.shape[0], np.bool_)
+    reached[flat_rows] = True
+    cand = np.flatnonzero(reached)
+    g_rows = np.stack([col[cand] for col in cols], axis=1)
+    keep = np.any(g_rows != 0, axis=1)
+    touched, g_rows = cand[keep], g_rows[keep].astype(dt)
+    return loss, l2, dssim, (touched, g_rows), dWs, dbs
+
+
+# --------------------------------------------------------------------------------------------
+# The field and its fit
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class ColorField:
+    """A fitted colour field ``rgb = f_phi(hash(xyz))``.
+
+    config : the :class:`ColorFieldConfig` it was fitted with.
+    table : (L * T, F) float32, the stacked level tables (level ``l`` is rows ``l*T .. (l+1)*T``).
+    weights, biases : MLP layers, ``weights[i]`` (d_i, d_{i+1}) float32, ``biases[i]`` (d_{i+1},).
+    loss_history : (iterations,) float64, the total loss of each iteration's batch.
+    l2_history, dssim_history : (iterations,) float64, its two terms (before weighting).
+    """
+
+    config: ColorFieldConfig
+    table: np.ndarray
+    weights: tuple[np.ndarray, ...]
+    biases: tuple[np.ndarray, ...]
+    loss_history: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    l2_history: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    dssim_history: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+    def query(self, points: np.ndarray, chunk: int | None = None) -> np.ndarray:
+        """Colour at surface points: (n, 3) float in the normalized mesh frame -> (n, 3) float32 in [0, 1].
+
+        Evaluated ``chunk`` points at a time (default ``config.query_chunk``), so memory stays
+        bounded for a 4096^2 texture.
+        """
+        pts = np.asarray(points)
+        if pts.ndim != 2 or pts.shape[1] != 3:
+            raise TexFusionError(f"colour field query: points have shape {pts.shape}; expected (n, 3)")
+        step = int(chunk or self.config.query_chunk)
+        params = _Params(self.table, list(self.weights), list(self.biases))
+        out = np.empty((pts.shape[0], 3), np.float32)
+        for start in range(0, pts.shape[0], step):
+            p = pts[start:start + step]
+            if not np.isfinite(p).all():
+                raise TexFusionError(f"colour field query: points {start}..{start + len(p) - 1} contain NaN or inf")
+            rows, w = hash_corners(p, self.config)
+            feat = _encode(self.table, rows, w)
+            out[start:start + step] = _mlp_forward(params, feat)[0]
+        return out
+
+
+def _check_views(xyz, rgb, mask) -> None:
+    if not (len(xyz) == len(rgb) == len(mask)) or len(xyz) == 0:
+        raise TexFusionError(
+            f"colour field: got {len(xyz)} xyz, {len(rgb)} rgb and {len(mask)} mask views; "
+            "expected the same number, at least one")
+    for i, (p, c, m) in enumerate(zip(xyz, rgb, mask)):
+        m = np.asarray(m)
+        if m.ndim != 2 or m.dtype != np.bool_:
+            raise TexFusionError(f"colour field: mask of view {i} is {m.dtype} {m.shape}; expected (h, w) bool")
+        for name, a in (("xyz", p), ("rgb", c)):
+            a = np.asarray(a)
+            if a.shape != m.shape + (3,):
+                raise TexFusionError(
+                    f"colour field: {name} of view {i} has shape {a.shape}; expected {m.shape + (3,)}")
+        if not np.isfinite(np.asarray(p)[m]).all():
+            raise TexFusionError(f"colour field: xyz of view {i} has NaN or inf on foreground pixels")
+        cm = np.asarray(c)[m]
+        if not np.isfinite(cm).all() or (cm.size and (cm.min() < 0.0 or cm.max() > 1.0)):
+            raise TexFusionError(f"colour field: rgb of view {i} leaves [0, 1] on foreground pixels")
+
+
+class _Views:
+    """Foreground pixels of all views, flattened, with their encoding.
+
+    pid (sum h*w,) int32: point id of each pixel of the concatenated flat views, -1 on background.
+    offset[v], shapes[v]: where view v starts in pid and its (h, w). view_of (n,) int32, pix (n,)
+    int64: view and flat in-view pixel index of each point. points (n, 3) float32, target (n, 3)
+    float32.
+
+    The training points are fixed, so their corner rows and trilinear weights (8, L, n) are
+    computed once (``rows``, ``weights``) when the fit draws each point about twice or more
+    (``iterations * batch >= 2 n``). Below that, storing them costs more than it saves (8 L * 8
+    bytes per point, 0.5 GB for 1 M points at L = 8, whose first touch alone takes longer than
+    hashing the points a batch draws), and each batch hashes its own points. The numbers are
+    the same either way: :func:`hash_corners` treats every point on its own.
+    """
+
+    def __init__(self, xyz, rgb, mask, config: ColorFieldConfig):
+        self.shapes = [np.asarray(m).shape for m in mask]
+        sizes = [h * w for h, w in self.shapes]
+        self.offset = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+        flat_mask = np.concatenate([np.asarray(m).reshape(-1) for m in mask])
+        n = int(flat_mask.sum())
+        if n == 0:
+            raise TexFusionError("colour field: no foreground pixel in any view; nothing to fit")
+        self.pid = np.full(flat_mask.size, -1, np.int32)
+        self.pid[flat_mask] = np.arange(n, dtype=np.int32)
+        counts = [int(np.count_nonzero(m)) for m in mask]
+        self.view_of = np.repeat(np.arange(len(mask), dtype=np.int32), counts)
+        self.pix = np.flatnonzero(flat_mask) - self.offset[self.view_of]
+        self.points = np.concatenate([np.asarray(p, np.float32)[np.asarray(m)] for p, m in zip(xyz, mask)])
+        self.target = np.concatenate([np.asarray(c, np.float32)[np.asarray(m)] for c, m in zip(rgb, mask)])
+        self.n = n
+        self.rows = self.weights = None
+        if config.iterations * config.batch >= 2 * n:
+            self.rows, self.weights = hash_corners(self.points, config)
+
+    def _batch(self, sel: np.ndarray, config: ColorFieldConfig, slot=None, pmask=None) -> _Batch:
+        if self.rows is None:
+            rows, w = hash_corners(self.points[sel], config)
+        else:
+            rows, w = np.take(self.rows, sel, axis=2), np.take(self.weights, sel, axis=2)
+        return _Batch(rows, w, self.target[sel], slot, pmask)
+
+    def sample(self, config: ColorFieldConfig, rng: np.random.Generator) -> _Batch:
+        """Patches around random foreground pixels, or plain random pixels without a structure term."""
+        s = min([config.patch] + [min(sh) for sh in self.shapes])
+        unit = config.ssim_window if config.structure == "ssim" else 2
+        s -= s % unit
+        if config.perceptual_weight == 0 or s < unit:
+            sel = rng.integers(0, self.n, size=config.batch)
+            sel.sort()
+            return self._batch(sel, config)
+        P = max(1, config.batch // (s * s))
+        centre = rng.integers(0, self.n, size=P)
+        v = self.view_of[centre]
+        hw = np.asarray(self.shapes, np.int64)[v]  # (P, 2)
+        r0 = np.clip(self.pix[centre] // hw[:, 1] - s // 2, 0, hw[:, 0] - s)
+        c0 = np.clip(self.pix[centre] % hw[:, 1] - s // 2, 0, hw[:, 1] - s)
+        ar = np.arange(s)
+        flat = (self.offset[v][:, None, None] + (r0[:, None, None] + ar[None, :, None]) * hw[:, 1, None, None]
+                + c0[:, None, None] + ar[None, None, :])  # (P, s, s)
+        ids = self.pid[flat]
+        pmask = ids >= 0
+        slot = np.flatnonzero(pmask)
+        sel = ids.reshape(-1)[slot]
+        order = np.argsort(sel, kind="stable")  # ascending point ids: cache-friendly gathers
+        return self._batch(sel[order], config, slot[order], pmask)
+
+
+def fit_color_field(
+    xyz: Sequence[np.ndarray],
+    rgb: Sequence[np.ndarray],
+    mask: Sequence[np.ndarray],
+    config: ColorFieldConfig,
+    rng: np.random.Generator,
+    callback: Callable[[int, float], None] | None = None,
+) -> ColorField:
+    """Distil per-view images into a colour field (paper 4.2.2; Adam, L2 + D-SSIM, module doc).
+
+    xyz : per view (h, w, 3) float32, surface point of each pixel in the normalized mesh frame.
+    rgb : per view (h, w, 3) float32 in [0, 1], the decoded view ``x_0,n``.
+    mask : per view (h, w) bool, pixels whose ray hit the mesh (the others are dropped).
+    config : :class:`ColorFieldConfig`. rng : draws the initial parameters and the patches.
+    callback : called as ``callback(iteration, loss)`` after each Adam step (iteration from 0).
+
+    Views may differ in size. Same inputs, config and rng state -> identical parameters.
+    """
+    _check_views(xyz, rgb, mask)
+    views = _Views(xyz, rgb, mask, config)
+    params = _init_params(config, rng)
+    b1, b2 = _ADAM_BETAS
+    lr = np.float32(config.lr)
+    # Adam moments; the table's are per row, with a per-row step count (sparse Adam)
+    m_t = np.zeros_like(params.table)
+    v_t = np.zeros_like(params.table)
+    steps = np.zeros(params.table.shape[0], np.int32)
+    dense = params.weights + params.biases
+    m_d = [np.zeros_like(p) for p in dense]
+    v_d = [np.zeros_like(p) for p in dense]
+    hist = np.zeros((config.iterations, 3))
+    for it in range(config.iterations):
+        batch = views.sample(config, rng)
+        loss, l2, dssim, (touched, g), dWs, dbs = _loss_and_grads(params, batch, config)
+        hist[it] = loss, l2, dssim
+        # sparse Adam on the table rows with a non-zero gradient
+        steps[touched] += 1
+        t = steps[touched].astype(np.float32)[:, None]
+        m = m_t[touched] * np.float32(b1) + g * np.float32(1 - b1)
+        v = v_t[touched] * np.float32(b2) + g * g * np.float32(1 - b2)
+        m_t[touched] = m
+        v_t[touched] = v
+        m_hat = m / (1 - np.float32(b1) ** t)
+        v_hat = v / (1 - np.float32(b2) ** t)
+        params.table[touched] -= lr * m_hat / (np.sqrt(v_hat) + np.float32(_ADAM_EPS))
+        # dense Adam on the MLP
+        bc1 = 1 - b1 ** (it + 1)
+        bc2 = 1 - b2 ** (it + 1)
+        for p, gp, mp, vp in zip(dense, dWs + dbs, m_d, v_d):
+            gp = gp.astype(np.float32, copy=False)
+            mp *= np.float32(b1)
+            mp += np.float32(1 - b1) * gp
+            vp *= np.float32(b2)
+            vp += np.float32(1 - b2) * gp * gp
+            p -= np.float32(config.lr / bc1) * mp / (np.sqrt(vp / np.float32(bc2)) + np.float32(_ADAM_EPS))
+        if callback is not None:
+            callback(it, loss)
+    return ColorField(
+        config=config,
+        table=params.table,
+        weights=tuple(params.weights),
+        biases=tuple(params.biases),
+        loss_history=hist[:, 0].copy(),
+        l2_history=hist[:, 1].copy(),
+        dssim_history=hist[:, 2].copy(),
+    )
