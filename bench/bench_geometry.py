@@ -59,7 +59,8 @@ def bench_atlas() -> None:
     v, f = trimesh.remesh.subdivide(raw.vertices, raw.faces)
     print(f"atlas: bunny subdivided once, {len(f)} faces")
     for label, opts in (
-        ("xatlas defaults", AtlasOptions(max_iterations=1, resolution=0, padding=0, bilinear=True)),
+        ("xatlas defaults", AtlasOptions(max_iterations=1, resolution=0, padding=0, bilinear=True,
+                                         max_chart_area_fraction=None)),
         ("texfusion-rt default", DEFAULT_ATLAS),
     ):
         t0 = time.perf_counter()

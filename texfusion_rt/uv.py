@@ -4,8 +4,12 @@ Valid UVs: every used vertex inside [0, 1]^2, finite, and no face with (near) ze
 it has surface area (such a face would make the screen-space UV Jacobian, the sampler's quality
 measure, vanish). Overlapping charts are checked by :func:`uv_overlap_fraction` on a coarse grid.
 
-xatlas is tuned for speed (see :data:`DEFAULT_ATLAS` and ``bench/bench_geometry.py``): one chart
-growing iteration, a coarse packing resolution and no brute-force packing; charts stay the same.
+xatlas is tuned for speed (see :data:`DEFAULT_ATLAS` and ``bench/bench_geometry.py``). What
+dominates its run time on large meshes is chart growing and parametrizing large charts: bounding a
+chart's area to 1/256 of the surface made a 65k-face bunny about 10x faster (25 s -> 2.3 s on a
+loaded 2-core machine) for a utilization of 0.65 instead of 0.69, so meshes above
+``large_mesh_faces`` get that bound; smaller meshes keep xatlas's unbounded charts (fewer seams,
+already fast). Packing uses one growing iteration, a coarse resolution, no brute force.
 Meshes above :data:`MAX_ATLAS_FACES` faces are refused with a clear error: decimate them first
 (``pip install 'texfusion-rt[repair]'`` gives open3d's quadric decimation,
 :func:`decimate_with_open3d`).
@@ -37,6 +41,8 @@ class AtlasOptions:
     resolution : packing resolution in texels; the atlas is then rescaled to [0, 1].
     padding : texels between charts at ``resolution`` (the bake pads islands itself).
     bilinear, brute_force : xatlas packing flags (off: faster, the bake dilates anyway).
+    max_chart_area_fraction : bound on one chart's surface area, as a fraction of the mesh's area,
+        for meshes with more than ``large_mesh_faces`` faces (None: never bounded).
     """
 
     max_iterations: int = 1
@@ -44,6 +50,8 @@ class AtlasOptions:
     padding: int = 2
     bilinear: bool = False
     brute_force: bool = False
+    max_chart_area_fraction: float | None = 1.0 / 256.0
+    large_mesh_faces: int = 10_000
 
 
 DEFAULT_ATLAS = AtlasOptions()
@@ -109,8 +117,13 @@ def build_atlas(vertices: np.ndarray, faces: np.ndarray, options: AtlasOptions =
 
     atlas = xatlas.Atlas()
     atlas.add_mesh(np.ascontiguousarray(vertices, np.float32), np.ascontiguousarray(faces, np.uint32))
+    from .mesh import triangle_areas
+
     co = xatlas.ChartOptions()
     co.max_iterations = options.max_iterations
+    if options.max_chart_area_fraction is not None and len(faces) > options.large_mesh_faces:
+        area = float(triangle_areas(np.asarray(vertices, np.float64)[faces]).sum())
+        co.max_chart_area = area * options.max_chart_area_fraction
     po = xatlas.PackOptions()
     po.resolution = options.resolution
     po.padding = options.padding
