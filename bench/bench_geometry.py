@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from texfusion_rt.cameras import jitter_cameras, object_cameras
-from texfusion_rt.mesh import load_mesh, read_mesh
+from texfusion_rt.mesh import load_mesh, normalize_transform, read_mesh
 from texfusion_rt.raycast import RayCaster
 from texfusion_rt.texsize import round_layout
 from texfusion_rt.uv import DEFAULT_ATLAS, AtlasOptions, build_atlas
@@ -56,7 +56,8 @@ def bench_atlas() -> None:
     import trimesh
 
     raw = read_mesh(MESHES / "bunny.ply")
-    v, f = trimesh.remesh.subdivide(raw.vertices, raw.faces)
+    T = normalize_transform(raw.vertices)  # the pipeline gives xatlas normalized meshes
+    v, f = trimesh.remesh.subdivide(raw.vertices @ T[:3, :3].T + T[:3, 3], raw.faces)
     print(f"atlas: bunny subdivided once, {len(f)} faces")
     for label, opts in (
         ("xatlas defaults", AtlasOptions(max_iterations=1, resolution=0, padding=0, bilinear=True,

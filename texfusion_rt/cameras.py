@@ -89,7 +89,9 @@ class Camera:
         if offsets is None:
             x = (2.0 * p / width - 1.0) * t
             y = (2.0 * q / height - 1.0) * t
-            d = fwd + x[None, :, None] * right - y[:, None, None] * up
+            d = np.empty((height, width, 3))
+            d[:] = fwd + x[:, None] * right  # (w, 3) broadcast over rows
+            d -= (y[:, None] * up)[:, None, :]
         else:
             off = np.asarray(offsets, np.float64)
             x = (2.0 * (p[None, :, None] + off[:, 0]) / width - 1.0) * t  # (1, w, s)

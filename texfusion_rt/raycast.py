@@ -18,13 +18,14 @@ hit point ``(1 - u - v) p0 + u p1 + v p2``.
   gap keeps the far side of the object apart from the background, as monocular depth of a
   rendered object on an empty background would). Supersampling is adaptive: inverse depth is
   linear in screen space on a plane, so a pixel that one plane covers has its exact pixel mean at
-  the center; only pixels at silhouettes and depth discontinuities (some 3x3 neighbour differs in
-  hit, or the second difference of inverse depth is large) are resampled with ``ss x ss`` stratified rays and averaged.
+  the center; only pixels at silhouettes and depth discontinuities (a 4-neighbour differs in hit,
+  or the second difference of inverse depth is large) are resampled with ``ss x ss`` stratified rays and averaged.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Protocol
 
 import numpy as np
@@ -72,7 +73,7 @@ class EmbreeBackend:
             # barycentrics exact on small triangles far from the ray origin.
             k = np.flatnonzero(face >= 0)
             if k.size:
-                tri = self._tri[face[k]]
+                tri = np.take(self._tri, face[k], axis=0)
                 p0, e1, e2 = tri[:, 0:3], tri[:, 3:6], tri[:, 6:9]
                 dk = d64[k]
                 ok = np.broadcast_to(np.asarray(origins, np.float64), d64.shape)[k]
@@ -156,7 +157,7 @@ class DepthOptions:
 
     supersample: int = 2
     gap: float = 0.1
-    edge_jump: float = 0.05
+    edge_jump: float = 0.1
 
 
 class RayCaster:
@@ -234,7 +235,7 @@ class RayCaster:
         b[:, 2] = vk
         d = dirs.reshape(-1, 3)[pix]
         xyz_k = eye + tk[:, None] * d
-        tab = self._face_table[f]
+        tab = np.take(self._face_table, f, axis=0)
         nrm = tab[:, 0:3]
         uv_k = tab[:, 3:5] + uk[:, None] * tab[:, 5:7] + vk[:, None] * tab[:, 7:9]
         nd = _dot(nrm, d)
@@ -300,22 +301,24 @@ class RayCaster:
         lo, hi = disp[hit2].min(), disp[hit2].max()
         # pixels whose 3x3 neighbourhood changes hit status, or where inverse depth is not locally
         # linear (second difference along a row or column: zero on a plane, large at a jump)
-        pad_h = np.pad(hit2, 1, mode="edge")
+        # silhouette: a pixel whose 4-neighbourhood changes hit status (on either side of it)
         edge = np.zeros((h, w), bool)
-        for dy in (0, 1, 2):
-            for dx in (0, 1, 2):
-                edge |= pad_h[dy : dy + h, dx : dx + w] != hit2
-        pad_d = np.pad(disp, 1, mode="edge")
+        diff_x = hit2[:, 1:] != hit2[:, :-1]
+        diff_y = hit2[1:, :] != hit2[:-1, :]
+        edge[:, 1:] |= diff_x
+        edge[:, :-1] |= diff_x
+        edge[1:, :] |= diff_y
+        edge[:-1, :] |= diff_y
         thr = opt.edge_jump * max(hi - lo, 1e-12)
-        d2x = np.abs(pad_d[1:-1, 2:] + pad_d[1:-1, :-2] - 2.0 * disp)
-        d2y = np.abs(pad_d[2:, 1:-1] + pad_d[:-2, 1:-1] - 2.0 * disp)
-        edge |= hit2 & ((d2x > thr) | (d2y > thr))
+        d2 = np.zeros((h, w))
+        d2[:, 1:-1] = np.abs(disp[:, 2:] + disp[:, :-2] - 2.0 * disp[:, 1:-1])
+        d2[1:-1, :] = np.maximum(d2[1:-1, :], np.abs(disp[2:, :] + disp[:-2, :] - 2.0 * disp[1:-1, :]))
+        edge |= hit2 & (d2 > thr)
         ss = int(opt.supersample)
         sub = None
         if ss > 1 and edge.any():
             rows, cols = np.nonzero(edge)
-            g = (np.arange(ss) + 0.5) / ss - 0.5
-            off = np.stack(np.meshgrid(g, g, indexing="xy"), -1).reshape(-1, 2)  # (s, 2) (dp, dq)
+            off = _stratified_offsets(ss)  # (s, 2) (dp, dq)
             right, up, fwd = camera.basis()
             tanh = camera.tan_half_fov
             x = (2.0 * (cols[:, None] + 0.5 + off[None, :, 0]) / w - 1.0) * tanh
@@ -378,6 +381,15 @@ class RayCaster:
             face, t, _, _ = self.backend.intersect(eye, d)
             out[i, idx] = (face >= 0) & (np.abs(t - 1.0) * np.linalg.norm(d, axis=1) < 1e-4)
         return out
+
+
+@lru_cache(maxsize=8)
+def _stratified_offsets(ss: int) -> np.ndarray:
+    """(ss * ss, 2) sub-pixel offsets (dp, dq) of an ss x ss stratified grid around the center."""
+    g = (np.arange(ss) + 0.5) / ss - 0.5
+    off = np.stack(np.meshgrid(g, g, indexing="xy"), -1).reshape(-1, 2)
+    off.setflags(write=False)
+    return off
 
 
 def _scatter(n: int, pix: np.ndarray, vals: np.ndarray, c: int) -> np.ndarray:
