@@ -99,7 +99,7 @@ def test_ssim_structure_term_also_fits(bunny_views):
     config = ColorFieldConfig(structure="ssim", patch=8, ssim_window=8, perceptual_weight=0.2, iterations=60,
                               log2_table=16)
     field = fit_color_field(xyz, rgb, mask, config, np.random.default_rng(1))
-    assert field.dssim_history[-1] < field.dssim_history[0]
+    assert field.structure_history[-1] < field.structure_history[0]
     assert _psnr(field.query(held), known_colour(held)) >= 30.0
 
 

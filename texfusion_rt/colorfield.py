@@ -24,48 +24,68 @@ instant-NGP (eq. 4 there); the cell's feature is the trilinear blend of the corn
 
 Loss (the paper: L2 + VGG perceptual, between f_phi and the views)
 -------------------------------------------------------------------
-``loss = mean_pixels,channels (rgb - x_0)^2 + perceptual_weight * mean_windows,channels (1 - SSIM)``
+``loss = mean_pixels,channels (rgb - x_0)^2 + perceptual_weight * S``
 
-The perceptual term here is a masked structural-similarity loss (SSIM, Wang et al. 2004) computed
-on square windows of image patches rendered by the field from the views themselves, as
-3D Gaussian Splatting pairs an L1 term with D-SSIM for the same job (multi-view photometric
-distillation). Why not VGG: no pretrained VGG weights can be fetched on our machines, running a
-feature network and its backward through onnxruntime would cost far more than our whole 10 s
-budget on 2 CPU cores, and this module must stay numpy-only. SSIM compares the local mean,
-contrast and correlation of predicted and target patches, which is what a VGG loss mostly
-rewards over L2 in this setting: L2 alone lets inconsistent views average into washed-out,
-low-contrast colour, while SSIM keeps local contrast and edges. Its gradient is closed-form and
-costs a few passes over the batch. Each iteration draws new patch positions, so the window grid
-moves over the image and no seam of windows is favoured.
+with ``S`` a structure term on small image patches that the field renders from the views
+themselves (each training pixel keeps its place in its view, so neighbours are known):
+
+- ``structure="gradient"`` (default): the gradient difference loss of Mathieu, Couprie and
+  LeCun (2016), introduced to stop an L2-trained predictor from blurring: the mean squared
+  difference between predicted and target first differences over every horizontal and vertical
+  pair of neighbouring foreground pixels. It rewards matching edges and local contrast, which
+  is what the VGG term buys the paper over L2 when inconsistent views would otherwise average
+  into flat colour; it has the same minimum as L2 for consistent views, is quadratic (so 100
+  Adam steps converge), and costs four passes over the batch.
+- ``structure="ssim"``: 1 - SSIM (Wang et al. 2004) with masked moments on square windows, as
+  3D Gaussian Splatting pairs D-SSIM with L1 for multi-view photometric fitting.
+
+Why not VGG: no pretrained VGG weights can be fetched on our machines, a feature network and
+its backward through onnxruntime would cost more than the whole 10 s budget on 2 CPU cores, and
+this module stays numpy-only. Why the gradient term by default: measured on the known-colour
+benchmark (9 views of the bunny at 512x512, 100 iterations), SSIM on 8x8 windows costs PSNR --
+it is very sensitive to pixel-level noise in low-contrast windows (1 - SSIM = 0.02 at noise
+sigma 0.005 on a smooth patch), and the few Adam steps that each fine hash row receives leave
+exactly such noise -- while the gradient term does not: at the default batch, 34.2 dB with
+SSIM (8x8 windows, weight 0.2) against 41.7 dB with the gradient term (weight 1) and 44.7 dB
+with L2 alone on a colour that no view contradicts (where a structure term can only cost).
 
 Training batches
 ----------------
-The training points are fixed, so the corner rows and trilinear fractions of every foreground
-pixel at every level are computed once. Each iteration draws ``batch // patch^2`` patches of
-``patch x patch`` pixels around random foreground pixels (so a batch holds about ``batch`` pixel
-slots, of which only the foreground ones reach the field), evaluates the field on their
-foreground pixels, and takes one Adam step. Scatter-adds into the tables use ``np.bincount``.
-Hash-table rows whose gradient is exactly zero in an iteration skip their Adam step (as in
-instant-NGP, section 4), and each row's bias correction counts its own steps.
+Each iteration draws ``batch // patch^2`` patches of ``patch x patch`` pixels around random
+foreground pixels (about ``batch`` pixel slots, of which only foreground ones reach the field)
+and takes one Adam step. Patches must be small: with few large patches a batch covers a few
+spots of the object and the fit chases them (measured: 32x32 patches, 29 dB; 8x8, 39 dB; 4x4,
+44 dB; uniformly drawn pixels, 45 dB). Scatter-adds into the tables use ``np.bincount``.
+Hash-table rows whose gradient is exactly zero skip their Adam step (instant-NGP, section 4),
+and each row's bias correction counts its own steps.
 
-Default configuration and why (fit of 9 views at 512x512, ~1.2 M pixels, on 2 CPU cores)
-------------------------------------------------------------------------------------------
-numpy's gathers and ``bincount`` run on one core at roughly 10-15 ns per element, so one
-iteration costs about ``batch_pixels * levels * 8 * (1 + features)`` such elements. The defaults
-keep 100 iterations plus a 1024^2 bake inside the 10 s budget of ``bench/bench_colorfield.py``:
+The training points are fixed, so their corner rows and trilinear weights are computed once
+when each point is drawn about twice or more (see :class:`_Views`); with fewer draws (the
+default fit of ~1 M pixels draws 0.8 M) storing them would cost more than hashing each batch.
 
-- ``levels=8, features=2``: the instant-NGP per-level width, half its 16 levels (each level is a
-  linear cost; the levels between N_min and N_max are still spaced by a factor b of 1.64).
+Default configuration and why (fit of 9 views at 512x512, ~1 M foreground pixels, 2 CPU cores)
+------------------------------------------------------------------------------------------------
+numpy's gathers and ``bincount`` run on one core at about 10-20 ns per element, and one
+iteration touches about ``12 * batch * levels * 8`` elements; the defaults keep 100 iterations
+plus a 1024^2 bake inside the 10 s budget of ``bench/bench_colorfield.py``:
+
+- ``levels=8, features=2``: instant-NGP's per-level width with half its 16 levels (each level is
+  a linear cost); the levels are spaced by b = 1.64 between N_min and N_max.
 - ``base_resolution=16, finest_resolution=512``: 512 cells across the unit cube is about the
-  pixel footprint of a 512x512 view of the whole object, so a finer level only memorizes noise.
-- ``log2_table=18``: a level with more than 2^18 corners on the surface (N_l >= 256 on a
-  bunny-sized surface) shares rows by hash collisions, which the MLP resolves; doubling T costs
-  cache misses in every gather and gave no PSNR gain at 100 iterations.
-- ``batch=16384`` pixel slots per iteration, ``patch=32``, ``ssim_window=8``: 100 iterations then
-  see about one pass over the foreground pixels.
-- ``hidden=64, layers=1``: one hidden layer of 64 ReLU units as instant-NGP's small MLPs; the MLP
-  is a small part of the cost.
-- ``perceptual_weight=0.2``: the D-SSIM weight of 3D Gaussian Splatting.
+  pixel footprint of a 512x512 view of the whole object; a finer level would memorize pixels.
+- ``log2_table=18``: levels up to N_l = 63 are dense, finer ones hash; every iteration scans the
+  L * T rows once, and doubling T gave no PSNR gain at 100 iterations.
+- ``batch=8192`` pixel slots per iteration: 100 iterations draw about 0.8 M pixels, close to one
+  pass over the views; 16384 gains about 2 dB on the known colour (43.9 against 41.7 dB) for
+  twice the iteration time, which the 10 s budget does not leave.
+- ``patch=4`` (``ssim_window=8`` applies to ``structure="ssim"`` only, which needs ``patch`` to
+  be a multiple of it), ``perceptual_weight=1.0`` for the gradient term.
+- ``hidden=64, layers=1``: one hidden layer of 64 ReLU units as in instant-NGP's small MLPs (two
+  layers converged slower in 100 steps).
+
+BLAS: the MLP products are thin; they run in row blocks small enough for OpenBLAS to keep them on
+the calling thread (see ``_GEMM_BLOCK``), because its threaded path was 5-20x slower on a
+2-core machine shared with other work.
 """
 
 from __future__ import annotations
@@ -86,7 +106,7 @@ _SSIM_C2 = 0.03**2  # (K2 L)^2 with K2 = 0.03
 _ADAM_BETAS = (0.9, 0.99)  # instant-NGP's Adam settings
 _ADAM_EPS = 1e-15
 _TABLE_INIT = 1e-4  # table entries start uniform in [-1e-4, 1e-4] (instant-NGP)
-_ENCODE_BLOCK = 65536  # points per block in hash_corners
+_ENCODE_BLOCK = 32768  # points per block in hash_corners
 
 
 @dataclass(frozen=True)
@@ -100,10 +120,11 @@ class ColorFieldConfig:
         coarsest and finest level; the growth factor b follows from them.
     hidden, layers : width and number of hidden ReLU layers of the MLP (0 layers: linear + sigmoid).
     iterations, lr : Adam steps and learning rate (the paper: about 100, 0.01).
-    perceptual_weight : weight of the D-SSIM term; 0 trains on L2 only.
+    perceptual_weight : weight of the structure term; 0 trains on L2 only, on uniformly drawn pixels.
+    structure : ``"gradient"`` (gradient difference loss) or ``"ssim"`` (1 - SSIM), module doc.
     batch : pixel slots per iteration (patches of ``patch x patch``; background slots are skipped).
-    patch, ssim_window : patch side and SSIM window side in pixels; ``patch`` is a multiple of
-        ``ssim_window``.
+    patch : patch side in pixels (shrunk to fit the smallest view).
+    ssim_window : SSIM window side; with ``structure="ssim"``, ``patch`` must be a multiple of it.
     query_chunk : points per chunk in :meth:`ColorField.query`, bounding its memory.
     """
 
@@ -245,18 +266,33 @@ def _hash_block(pts: np.ndarray, config: ColorFieldConfig, rows: np.ndarray, wei
             np.multiply(wxy[k & 3], wz[k >> 2], out=weights[k, l])
 
 
+def _row_view(a: np.ndarray) -> np.ndarray | None:
+    """(M, F) contiguous -> (M,) view with one item per row of 4, 8 or 16 bytes; None otherwise."""
+    item = {4: np.int32, 8: np.int64, 16: np.complex128}.get(a.shape[1] * a.itemsize)
+    if item is None or not a.flags.c_contiguous:
+        return None
+    return a.view(item).reshape(-1)
+
+
 def _gather(table: np.ndarray, rows: np.ndarray) -> np.ndarray:
     """``table[rows]``: (M, F) float, rows (...) integer -> (..., F).
 
-    Rows of 8 or 16 bytes are moved as one int64 / complex128 item, which numpy gathers about
-    twice as fast as ``take(axis=0)``.
+    Rows of 4, 8 or 16 bytes move as one int32 / int64 / complex128 item, which numpy gathers
+    several times faster than ``table[rows]`` or ``take(axis=0)``.
     """
-    width = table.shape[1] * table.itemsize
-    item = {4: np.int32, 8: np.int64, 16: np.complex128}.get(width)
-    if item is None or not table.flags.c_contiguous:
+    flat = _row_view(table)
+    if flat is None:
         return np.take(table, rows, axis=0)
-    flat = table.view(item).reshape(-1)
     return np.take(flat, rows).view(table.dtype).reshape(*rows.shape, table.shape[1])
+
+
+def _scatter(table: np.ndarray, rows: np.ndarray, values: np.ndarray) -> None:
+    """``table[rows] = values`` for unique rows (u,), values (u, F), as :func:`_gather` moves them."""
+    flat = _row_view(table)
+    if flat is None:
+        table[rows] = values
+    else:
+        flat[rows] = np.ascontiguousarray(values, table.dtype).view(flat.dtype).reshape(-1)
 
 
 # --------------------------------------------------------------------------------------------
@@ -472,7 +508,7 @@ def _loss_and_grads(params: _Params, batch: _Batch, config: ColorFieldConfig):
     """Total loss (module doc) and its gradient with respect to every parameter.
 
     Works in the dtype of ``params`` (float32 in training; float64 for finite-difference tests).
-    Returns (loss, l2, dssim, (touched, g_rows), dWs, dbs): the table gradient is zero except on
+    Returns (loss, l2, struct, (touched, g_rows), dWs, dbs): the table gradient is zero except on
     rows ``touched`` (u,) int64, ascending, where it is ``g_rows`` (u, F).
     """
     dt = params.table.dtype
@@ -483,7 +519,7 @@ def _loss_and_grads(params: _Params, batch: _Batch, config: ColorFieldConfig):
     diff = rgb - batch.target.astype(dt, copy=False)
     l2 = float(np.mean(diff * diff))
     d_rgb = diff * dt.type(2.0 / diff.size)
-    dssim = 0.0
+    struct = 0.0
     if config.perceptual_weight > 0 and batch.patch_mask is not None:
         pm = batch.patch_mask
         img = np.zeros(pm.shape + (3,), dt)
@@ -491,11 +527,11 @@ def _loss_and_grads(params: _Params, batch: _Batch, config: ColorFieldConfig):
         img.reshape(-1, 3)[batch.slot] = rgb
         tgt.reshape(-1, 3)[batch.slot] = batch.target
         if config.structure == "ssim":
-            dssim, g_img = _ssim_loss(img, tgt, pm, config.ssim_window)
+            struct, g_img = _ssim_loss(img, tgt, pm, config.ssim_window)
         else:
-            dssim, g_img = _gradient_loss(img, tgt, pm)
+            struct, g_img = _gradient_loss(img, tgt, pm)
         d_rgb += dt.type(config.perceptual_weight) * g_img.reshape(-1, 3)[batch.slot]
-    loss = l2 + config.perceptual_weight * dssim
+    loss = l2 + config.perceptual_weight * struct
     d_feat, dWs, dbs = _mlp_backward(params, acts, rgb, d_rgb)
     # encoding backward: d theta[row_c] += w_c * dy_l, scatter-added with bincount (which works
     # in intp / float64: converting once here saves it a copy per feature)
@@ -511,7 +547,7 @@ def _loss_and_grads(params: _Params, batch: _Batch, config: ColorFieldConfig):
     g_rows = np.stack([col[cand] for col in cols], axis=1)
     keep = np.any(g_rows != 0, axis=1)
     touched, g_rows = cand[keep], g_rows[keep].astype(dt)
-    return loss, l2, dssim, (touched, g_rows), dWs, dbs
+    return loss, l2, struct, (touched, g_rows), dWs, dbs
 
 
 # --------------------------------------------------------------------------------------------
@@ -527,7 +563,8 @@ class ColorField:
     table : (L * T, F) float32, the stacked level tables (level ``l`` is rows ``l*T .. (l+1)*T``).
     weights, biases : MLP layers, ``weights[i]`` (d_i, d_{i+1}) float32, ``biases[i]`` (d_{i+1},).
     loss_history : (iterations,) float64, the total loss of each iteration's batch.
-    l2_history, dssim_history : (iterations,) float64, its two terms (before weighting).
+    l2_history, structure_history : (iterations,) float64, its two terms (the structure term
+        before ``perceptual_weight``).
     """
 
     config: ColorFieldConfig
@@ -536,7 +573,7 @@ class ColorField:
     biases: tuple[np.ndarray, ...]
     loss_history: np.ndarray = field(default_factory=lambda: np.zeros(0))
     l2_history: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    dssim_history: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    structure_history: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     def query(self, points: np.ndarray, chunk: int | None = None) -> np.ndarray:
         """Colour at surface points: (n, 3) float in the normalized mesh frame -> (n, 3) float32 in [0, 1].
@@ -672,29 +709,39 @@ def fit_color_field(
     views = _Views(xyz, rgb, mask, config)
     params = _init_params(config, rng)
     b1, b2 = _ADAM_BETAS
-    lr = np.float32(config.lr)
-    # Adam moments; the table's are per row, with a per-row step count (sparse Adam)
+    F = config.features
+    # Adam moments of the table rows, and a per-row step count for the bias corrections,
+    # looked up per step count t: lr / (1 - b1^t) and 1 / sqrt(1 - b2^t)
     m_t = np.zeros_like(params.table)
     v_t = np.zeros_like(params.table)
     steps = np.zeros(params.table.shape[0], np.int32)
+    t_all = np.arange(config.iterations + 1, dtype=np.float64)
+    with np.errstate(divide="ignore"):
+        corr1 = (config.lr / (1 - b1 ** t_all)).astype(np.float32)
+        corr2 = (1 / np.sqrt(1 - b2 ** t_all)).astype(np.float32)
     dense = params.weights + params.biases
     m_d = [np.zeros_like(p) for p in dense]
     v_d = [np.zeros_like(p) for p in dense]
     hist = np.zeros((config.iterations, 3))
     for it in range(config.iterations):
         batch = views.sample(config, rng)
-        loss, l2, dssim, (touched, g), dWs, dbs = _loss_and_grads(params, batch, config)
-        hist[it] = loss, l2, dssim
-        # sparse Adam on the table rows with a non-zero gradient
-        steps[touched] += 1
-        t = steps[touched].astype(np.float32)[:, None]
-        m = m_t[touched] * np.float32(b1) + g * np.float32(1 - b1)
-        v = v_t[touched] * np.float32(b2) + g * g * np.float32(1 - b2)
-        m_t[touched] = m
-        v_t[touched] = v
-        m_hat = m / (1 - np.float32(b1) ** t)
-        v_hat = v / (1 - np.float32(b2) ** t)
-        params.table[touched] -= lr * m_hat / (np.sqrt(v_hat) + np.float32(_ADAM_EPS))
+        loss, l2, struct, (touched, g), dWs, dbs = _loss_and_grads(params, batch, config)
+        hist[it] = loss, l2, struct
+        # sparse Adam on the table rows with a non-zero gradient (instant-NGP section 4)
+        t = steps[touched] + 1
+        steps[touched] = t
+        # rows flattened to (u * F,): every operation below runs on contiguous vectors
+        gf = g.reshape(-1)
+        m = _gather(m_t, touched).reshape(-1)
+        v = _gather(v_t, touched).reshape(-1)
+        m *= np.float32(b1)
+        m += np.float32(1 - b1) * gf
+        v *= np.float32(b2)
+        v += np.float32(1 - b2) * (gf * gf)
+        _scatter(m_t, touched, m.reshape(-1, F))
+        _scatter(v_t, touched, v.reshape(-1, F))
+        step = np.repeat(corr1[t], F) * m / (np.sqrt(v) * np.repeat(corr2[t], F) + np.float32(_ADAM_EPS))
+        _scatter(params.table, touched, (_gather(params.table, touched).reshape(-1) - step).reshape(-1, F))
         # dense Adam on the MLP
         bc1 = 1 - b1 ** (it + 1)
         bc2 = 1 - b2 ** (it + 1)
@@ -714,5 +761,5 @@ def fit_color_field(
         biases=tuple(params.biases),
         loss_history=hist[:, 0].copy(),
         l2_history=hist[:, 1].copy(),
-        dssim_history=hist[:, 2].copy(),
+        structure_history=hist[:, 2].copy(),
     )
