@@ -74,14 +74,14 @@ plus a 1024^2 bake inside the 10 s budget of ``bench/bench_colorfield.py``:
 - ``base_resolution=16, finest_resolution=512``: 512 cells across the unit cube is about the
   pixel footprint of a 512x512 view of the whole object; a finer level would memorize pixels.
 - ``log2_table=18``: levels up to N_l = 63 are dense, finer ones hash; every iteration scans the
-  L * T rows once, and doubling T gave no PSNR gain at 100 iterations.
+  L * T rows once, and doubling T gave no PSNR gain at 100 iterations (40.7 against 41.7 dB).
 - ``batch=8192`` pixel slots per iteration: 100 iterations draw about 0.8 M pixels, close to one
   pass over the views; 16384 gains about 2 dB on the known colour (43.9 against 41.7 dB) for
   twice the iteration time, which the 10 s budget does not leave.
 - ``patch=4`` (``ssim_window=8`` applies to ``structure="ssim"`` only, which needs ``patch`` to
   be a multiple of it), ``perceptual_weight=1.0`` for the gradient term.
-- ``hidden=64, layers=1``: one hidden layer of 64 ReLU units as in instant-NGP's small MLPs (two
-  layers converged slower in 100 steps).
+- ``hidden=64, layers=1``: one hidden layer of 64 ReLU units as in instant-NGP's small MLPs
+  (known colour after 100 steps: 41.7 dB; two layers 39.7 dB, 32 units 38.9 dB).
 
 BLAS: the MLP products are thin; they run in row blocks small enough for OpenBLAS to keep them on
 the calling thread (see ``_GEMM_BLOCK``), because its threaded path was 5-20x slower on a
@@ -704,6 +704,12 @@ def fit_color_field(
     callback : called as ``callback(iteration, loss)`` after each Adam step (iteration from 0).
 
     Views may differ in size. Same inputs, config and rng state -> identical parameters.
+
+    Adam (Kingma and Ba 2015; notation: code name -> symbol): ``g`` -> g_t, ``m_t``, ``v_t`` ->
+    first and second moments m, v, ``b1, b2`` -> beta_1, beta_2 = 0.9, 0.99, ``corr1[t]`` ->
+    alpha / (1 - beta_1^t), ``corr2[t]`` -> 1 / sqrt(1 - beta_2^t), ``_ADAM_EPS`` -> epsilon;
+    the step is ``alpha m_hat / (sqrt(v_hat) + epsilon)``. For the table, ``t`` counts the steps
+    of each row, and rows with a zero gradient take none (sparse Adam, instant-NGP section 4).
     """
     _check_views(xyz, rgb, mask)
     views = _Views(xyz, rgb, mask, config)
