@@ -202,3 +202,50 @@ def test_diffusers_source_checks_layout(tmp_path):
 
     with pytest.raises(ModelError, match="no unet/"):
         load_diffusers(tmp_path)
+
+
+def test_diffusers_source_loads_saved_pipeline_parts(tmp_path):
+    """A diffusers-layout folder written by save_pretrained loads back to the same weights, and
+    its tokenizer/ folder gives the bundled tokenizer's ids."""
+    from transformers import CLIPTokenizer
+
+    from texfusion_rt.export.configs import SCHEDULER
+    from texfusion_rt.export.sd2_depth import build_random, load_diffusers
+    from texfusion_rt.export.tokenizer import write_tokenizer
+    from texfusion_rt.models.text import PromptTokenizer
+
+    comp = build_random("sd2-depth", tiny=True, seed=3)
+    comp.unet.save_pretrained(tmp_path / "unet")
+    comp.vae.save_pretrained(tmp_path / "vae")
+    comp.text_encoder.save_pretrained(tmp_path / "text_encoder")
+    (tmp_path / "scheduler").mkdir()
+    (tmp_path / "scheduler" / "scheduler_config.json").write_text(
+        json.dumps(dict(SCHEDULER, _class_name="PNDMScheduler", skip_prk_steps=True)))
+    tok = json.loads((BUNDLED / "tokenizer.json").read_text(encoding="utf-8"))["model"]
+    tdir = tmp_path / "tokenizer"
+    tdir.mkdir()
+    (tdir / "vocab.json").write_text(json.dumps(tok["vocab"]), encoding="utf-8")
+    merges = [m if isinstance(m, str) else " ".join(m) for m in tok["merges"]]
+    (tdir / "merges.txt").write_text("#version: 0.2\n" + "\n".join(merges) + "\n", encoding="utf-8")
+    CLIPTokenizer(str(tdir / "vocab.json"), str(tdir / "merges.txt"), pad_token="!").save_pretrained(tdir)
+
+    loaded = load_diffusers(tmp_path)
+    for a, b in ((comp.unet, loaded.unet), (comp.vae, loaded.vae), (comp.text_encoder, loaded.text_encoder)):
+        sa, sb = a.state_dict(), b.state_dict()
+        assert sa.keys() == sb.keys()
+        assert all(torch.equal(sa[k], sb[k]) for k in sa)
+    assert loaded.scheduler["beta_schedule"] == "scaled_linear" and "_class_name" not in loaded.scheduler
+    text = write_tokenizer(tmp_path / "out", diffusers_tokenizer=loaded.tokenizer_dir)
+    assert (text["bos_id"], text["eos_id"], text["pad_id"]) == (49406, 49407, 0)
+    manifest = json.loads((BUNDLED / "manifest.json").read_text())
+    prompts = ["white bunny!!!", "moai stone statue with green moss on top", ""]
+    ours = PromptTokenizer(tmp_path / "out" / "tokenizer.json", dict(text, hidden_size=16))
+    ref = PromptTokenizer(BUNDLED / "tokenizer.json", manifest["text"])
+    np.testing.assert_array_equal(ours.encode(prompts), ref.encode(prompts))
+
+    (tmp_path / "unet" / "config.json").write_text(
+        json.dumps(dict(json.loads((tmp_path / "unet" / "config.json").read_text()), in_channels=4)))
+    from texfusion_rt.errors import ModelError
+
+    with pytest.raises(ModelError, match="in_channels is 4"):
+        load_diffusers(tmp_path)
