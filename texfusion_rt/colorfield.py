@@ -54,8 +54,8 @@ Training batches
 Each iteration draws ``batch // patch^2`` patches of ``patch x patch`` pixels around random
 foreground pixels (about ``batch`` pixel slots, of which only foreground ones reach the field)
 and takes one Adam step. Patches must be small: with few large patches a batch covers a few
-spots of the object and the fit chases them (measured: 32x32 patches, 29 dB; 8x8, 39 dB; 4x4,
-44 dB; uniformly drawn pixels, 45 dB). Scatter-adds into the tables use ``np.bincount``.
+spots of the object and the fit chases them (measured at batch 16384: 32x32 patches, 29 dB;
+8x8, 39 dB; 4x4, 44 dB; uniformly drawn pixels, 45 dB). Scatter-adds into the tables use ``np.bincount``.
 Hash-table rows whose gradient is exactly zero skip their Adam step (instant-NGP, section 4),
 and each row's bias correction counts its own steps.
 
