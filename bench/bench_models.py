@@ -97,7 +97,7 @@ def bench_real(threads: int) -> None:
     spec = sd2_depth_graphs(1024)["unet"]
     with tempfile.TemporaryDirectory() as td:
         path = Path(td) / "unet.onnx"
-        ex = (torch.randn(2, 5, 8, 8), torch.tensor([999, 500]), torch.randn(2, 77, 1024))
+        ex = (torch.randn(2, 5, 16, 16), torch.tensor([999, 500]), torch.randn(2, 77, 1024))  # lowest level 2x2
         t0 = time.perf_counter()
         files = export_graph(UNetGraph(unet), ex, spec, path)
         t_exp = time.perf_counter() - t0

@@ -190,7 +190,9 @@ def write_folder(comp: Components, out: str | Path, *, fp16: bool = False, opset
     text = write_tokenizer(out, diffusers_tokenizer=comp.tokenizer_dir, clip_vocab=clip_vocab)
     text["hidden_size"] = hidden
 
-    b, h = 2, example_latent
+    # torch.export specialises size-1 dims: the example must leave the lowest UNet level >= 2
+    # pixels (16 for SD2's four levels), else height/width would come out static.
+    b, h = 2, max(example_latent, 2 ** len(unet.config.block_out_channels))
     g = torch.Generator().manual_seed(0)
     examples = {
         "text_encoder": (TextEncoderGraph(te), (torch.randint(0, 49408, (b, 77), generator=g),)),
