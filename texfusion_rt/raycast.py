@@ -19,7 +19,8 @@ hit point ``(1 - u - v) p0 + u p1 + v p2``.
   rendered object on an empty background would). Supersampling is adaptive: inverse depth is
   linear in screen space on a plane, so a pixel that one plane covers has its exact pixel mean at
   the center; only pixels at silhouettes and depth discontinuities (a 4-neighbour differs in hit,
-  or the second difference of inverse depth is large) are resampled with ``ss x ss`` stratified rays and averaged.
+  or the second difference of inverse depth is large) get 2 (or 4, rotated grid) extra
+  sub-pixel rays, averaged with their center sample.
 """
 
 from __future__ import annotations
@@ -76,7 +77,8 @@ class EmbreeBackend:
                 tri = np.take(self._tri, face[k], axis=0)
                 p0, e1, e2 = tri[:, 0:3], tri[:, 3:6], tri[:, 6:9]
                 dk = d64[k]
-                ok = np.broadcast_to(np.asarray(origins, np.float64), d64.shape)[k]
+                org = np.asarray(origins, np.float64)
+                ok = org if org.ndim == 1 else np.broadcast_to(org, d64.shape)[k]
                 pvec = _cross(dk, e2)
                 det = _dot(pvec, e1)
                 good = np.abs(det) > 1e-300
@@ -151,7 +153,8 @@ class NumpyBackend:
 
 @dataclass(frozen=True)
 class DepthOptions:
-    """SD2-depth map settings: ``supersample`` rays per side at edge pixels, ``gap`` between the
+    """SD2-depth map settings: ``supersample`` extra rays per edge pixel (0, 2 or 4), averaged
+    with the pixel center's sample, ``gap`` between the
     farthest surface and the background (normalized units), ``edge_jump`` second difference of inverse
     depth, relative to the view's inverse-depth range, that marks a depth discontinuity."""
 
@@ -316,9 +319,9 @@ class RayCaster:
         edge |= hit2 & (d2 > thr)
         ss = int(opt.supersample)
         sub = None
-        if ss > 1 and edge.any():
+        if ss > 0 and edge.any():
             rows, cols = np.nonzero(edge)
-            off = _stratified_offsets(ss)  # (s, 2) (dp, dq)
+            off = _extra_offsets(ss)  # (s, 2) (dp, dq)
             right, up, fwd = camera.basis()
             tanh = camera.tan_half_fov
             x = (2.0 * (cols[:, None] + 0.5 + off[None, :, 0]) / w - 1.0) * tanh
@@ -341,7 +344,7 @@ class RayCaster:
         out = norm(disp, hit2)
         if sub is not None:
             rows, cols, hs, ds = sub
-            out[rows, cols] = norm(ds, hs).mean(axis=1)
+            out[rows, cols] = (out[rows, cols] + norm(ds, hs).sum(axis=1)) / (1.0 + ds.shape[1])
         return out.astype(np.float32)
 
     def surface_points(self, camera: Camera, resolution: int | tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
@@ -383,11 +386,19 @@ class RayCaster:
         return out
 
 
+_EXTRA_SAMPLES = {
+    # extra sub-pixel offsets (dp, dq) of an edge pixel; the pixel center is always sample 0
+    2: ((-0.25, -0.25), (0.25, 0.25)),
+    4: ((-0.125, -0.375), (0.375, -0.125), (0.125, 0.375), (-0.375, 0.125)),  # rotated grid
+}
+
+
 @lru_cache(maxsize=8)
-def _stratified_offsets(ss: int) -> np.ndarray:
-    """(ss * ss, 2) sub-pixel offsets (dp, dq) of an ss x ss stratified grid around the center."""
-    g = (np.arange(ss) + 0.5) / ss - 0.5
-    off = np.stack(np.meshgrid(g, g, indexing="xy"), -1).reshape(-1, 2)
+def _extra_offsets(n: int) -> np.ndarray:
+    """(n, 2) extra sub-pixel offsets (dp, dq) for depth supersampling (2 or 4 of them)."""
+    if n not in _EXTRA_SAMPLES:
+        raise ValueError(f"depth supersample {n} must be one of {sorted(_EXTRA_SAMPLES)} (or 0 for none)")
+    off = np.array(_EXTRA_SAMPLES[n], np.float64)
     off.setflags(write=False)
     return off
 
