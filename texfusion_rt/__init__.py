@@ -10,7 +10,28 @@ __version__ = "0.1.0"
 
 from .errors import ConfigError, MeshError, ModelError, OutputError, TexFusionError
 
+_LAZY = {
+    "texture_mesh": ("texfusion_rt.pipeline", "texture_mesh"),
+    "TexturedAsset": ("texfusion_rt.pipeline", "TexturedAsset"),
+    "load_mesh": ("texfusion_rt.mesh", "load_mesh"),
+    "load_model": ("texfusion_rt.models", "load_model"),
+    "load_config": ("texfusion_rt.config", "load_config"),
+    "TextureConfig": ("texfusion_rt.config", "TextureConfig"),
+}
+
+
+def __getattr__(name: str):
+    """The public API, imported on first use: ``texfusion_rt.texture_mesh(...)``."""
+    if name in _LAZY:
+        import importlib
+
+        module, attr = _LAZY[name]
+        return getattr(importlib.import_module(module), attr)
+    raise AttributeError(f"module 'texfusion_rt' has no attribute {name!r}")
+
+
 __all__ = [
+    *_LAZY,
     "__version__",
     "TexFusionError",
     "MeshError",

@@ -51,8 +51,6 @@ class TexturedAsset:
         """Write ``OUT.glb``, ``OUT.obj`` (+ ``.mtl`` and texture), ``OUT.views.png``,
         ``OUT.preview.png`` and ``OUT.json`` for ``path`` = ``OUT`` (a ``.glb``/``.obj`` suffix is
         dropped). Each file is written to a temporary name and renamed."""
-        from . import outputs
-
         cfg = config or TextureConfig()
         stem = Path(path)
         if stem.suffix.lower() in (".glb", ".obj", ".json"):
@@ -64,6 +62,23 @@ class TexturedAsset:
             raise OutputError(f"cannot write {stem}: folder {folder} is not writable")
         t0 = time.perf_counter()
         written: list[Path] = []
+        try:
+            self._write_all(stem, cfg, written, t0)
+        except BaseException:
+            # Ctrl-C or an error part-way: every file is whole (atomic writes), but a half set of
+            # outputs is not a result either, so remove what this call wrote
+            for p in written:
+                try:
+                    p.unlink()
+                except OSError:
+                    pass
+            raise
+        return written
+
+    def _write_all(self, stem: Path, cfg: TextureConfig, written: list[Path], t0: float) -> None:
+        """Write every output of :meth:`save`, appending each finished path to ``written``."""
+        from . import outputs
+
         m = self.mesh
         fmt = cfg.output.texture_format
         ext, bits = {"png": (".png", 8), "png16": (".png", 16), "exr": (".exr", 32)}[fmt]
@@ -74,7 +89,7 @@ class TexturedAsset:
                 stem.with_name(stem.name + ".obj"), m.vertices, m.faces, m.uv, self.texture,
                 texture_name=stem.name + ext, bits=bits,
             ))
-        elif fmt:
+        else:
             written.append(outputs.write_texture(stem.with_name(stem.name + ext), self.texture, bits=bits))
         if cfg.output.views and len(self.views):
             written.append(outputs.write_views_grid(stem.with_name(stem.name + ".views.png"), list(self.views)))
@@ -87,7 +102,6 @@ class TexturedAsset:
         self.report.setdefault("timings_s", {})["write"] = round(time.perf_counter() - t0, 3)
         self.report["outputs"] = [p.name for p in written] + [stem.name + ".json"]
         written.append(outputs.write_json(stem.with_name(stem.name + ".json"), self.report))
-        return written
 
 
 class _Timer:
