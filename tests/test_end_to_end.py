@@ -143,3 +143,19 @@ def test_cli_bad_inputs_exit_2_and_leave_nothing(tmp_path, case):
     lines = [ln for ln in r.stderr.splitlines() if ln.startswith("texfusion-rt: error")]
     assert len(lines) == 1 and "Traceback" not in r.stderr
     assert list(out_dir.iterdir()) == []
+
+
+def test_interrupted_save_leaves_no_outputs(tmp_path, model, prepared, monkeypatch):
+    import texfusion_rt
+    import texfusion_rt.preview as preview
+
+    cfg = _fast_config()
+    asset = texfusion_rt.texture_mesh(prepared("fuze.obj"), "a cup", model=model, config=cfg, seed=0)
+
+    def interrupt(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(preview, "render_turntable", interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        asset.save(tmp_path / "cup", cfg)
+    assert list(tmp_path.iterdir()) == []  # GLB and OBJ were written first, then removed
