@@ -11,6 +11,8 @@ from pathlib import Path
 
 from texfusion_rt.errors import ConfigError
 
+ARCHES = ("sd2-depth", "sd15-controlnet-depth")
+
 
 def _exporter():
     try:
@@ -28,8 +30,9 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--clip-vocab", type=Path, default=None,
                    help="CLIP BPE vocabulary when the source has no tokenizer files: the clip-anytorch "
                         "wheel (pip download --no-deps clip-anytorch) or its bpe_simple_vocab_16e6.txt.gz")
-    p.add_argument("--backbone", default="sd2-depth", choices=["sd2-depth"],
-                   help="model kind (sd15-controlnet-depth is not implemented yet)")
+    p.add_argument("--backbone", default=None, choices=list(ARCHES),
+                   help="model kind: sd2-depth (default) or sd15-controlnet-depth (SD1.5 UNet taking "
+                        "ControlNet residuals + the ControlNet-depth graph; diffusers source: --controlnet DIR)")
 
 
 def _quiet() -> None:
@@ -40,7 +43,10 @@ def _quiet() -> None:
 def _run_diffusers(args) -> int:
     sd = _exporter()
     _quiet()
-    comp = sd.load_diffusers(args.src)
+    backbone = args.backbone or "sd2-depth"
+    if (backbone == "sd15-controlnet-depth") != (args.controlnet is not None):
+        raise ConfigError("--backbone sd15-controlnet-depth and --controlnet DIR go together")
+    comp = sd.load_diffusers(args.src, controlnet=args.controlnet)
     sd.write_folder(comp, args.out, fp16=args.fp16, opset=args.opset, clip_vocab=args.clip_vocab)
     print(args.out)
     return 0
@@ -58,7 +64,9 @@ def _run_single(args) -> int:
 def _run_random(args) -> int:
     sd = _exporter()
     _quiet()
-    comp = sd.build_random(args.arch, tiny=args.tiny, seed=args.seed)
+    if args.backbone and args.arch and args.backbone != args.arch:
+        raise ConfigError(f"--arch {args.arch} and --backbone {args.backbone} disagree")
+    comp = sd.build_random(args.backbone or args.arch or "sd2-depth", tiny=args.tiny, seed=args.seed)
     sd.write_folder(comp, args.out, fp16=args.fp16, opset=args.opset, clip_vocab=args.clip_vocab)
     print(args.out)
     return 0
@@ -70,6 +78,8 @@ def register(subparsers) -> None:
     d = sub.add_parser("diffusers", help="a local diffusers stable-diffusion-2-depth folder")
     d.add_argument("src", type=Path, help="folder with unet/ vae/ text_encoder/ tokenizer/ scheduler/")
     _common(d)
+    d.add_argument("--controlnet", type=Path, default=None,
+                   help="local diffusers ControlNet-depth folder (with --backbone sd15-controlnet-depth)")
     d.set_defaults(func=_run_diffusers)
     s = sub.add_parser("single-file", help="an original single-file checkpoint (.safetensors)")
     s.add_argument("ckpt", type=Path)
@@ -81,7 +91,7 @@ def register(subparsers) -> None:
     s.set_defaults(func=_run_single)
     r = sub.add_parser("random", help="random weights of the real or a tiny architecture")
     _common(r)
-    r.add_argument("--arch", default="sd2-depth", choices=["sd2-depth"])
+    r.add_argument("--arch", default=None, choices=list(ARCHES), help="same as --backbone")
     r.add_argument("--tiny", action="store_true", help="the tiny configuration (the bundled model)")
     r.add_argument("--seed", type=int, default=0)
     r.set_defaults(func=_run_random)

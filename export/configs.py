@@ -129,10 +129,61 @@ TINY = {
 }
 
 
+# Stable Diffusion 1.5 + ControlNet depth (lllyasviel/sd-controlnet-depth), the paper's section
+# 4.3 backbone: a 4-channel UNet that adds the ControlNet's residuals, and the ControlNet, which
+# reads the depth image at full image resolution.
+_SD15_UNET = {
+    "sample_size": 64,
+    "in_channels": 4,
+    "out_channels": 4,
+    "down_block_types": ["CrossAttnDownBlock2D", "CrossAttnDownBlock2D", "CrossAttnDownBlock2D",
+                         "DownBlock2D"],
+    "up_block_types": ["UpBlock2D", "CrossAttnUpBlock2D", "CrossAttnUpBlock2D", "CrossAttnUpBlock2D"],
+    "block_out_channels": [320, 640, 1280, 1280],
+    "layers_per_block": 2,
+    "attention_head_dim": 8,
+    "cross_attention_dim": 768,
+    "use_linear_projection": False,
+    "norm_num_groups": 32,
+    "norm_eps": 1e-5,
+    "flip_sin_to_cos": True,
+    "freq_shift": 0,
+    "act_fn": "silu",
+}
+_CONTROLNET_KEYS = ("in_channels", "down_block_types", "block_out_channels", "layers_per_block",
+                    "attention_head_dim", "cross_attention_dim", "use_linear_projection",
+                    "norm_num_groups", "norm_eps", "flip_sin_to_cos", "freq_shift", "act_fn")
+
+SD15_REAL = {
+    "unet": _SD15_UNET,
+    "controlnet": dict({k: _SD15_UNET[k] for k in _CONTROLNET_KEYS},
+                       conditioning_embedding_out_channels=[16, 32, 96, 256]),
+    "vae": REAL["vae"],
+    "text_encoder": dict(REAL["text_encoder"], hidden_size=768, intermediate_size=3072,
+                         num_hidden_layers=12, num_attention_heads=12, hidden_act="quick_gelu",
+                         projection_dim=768),
+    "scheduler": SCHEDULER,
+    "pad_token": "<|endoftext|>",  # CLIP ViT-L's tokenizer pads with the end token (49407)
+}
+_SD15_TINY_UNET = dict(TINY["unet"], in_channels=4, use_linear_projection=False)
+SD15_TINY = {
+    "unet": _SD15_TINY_UNET,
+    "controlnet": dict({k: _SD15_TINY_UNET[k] for k in _CONTROLNET_KEYS},
+                       conditioning_embedding_out_channels=[4, 8, 8, 16]),
+    "vae": TINY["vae"],
+    "text_encoder": TINY["text_encoder"],
+    "scheduler": SCHEDULER,
+    "pad_token": "<|endoftext|>",
+}
+
+ARCHES = ("sd2-depth", "sd15-controlnet-depth")
+
+
 def architecture(arch: str, tiny: bool) -> dict:
-    """A deep copy of the config for ``arch`` (only ``"sd2-depth"`` so far)."""
-    if arch != "sd2-depth":
+    """A deep copy of the config for ``arch`` (``"sd2-depth"`` or ``"sd15-controlnet-depth"``)."""
+    table = {"sd2-depth": (REAL, TINY), "sd15-controlnet-depth": (SD15_REAL, SD15_TINY)}
+    if arch not in table:
         from texfusion_rt.errors import ConfigError
 
-        raise ConfigError(f"--arch {arch!r} is not supported (known: sd2-depth)")
-    return copy.deepcopy(TINY if tiny else REAL)
+        raise ConfigError(f"--arch {arch!r} is not supported (known: {', '.join(ARCHES)})")
+    return copy.deepcopy(table[arch][1 if tiny else 0])

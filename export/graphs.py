@@ -77,13 +77,46 @@ class VaeDecoderGraph(torch.nn.Module):
         return self.vae.decode(latent, return_dict=False)[0]
 
 
-def _dynamic_shapes(spec: GraphSpec, arg_names: list[str]) -> dict:
-    """torch.export dynamic shapes from the descriptor's named axes (string dims)."""
-    out = {}
-    for arg, t in zip(arg_names, spec.inputs):
-        axes = {i: d for i, d in enumerate(t.shape) if isinstance(d, str)}
-        out[arg] = axes or None
-    return out
+class ControlNetGraph(torch.nn.Module):
+    """sample (B, 4, h, w), timestep (B,), encoder_hidden_states (B, 77, D), controlnet_cond
+    (B, 3, 8h, 8w) -> the ControlNet's down residuals and mid residual at conditioning scale 1."""
+
+    def __init__(self, controlnet: torch.nn.Module):
+        super().__init__()
+        self.controlnet = controlnet
+
+    def forward(self, sample, timestep, encoder_hidden_states, controlnet_cond):
+        down, mid = self.controlnet(sample, timestep, encoder_hidden_states=encoder_hidden_states,
+                                    controlnet_cond=controlnet_cond, conditioning_scale=1.0,
+                                    return_dict=False)
+        return (*down, mid)
+
+
+class UNetResidualGraph(torch.nn.Module):
+    """The SD1.5 UNet with ControlNet residuals added: sample (B, 4, h, w), timestep (B,),
+    encoder_hidden_states (B, 77, D), then the down residuals and the mid residual (the order of
+    :func:`texfusion_rt.models.graphs.controlnet_residuals`) -> noise_pred (B, 4, h, w)."""
+
+    def __init__(self, unet: torch.nn.Module):
+        super().__init__()
+        self.unet = unet
+
+    def forward(self, sample, timestep, encoder_hidden_states, *residuals):
+        return self.unet(sample, timestep, encoder_hidden_states=encoder_hidden_states,
+                         down_block_additional_residuals=residuals[:-1],
+                         mid_block_additional_residual=residuals[-1], return_dict=False)[0]
+
+
+def _dynamic_shapes(spec: GraphSpec) -> tuple:
+    """torch.export dynamic shapes, positional, from the descriptor's named axes (string dims).
+    Derived axes (``"height/2"``) are left to the tracer (``Dim.AUTO``): they equal the UNet's
+    inner sizes, which torch.export works out itself."""
+    out = []
+    for t in spec.inputs:
+        axes = {i: (torch.export.Dim.AUTO if "/" in d else d) for i, d in enumerate(t.shape)
+                if isinstance(d, str)}
+        out.append(axes or None)
+    return tuple(out)
 
 
 def _strip_metadata(path: Path) -> None:
@@ -116,15 +149,23 @@ def _strip_metadata(path: Path) -> None:
     onnx.save(model, str(path))
 
 
+def _nest_varargs(module: torch.nn.Module, shapes: tuple) -> tuple:
+    """torch.export sees ``forward(a, b, *rest)`` as ``(a, b, rest)``: nest the trailing shapes."""
+    import inspect
+
+    params = list(inspect.signature(module.forward).parameters.values())
+    if not params or params[-1].kind is not inspect.Parameter.VAR_POSITIONAL:
+        return shapes
+    n = len(params) - 1
+    return tuple(shapes[:n]) + (tuple(shapes[n:]),)
+
+
 def export_graph(module: torch.nn.Module, example: tuple, spec: GraphSpec, path: Path,
                  opset: int = MIN_OPSET) -> list[Path]:
     """Export ``module`` called on ``example`` to ``path`` with ``spec``'s names and dynamic
     axes. Returns the files written (the graph, plus ``<name>.data`` when weights exceed 2 GB)."""
     if opset < MIN_OPSET:
         raise ConfigError(f"--opset {opset}: need >= {MIN_OPSET} (opset 17 gives a UNet ORT rejects)")
-    import inspect
-
-    arg_names = list(inspect.signature(module.forward).parameters)
     n_bytes = sum(p.numel() * p.element_size() for p in module.parameters())
     external = n_bytes > EXTERNAL_DATA_BYTES
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -136,7 +177,7 @@ def export_graph(module: torch.nn.Module, example: tuple, spec: GraphSpec, path:
             opset_version=opset,
             input_names=[t.name for t in spec.inputs],
             output_names=[t.name for t in spec.outputs],
-            dynamic_shapes=_dynamic_shapes(spec, arg_names),
+            dynamic_shapes=_nest_varargs(module, _dynamic_shapes(spec)),
             external_data=external,
             verbose=False,
             report=False,

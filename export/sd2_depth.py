@@ -23,12 +23,12 @@ from pathlib import Path
 import torch
 
 from texfusion_rt.errors import ModelError
-from texfusion_rt.models.graphs import sd2_depth_graphs
+from texfusion_rt.models.graphs import sd15_controlnet_graphs, sd2_depth_graphs
 from texfusion_rt.models.manifest import FORMAT_NAME, FORMAT_VERSION, MANIFEST_NAME, sha256_file
 
 from . import configs
-from .graphs import (MIN_OPSET, TextEncoderGraph, UNetGraph, VaeDecoderGraph, VaeEncoderGraph,
-                     export_graph)
+from .graphs import (MIN_OPSET, ControlNetGraph, TextEncoderGraph, UNetGraph, UNetResidualGraph,
+                     VaeDecoderGraph, VaeEncoderGraph, export_graph)
 from .tokenizer import write_tokenizer
 
 log = logging.getLogger(__name__)
@@ -51,6 +51,8 @@ class Components:
     source: dict
     tokenizer_dir: Path | None = None  # diffusers tokenizer/ folder, when the source has one
     extra: dict = field(default_factory=dict)
+    controlnet: torch.nn.Module | None = None  # set for the sd15-controlnet-depth backbone
+    pad_token: str = "!"  # pad token when the tokenizer is built from the CLIP BPE list
 
 
 def build_random(arch: str = "sd2-depth", tiny: bool = False, seed: int = 0) -> Components:
@@ -63,18 +65,36 @@ def build_random(arch: str = "sd2-depth", tiny: bool = False, seed: int = 0) -> 
     from transformers import CLIPTextConfig, CLIPTextModel
 
     cfg = configs.architecture(arch, tiny)
-    mods = []
-    for k, make in enumerate((
+    makers = [
         lambda: CLIPTextModel(CLIPTextConfig(**cfg["text_encoder"])),
         lambda: UNet2DConditionModel(**cfg["unet"]),
         lambda: AutoencoderKL(**cfg["vae"]),
-    )):
+    ]
+    if "controlnet" in cfg:
+        from diffusers import ControlNetModel
+
+        def make_controlnet():
+            # A ControlNet starts with zero convolutions (its outputs and the conditioning
+            # embedding's last conv are zero): random weights would then have no depth effect at
+            # all. Random exports re-draw them with torch's default conv init.
+            cn = ControlNetModel(**cfg["controlnet"])
+            for conv in [*cn.controlnet_down_blocks, cn.controlnet_mid_block,
+                         cn.controlnet_cond_embedding.conv_out]:
+                conv.reset_parameters()
+            return cn
+
+        makers.append(make_controlnet)
+    mods = []
+    for k, make in enumerate(makers):
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed + k)
             mods.append(make().eval())
-    te, unet, vae = mods
-    return Components(te, unet, vae, dict(cfg["scheduler"]),
+    comp = Components(mods[0], mods[1], mods[2], dict(cfg["scheduler"]),
                       {"kind": "random", "arch": arch, "tiny": tiny, "seed": seed})
+    if "controlnet" in cfg:
+        comp.controlnet = mods[3]
+        comp.pad_token = cfg["pad_token"]
+    return comp
 
 
 def _read_json(path: Path) -> dict:
@@ -84,8 +104,10 @@ def _read_json(path: Path) -> dict:
         raise ModelError(f"{path}: cannot read JSON ({exc})") from None
 
 
-def load_diffusers(src: str | Path) -> Components:
-    """Load a local diffusers-layout SD2-depth folder. Raises ModelError naming what is missing."""
+def load_diffusers(src: str | Path, controlnet: str | Path | None = None) -> Components:
+    """Load a local diffusers-layout SD2-depth folder, or with ``controlnet`` (a local diffusers
+    ControlNet folder) an SD1.5 folder for the ``sd15-controlnet-depth`` backbone. Raises
+    ModelError naming what is missing."""
     from diffusers import AutoencoderKL, UNet2DConditionModel
     from transformers import CLIPTextModel
 
@@ -94,7 +116,11 @@ def load_diffusers(src: str | Path) -> Components:
         if not (src / sub).is_dir():
             raise ModelError(f"{src}: not a diffusers stable-diffusion-2-depth folder (no {sub}/)")
     ucfg = _read_json(src / "unet" / "config.json")
-    if ucfg.get("in_channels") != 5:
+    want = 5 if controlnet is None else 4
+    if ucfg.get("in_channels") != want and controlnet is not None:
+        raise ModelError(f"{src / 'unet' / 'config.json'}: in_channels is {ucfg.get('in_channels')}, "
+                         "a ControlNet backbone UNet has 4")
+    if ucfg.get("in_channels") != want:
         raise ModelError(f"{src / 'unet' / 'config.json'}: in_channels is {ucfg.get('in_channels')}, "
                          "a depth UNet has 5 (4 latent + depth)")
     kw = {"local_files_only": True}
@@ -103,8 +129,17 @@ def load_diffusers(src: str | Path) -> Components:
     te = CLIPTextModel.from_pretrained(src, subfolder="text_encoder", **kw).eval()
     sched = _read_json(src / "scheduler" / "scheduler_config.json")
     sched = {k: v for k, v in sched.items() if not k.startswith("_")}
-    return Components(te.float(), unet.float(), vae.float(), sched,
+    comp = Components(te.float(), unet.float(), vae.float(), sched,
                       {"kind": "diffusers", "path": src.name}, tokenizer_dir=src / "tokenizer")
+    if controlnet is not None:
+        from diffusers import ControlNetModel
+
+        controlnet = Path(controlnet)
+        if not (controlnet / "config.json").is_file():
+            raise ModelError(f"{controlnet}: not a diffusers ControlNet folder (no config.json)")
+        comp.controlnet = ControlNetModel.from_pretrained(controlnet, **kw).eval().float()
+        comp.source["controlnet"] = controlnet.name
+    return comp
 
 
 def load_single_file(ckpt: str | Path, config_dir: str | Path, allow_pickle: bool = False) -> Components:
@@ -178,29 +213,52 @@ def write_folder(comp: Components, out: str | Path, *, fp16: bool = False, opset
     out.mkdir(parents=True, exist_ok=True)
     dtype = torch.float16 if fp16 else torch.float32
     te, unet, vae = ((m.to(dtype) if fp16 else m).eval() for m in (comp.text_encoder, comp.unet, comp.vae))
+    cnet = comp.controlnet
+    if cnet is not None:
+        cnet = (cnet.to(dtype) if fp16 else cnet).eval()
     hidden = int(te.config.hidden_size)
     if int(unet.config.cross_attention_dim) != hidden:
         raise ModelError(f"UNet cross_attention_dim {unet.config.cross_attention_dim} != text "
                          f"encoder hidden_size {hidden}")
     n_latent = int(vae.config.latent_channels)
     scale = 2 ** (len(vae.config.block_out_channels) - 1)
-    specs = sd2_depth_graphs(hidden, latent_channels=n_latent,
-                             float_dtype="float16" if fp16 else "float32")
+    fdt = "float16" if fp16 else "float32"
+    if cnet is None:
+        backbone = "sd2-depth"
+        specs = sd2_depth_graphs(hidden, latent_channels=n_latent, float_dtype=fdt)
+    else:
+        backbone = "sd15-controlnet-depth"
+        specs = sd15_controlnet_graphs(hidden, list(unet.config.block_out_channels),
+                                       int(unet.config.layers_per_block), latent_channels=n_latent,
+                                       float_dtype=fdt)
 
-    text = write_tokenizer(out, diffusers_tokenizer=comp.tokenizer_dir, clip_vocab=clip_vocab)
+    text = write_tokenizer(out, diffusers_tokenizer=comp.tokenizer_dir, clip_vocab=clip_vocab,
+                           pad_token=comp.pad_token)
     text["hidden_size"] = hidden
 
     # torch.export specialises size-1 dims: the example must leave the lowest UNet level >= 2
     # pixels (16 for SD2's four levels), else height/width would come out static.
     b, h = 2, max(example_latent, 2 ** len(unet.config.block_out_channels))
     g = torch.Generator().manual_seed(0)
+    if cnet is None:
+        unet_example = (UNetGraph(unet), (torch.randn(b, n_latent + 1, h, h, generator=g).to(dtype),
+                                          torch.tensor([999, 500]),
+                                          torch.randn(b, 77, hidden, generator=g).to(dtype)))
+    else:
+        head = (torch.randn(b, n_latent, h, h, generator=g).to(dtype), torch.tensor([999, 500]),
+                torch.randn(b, 77, hidden, generator=g).to(dtype))
+        cond = torch.rand(b, 3, h * scale, h * scale, generator=g).to(dtype)
+        with torch.no_grad():
+            residuals = ControlNetGraph(cnet)(*head, cond)
+        unet_example = (UNetResidualGraph(unet), head + tuple(residuals))
     examples = {
         "text_encoder": (TextEncoderGraph(te), (torch.randint(0, 49408, (b, 77), generator=g),)),
-        "unet": (UNetGraph(unet), (torch.randn(b, n_latent + 1, h, h, generator=g).to(dtype),
-                                   torch.tensor([999, 500]), torch.randn(b, 77, hidden, generator=g).to(dtype))),
+        "unet": unet_example,
         "vae_encoder": (VaeEncoderGraph(vae), (torch.randn(b, 3, h * scale, h * scale, generator=g).to(dtype),)),
         "vae_decoder": (VaeDecoderGraph(vae), (torch.randn(b, n_latent, h, h, generator=g).to(dtype),)),
     }
+    if cnet is not None:
+        examples["controlnet"] = (ControlNetGraph(cnet), head + (cond,))
     graphs = {}
     for role, (module, example) in examples.items():
         spec = specs[role]
@@ -215,7 +273,7 @@ def write_folder(comp: Components, out: str | Path, *, fp16: bool = False, opset
     manifest = {
         "format": FORMAT_NAME,
         "format_version": FORMAT_VERSION,
-        "backbone": "sd2-depth",
+        "backbone": backbone,
         "precision": "fp16" if fp16 else "fp32",
         "latent_channels": n_latent,
         "vae_scale_factor": scale,
@@ -223,9 +281,15 @@ def write_folder(comp: Components, out: str | Path, *, fp16: bool = False, opset
         "prediction_type": sched.get("prediction_type", "epsilon"),
         "scheduler": sched,
         "text": text,
-        "depth": {"channels": 1, "position": "last", "range": [-1.0, 1.0],
-                  "near": "high", "background": -1.0,
-                  "unconditional_value": UNCONDITIONAL_DEPTH},
+        "depth": ({"channels": 1, "position": "last", "range": [-1.0, 1.0],
+                   "near": "high", "background": -1.0,
+                   "unconditional_value": UNCONDITIONAL_DEPTH} if cnet is None else
+                  # ControlNet: depth as the controlnet_cond image, [-1, 1] -> [0, 1] in numpy;
+                  # its "no depth" branch gets zero residuals (diffusers' guess mode), so the
+                  # fill value below is only used if a caller asks for a depth-free cond image.
+                  {"channels": 1, "position": "controlnet", "range": [-1.0, 1.0],
+                   "near": "high", "background": -1.0, "unconditional_value": UNCONDITIONAL_DEPTH,
+                   "conditioning_scale": 1.0}),
         "graphs": graphs,
         "files": files,
         "exporter": {"name": "texfusion-rt export", "opset": opset, "dynamo": True,

@@ -249,3 +249,38 @@ def test_diffusers_source_loads_saved_pipeline_parts(tmp_path):
 
     with pytest.raises(ModelError, match="in_channels is 4"):
         load_diffusers(tmp_path)
+
+
+def test_bundled_controlnet_graphs_match_torch_from_seed():
+    """ControlNet backbone (paper 4.3): the ControlNet graph and the residual-taking UNet against
+    torch, chained (the UNet gets the torch ControlNet's residuals)."""
+    from texfusion_rt.export.graphs import ControlNetGraph, UNetResidualGraph
+    from texfusion_rt.export.sd2_depth import build_random
+
+    folder = BUNDLED.parent / "tiny-sd15-controlnet-depth"
+    src = json.loads((folder / "manifest.json").read_text())["exporter"]["source"]
+    assert src["arch"] == "sd15-controlnet-depth"
+    comp = build_random(src["arch"], tiny=True, seed=src["seed"])
+    model = load_model(folder, provider="cpu", threads=2)
+    cnet, unet = ControlNetGraph(comp.controlnet), UNetResidualGraph(comp.unet)
+    names = model.graphs["controlnet"].outputs
+    with torch.no_grad():
+        for b in BATCHES:
+            for s in LATENTS:
+                x = _inputs(b, s, model.hidden_size)
+                sample = x["sample"][:, :4].contiguous()
+                cond = (x["image"] + 1) / 2
+                res = cnet(sample, x["timestep"], x["context"], cond)
+                got = model.graphs["controlnet"].run({"sample": sample.numpy(), "timestep": x["timestep"].numpy(),
+                                                      "encoder_hidden_states": x["context"].numpy(),
+                                                      "controlnet_cond": cond.numpy()})
+                assert len(got) == len(res) == len(names)
+                for r, g in zip(res, got):
+                    assert np.abs(r.numpy() - g).max() <= TOL
+                assert max(float(r.abs().max()) for r in res) > 1e-3  # the control is not all zero
+                ref = unet(sample, x["timestep"], x["context"], *res)
+                feeds = {"sample": sample.numpy(), "timestep": x["timestep"].numpy(),
+                         "encoder_hidden_states": x["context"].numpy()}
+                feeds.update({n: r.numpy() for n, r in zip(names, res)})
+                (out,) = model.graphs["unet"].run(feeds)
+                assert np.abs(ref.numpy() - out).max() <= TOL, (b, s)

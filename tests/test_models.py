@@ -322,3 +322,59 @@ def test_cli_model_verify(folder_copy):
 def test_cli_doctor():
     r = _cli("doctor")
     assert r.returncode == 0 and "CPUExecutionProvider" in r.stdout and "onnxruntime" in r.stdout
+
+
+# ---- ControlNet backbone (paper section 4.3) ---------------------------------------------------
+
+CONTROLNET = REPO / "models" / "tiny-sd15-controlnet-depth"
+
+
+@pytest.fixture(scope="module")
+def cnet_model():
+    return load_model(CONTROLNET, provider="cpu", threads=2)
+
+
+def test_controlnet_model_facts(cnet_model):
+    assert cnet_model.manifest.backbone == "sd15-controlnet-depth"
+    assert set(cnet_model.graphs) == {"text_encoder", "unet", "controlnet", "vae_encoder", "vae_decoder"}
+    assert cnet_model.manifest.text["pad_id"] == 49407  # SD1.5's CLIP pads with the end token
+    ids = cnet_model.tokenizer.encode(["a cat"])[0]
+    assert ids[:4].tolist() == [49406, 320, 2368, 49407] and (ids[4:] == 49407).all()
+
+
+def _cnet_eps(model, x, depth, ctx, t, with_control):
+    v, _, h, w = x.shape
+    s = model.vae_scale_factor
+    img = np.repeat(np.repeat(np.clip((depth + 1) / 2, 0, 1), s, 2), s, 3)
+    img = np.broadcast_to(img, (v, 3, h * s, w * s)).astype(np.float32)
+    feeds = {"sample": x, "timestep": np.full(v, t, np.int64), "encoder_hidden_states": ctx}
+    res = model.graphs["controlnet"].run(dict(feeds, controlnet_cond=img))
+    for name, r in zip(model.graphs["controlnet"].outputs, res):
+        feeds[name] = r if with_control else np.zeros_like(r)
+    return model.graphs["unet"].run(feeds)[0]
+
+
+@pytest.mark.parametrize("mode", ["normal", "guess"])
+def test_controlnet_modes_match_branchwise_formula(cnet_model, mode):
+    m = cnet_model
+    x, depth = _inputs(v=2, h=8, w=8, seed=4)
+    prompts = ["white fox", "white fox, side view"]
+    den = m.make_denoiser(mode, w_joint=5.0)
+    eps = den(x, 640, depth, prompts)
+    assert den.unet_calls == 1 and den.controlnet_calls == 1
+    cond = m.encode_text(prompts)
+    unc = np.repeat(m.encode_text([""]), 2, axis=0)
+    e_c = _cnet_eps(m, x, depth, cond, 640, True)
+    e_u = _cnet_eps(m, x, depth, unc, 640, mode == "normal")  # guess: no control in uncond
+    np.testing.assert_allclose(eps, (1 - 5.0) * e_u + 5.0 * e_c, atol=2e-4, rtol=1e-4)
+
+
+def test_controlnet_depth_matters_and_image_resolution_depth(cnet_model):
+    m = cnet_model
+    x, depth = _inputs(v=1, h=8, w=8, seed=5)
+    den = m.make_denoiser("normal", w_joint=1.0)
+    a = den(x, 500, depth, ["a vase"])
+    b = den(x, 500, -depth, ["a vase"])
+    assert np.abs(a - b).max() > 1e-5
+    assert not np.allclose(m.make_denoiser("guess")(x, 500, depth, ["a vase"]),
+                           m.make_denoiser("normal")(x, 500, depth, ["a vase"]))

@@ -51,13 +51,17 @@ SCRIPT = textwrap.dedent(r'''
     img = m.vae_decode(x - eps)
     assert eps.shape == (2, 4, 16, 16) and img.shape == (2, 3, 128, 128)
     assert np.isfinite(eps).all() and np.isfinite(img).all()
+    c = load_model(sys.argv[2], provider="cpu", threads=2)
+    eps2 = c.make_denoiser("guess")(x, 981, d, ["a chair, front view", "a chair, side view"])
+    assert eps2.shape == (2, 4, 16, 16) and np.isfinite(eps2).all()
     assert not any(k.split(".")[0] == "torch" for k in sys.modules)
     print("ran bundled model without torch")
 ''')
 
 
 def test_runtime_without_torch():
-    r = subprocess.run([sys.executable, "-c", SCRIPT, str(REPO / "models" / "tiny-sd2-depth")],
+    r = subprocess.run([sys.executable, "-c", SCRIPT, str(REPO / "models" / "tiny-sd2-depth"),
+                        str(REPO / "models" / "tiny-sd15-controlnet-depth")],
                        capture_output=True, text=True, cwd=REPO, timeout=300)
     assert r.returncode == 0, r.stdout + r.stderr
     assert "ran bundled model without torch" in r.stdout

@@ -8,7 +8,8 @@ Paper: TexFusion (Cao et al., ICCV 2023), appendix "Algorithm Details", paragrap
     eps' = (1 - w_joint) * eps(x) + w_joint * eps(x; d, text)
 
   the unconditional branch drops *both* the text (empty / negative prompt) and the depth (the
-  manifest's ``depth.unconditional_value``, 0 for the bundled and exported models).
+  manifest's ``depth.unconditional_value``, 0 for the bundled and exported models; with the
+  ControlNet backbone, zero ControlNet residuals).
 
 ``text`` (Stable Diffusion 2 depth's own): depth in both branches, guidance on the text only::
 
@@ -17,6 +18,8 @@ Paper: TexFusion (Cao et al., ICCV 2023), appendix "Algorithm Details", paragrap
 ``joint+text`` (the paper's variant for human heads and bodies, ``w_text = 3``)::
 
     eps' = (1 - w_joint - w_text) * eps(x) + w_joint * eps(x; d, text) + w_text * eps(x; text)
+
+``normal`` / ``guess``: ControlNet's names (paper section 4.3) for ``text`` / ``joint``.
 
 Notation: ``eps[k]`` -> epsilon_theta^{t_i}(x_{i,n}; branch k), ``x`` -> x_{i,n} (view n's latent
 at step i), ``d`` -> d_n (view n's depth), ``coeffs[k]`` -> the formula's weight of branch k
@@ -33,8 +36,8 @@ import numpy as np
 
 from .errors import ConfigError
 
-GuidanceMode = Literal["joint", "text", "joint+text"]
-MODES: tuple[str, ...] = ("joint", "text", "joint+text")
+GuidanceMode = Literal["joint", "text", "joint+text", "normal", "guess"]
+MODES: tuple[str, ...] = ("joint", "text", "joint+text", "normal", "guess")
 
 
 @dataclass(frozen=True)
@@ -53,6 +56,11 @@ _BRANCHES: dict[str, tuple[Branch, ...]] = {
     "joint+text": (Branch("uncond", False, False), Branch("depth+text", True, True),
                    Branch("text", True, False)),
 }
+# ControlNet's names (paper section 4.3): "normal mode" guides the text only (control in both
+# branches) = ``text``; "guess mode" guides text and depth (no control in the unconditional
+# branch: zero residuals) = ``joint``.
+_BRANCHES["normal"] = _BRANCHES["text"]
+_BRANCHES["guess"] = _BRANCHES["joint"]
 
 
 def branches(mode: str) -> tuple[Branch, ...]:
@@ -71,6 +79,7 @@ def coefficients(mode: str, w_joint: float = 5.0, w_text: float = 3.0) -> np.nda
     branches(mode)
     if mode == "joint+text":
         return np.array([1.0 - w_joint - w_text, w_joint, w_text])
+    # joint, guess: w_joint guides text and depth; text, normal: w_joint is the text guidance weight
     return np.array([1.0 - w_joint, w_joint])
 
 

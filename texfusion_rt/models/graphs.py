@@ -92,4 +92,45 @@ def sd2_depth_graphs(hidden_size: int, text_length: int = 77, latent_channels: i
     }
 
 
+def controlnet_residuals(block_out_channels: list[int], layers_per_block: int) -> list[tuple[str, int, int]]:
+    """The residuals a ControlNet hands the UNet, in diffusers' order: ``[(name, channels,
+    level)]`` with ``down_residual_0`` (conv_in), one per resnet layer of each down block and one
+    per downsampler, then ``mid_residual``; ``level`` k means spatial size (h / 2**k, w / 2**k)."""
+    out = [("down_residual_0", block_out_channels[0], 0)]
+    n = len(block_out_channels)
+    for lvl, ch in enumerate(block_out_channels):
+        for _ in range(layers_per_block):
+            out.append((f"down_residual_{len(out)}", ch, lvl))
+        if lvl < n - 1:
+            out.append((f"down_residual_{len(out)}", ch, lvl + 1))
+    out.append(("mid_residual", block_out_channels[-1], n - 1))
+    return out
+
+
+def sd15_controlnet_graphs(hidden_size: int, block_out_channels: list[int], layers_per_block: int,
+                           text_length: int = 77, latent_channels: int = 4,
+                           float_dtype: str = "float32") -> dict[str, GraphSpec]:
+    """Descriptors of the SD1.5 + ControlNet-depth graphs (paper section 4.3).
+
+    ``controlnet``: sample (batch, 4, height, width), timestep (batch,) int64,
+    encoder_hidden_states (batch, 77, D), controlnet_cond (batch, 3, image_height, image_width)
+    [the depth image in [0, 1], near bright, replicated to 3 channels, at image resolution]
+    -> the residuals of :func:`controlnet_residuals` (conditioning scale 1; scale in numpy).
+    ``unet``: sample, timestep, encoder_hidden_states and those residuals -> noise_pred.
+    ``text_encoder``, ``vae_encoder``, ``vae_decoder`` as for SD2-depth.
+    """
+    f = float_dtype
+    base = sd2_depth_graphs(hidden_size, text_length, latent_channels, 0, float_dtype)
+    res = tuple(TensorSpec(name, f, ("batch", ch) + (("height", "width") if lvl == 0 else
+                                                    (f"height/{2 ** lvl}", f"width/{2 ** lvl}")))
+                for name, ch, lvl in controlnet_residuals(block_out_channels, layers_per_block))
+    head = base["unet"].inputs
+    base["unet"] = GraphSpec("unet", "unet.onnx", head + res, base["unet"].outputs)
+    base["controlnet"] = GraphSpec(
+        "controlnet", "controlnet.onnx",
+        head + (TensorSpec("controlnet_cond", f, ("batch", 3, "image_height", "image_width")),), res)
+    return base
+
+
 GRAPH_ROLES = ("text_encoder", "unet", "vae_encoder", "vae_decoder")
+CONTROLNET_ROLES = ("text_encoder", "unet", "controlnet", "vae_encoder", "vae_decoder")

@@ -16,14 +16,15 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import ModelError
-from .graphs import GRAPH_ROLES, GraphSpec, TensorSpec
+from .graphs import CONTROLNET_ROLES, GRAPH_ROLES, GraphSpec, TensorSpec
 
 FORMAT_NAME = "texfusion-rt-model"
 FORMAT_VERSION = 1
 MANIFEST_NAME = "manifest.json"
 
-# backbone kind -> graph roles it must name
-BACKBONE_GRAPHS = {"sd2-depth": GRAPH_ROLES}
+# backbone kind -> graph roles it must name, and where its depth goes
+BACKBONE_GRAPHS = {"sd2-depth": GRAPH_ROLES, "sd15-controlnet-depth": CONTROLNET_ROLES}
+DEPTH_POSITION = {"sd2-depth": "last", "sd15-controlnet-depth": "controlnet"}
 
 _REQUIRED = {
     "format": str,
@@ -171,8 +172,9 @@ def read_manifest(folder: str | Path, verify_checksums: bool = True) -> Manifest
     if raw["prediction_type"] != "epsilon":
         raise ModelError(f"{mpath}: prediction_type {raw['prediction_type']!r} is not supported "
                          "(SD2-depth predicts 'epsilon')")
-    if raw["depth"]["position"] != "last":
-        raise ModelError(f"{mpath}: depth.position {raw['depth']['position']!r}; only 'last' is supported")
+    if raw["depth"]["position"] != DEPTH_POSITION[backbone]:
+        raise ModelError(f"{mpath}: depth.position {raw['depth']['position']!r}; a {backbone} model "
+                         f"takes {DEPTH_POSITION[backbone]!r}")
 
     files: dict[str, str] = {}
     for name, digest in raw["files"].items():

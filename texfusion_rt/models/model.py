@@ -125,7 +125,9 @@ class Denoiser:
 
     Batch layout of that call: branch-major, ``[branch 0: views 0..V-1, branch 1: views
     0..V-1, ...]``; each sample is ``concat(x_v, depth channel)`` along channels, depth LAST.
-    ``unet_calls`` counts UNet session runs.
+    With the ``sd15-controlnet-depth`` backbone the depth goes through one ControlNet call (the
+    branches that see depth) and the UNet adds its residuals instead.
+    ``unet_calls`` counts UNet session runs, ``controlnet_calls`` ControlNet runs.
     """
 
     def __init__(self, model: Model, mode: str, w_joint: float, w_text: float,
@@ -138,6 +140,7 @@ class Denoiser:
         self.negative_prompt = negative_prompt
         self.unconditional_depth = float(unconditional_depth)
         self.unet_calls = 0
+        self.controlnet_calls = 0
 
     def __call__(self, x: np.ndarray, t: int, depth: np.ndarray, prompts: Sequence[str]) -> np.ndarray:
         """Guided epsilon.
@@ -159,20 +162,52 @@ class Denoiser:
                               f"{1 if isinstance(prompts, str) else len(prompts)}")
         cond = self.model.encode_text(list(prompts))                   # (V, 77, D)
         neg = self.model.encode_text([self.negative_prompt])          # (1, 77, D)
-        no_depth = np.full_like(depth, self.unconditional_depth)
         k = len(self.branches)
-        sample = np.empty((k * v, c + 1, h, w), np.float32)
         context = np.empty((k * v,) + cond.shape[1:], np.float32)
         for b, br in enumerate(self.branches):
-            rows = slice(b * v, (b + 1) * v)
-            sample[rows, :c] = x
-            sample[rows, c:] = depth if br.depth else no_depth
-            context[rows] = cond if br.text else neg
+            context[b * v:(b + 1) * v] = cond if br.text else neg
         timestep = np.full((k * v,), int(t), dtype=np.int64)
-        (eps,) = self.model.graphs["unet"].run(
-            {"sample": sample, "timestep": timestep, "encoder_hidden_states": context})
+        if self.model.manifest.backbone == "sd15-controlnet-depth":
+            feeds = self._controlnet_feeds(x, depth, context, timestep)
+        else:
+            no_depth = np.full_like(depth, self.unconditional_depth)
+            sample = np.empty((k * v, c + 1, h, w), np.float32)
+            for b, br in enumerate(self.branches):
+                rows = slice(b * v, (b + 1) * v)
+                sample[rows, :c] = x
+                sample[rows, c:] = depth if br.depth else no_depth
+            feeds = {"sample": sample, "timestep": timestep, "encoder_hidden_states": context}
+        (eps,) = self.model.graphs["unet"].run(feeds)
         self.unet_calls += 1
         return cfg.combine(eps.astype(np.float32).reshape(k, v, c, h, w), self.coeffs)
+
+    def _controlnet_feeds(self, x: np.ndarray, depth: np.ndarray, context: np.ndarray,
+                          timestep: np.ndarray) -> dict[str, np.ndarray]:
+        """UNet feeds for the ControlNet backbone: one ControlNet call on the branches that see
+        depth (its cond image: depth [-1, 1] -> [0, 1], nearest-upsampled to image resolution,
+        3 channels), zero residuals for the others (diffusers' guess mode), times
+        ``depth.conditioning_scale``."""
+        v, c, h, w = x.shape
+        k = len(self.branches)
+        s = self.model.vae_scale_factor
+        img = np.clip((depth + 1.0) * 0.5, 0.0, 1.0)
+        img = np.repeat(np.repeat(img, s, axis=2), s, axis=3)
+        img = np.ascontiguousarray(np.broadcast_to(img, (v, 3, h * s, w * s)), dtype=np.float32)
+        with_depth = [b for b, br in enumerate(self.branches) if br.depth]
+        n = len(with_depth)
+        ctx_rows = np.concatenate([context[b * v:(b + 1) * v] for b in with_depth])
+        cnet = self.model.graphs["controlnet"]
+        res = cnet.run({"sample": np.tile(x, (n, 1, 1, 1)), "timestep": timestep[: n * v],
+                        "encoder_hidden_states": ctx_rows, "controlnet_cond": np.tile(img, (n, 1, 1, 1))})
+        self.controlnet_calls += 1
+        scale = np.float32(self.model.manifest.depth.get("conditioning_scale", 1.0))
+        feeds = {"sample": np.tile(x, (k, 1, 1, 1)), "timestep": timestep, "encoder_hidden_states": context}
+        for name, r in zip(cnet.outputs, res):
+            full = np.zeros((k * v,) + r.shape[1:], np.float32)
+            for j, b in enumerate(with_depth):
+                full[b * v:(b + 1) * v] = r[j * v:(j + 1) * v] * scale
+            feeds[name] = full
+        return feeds
 
 
 def load_model(path: str | Path, provider: str | None = None, threads: int | None = None,
