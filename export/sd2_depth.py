@@ -178,7 +178,13 @@ def load_single_file(ckpt: str | Path, config_dir: str | Path, allow_pickle: boo
     te = CLIPTextModel(CLIPTextConfig.from_pretrained(str(config_dir / "text_encoder"),
                                                       local_files_only=True))
     te_state = convert_open_clip_checkpoint(te, state)
-    te.load_state_dict(te_state, strict=False)
+    # OpenCLIP's 24th layer (SD2 uses 23) comes out as unexpected keys: ignored. Missing weights
+    # are an error (only the position_ids buffer may be absent).
+    missing = [k for k in te.load_state_dict(te_state, strict=False).missing_keys
+               if not k.endswith("position_ids")]
+    if missing:
+        raise ModelError(f"{ckpt}: text encoder weights missing for {len(missing)} tensors "
+                         f"(first: {missing[0]}); is this an SD2 checkpoint matching --config?")
     sched = _read_json(config_dir / "scheduler" / "scheduler_config.json")
     sched = {k: v for k, v in sched.items() if not k.startswith("_")}
     tok = config_dir / "tokenizer" if (config_dir / "tokenizer").is_dir() else None
