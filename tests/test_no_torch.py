@@ -1,4 +1,5 @@
-"""The runtime imports and runs the bundled model with torch blocked from import."""
+"""The runtime imports and runs the bundled models with torch blocked from import (and with no
+network: a connection attempt fails the run)."""
 
 from __future__ import annotations
 
@@ -21,6 +22,12 @@ SCRIPT = textwrap.dedent(r'''
             return None
 
     sys.meta_path.insert(0, BlockTorch())
+
+    import socket  # nothing is ever downloaded: any connection attempt fails the test
+    def no_network(*args, **kwargs):
+        raise SystemExit("the runtime tried to open a network connection")
+    socket.socket.connect = no_network
+    socket.create_connection = no_network
     try:
         import torch  # noqa: F401
     except ImportError:
