@@ -4,7 +4,8 @@ Default: per-call latency (median of repeated calls, ms) of the bundled tiny mod
 CPU: text encoder (one prompt, and 4 distinct prompts), UNet at batch 2 and 3 (the guidance
 batch of one view: joint / joint+text) and VAE decode of one view, at 16, 32 and 64 latent
 pixels; also the guided denoiser end to end (tokenize + cached text + UNet + combine) and the
-projected UNet time of 1000 calls at 64x64.
+projected UNet time of 1000 calls at 64x64; and the bundled ControlNet model's guided denoise
+in normal and guess mode.
 
 ``--real`` (not in CI; minutes, ~10 GB RAM, ~3.5 GB disk): export the real-size random-weight
 SD2-depth UNet (865 M parameters, external data), print export time, file size and the latency
@@ -74,6 +75,18 @@ def bench_tiny(threads: int) -> None:
           f"decode 9 views at 512px = {9 * rows[64][2] / 1e3:.2f} s")
 
 
+def bench_controlnet(threads: int) -> None:
+    m = load_model(REPO / "models" / "tiny-sd15-controlnet-depth", provider="cpu", threads=threads)
+    rng = np.random.default_rng(0)
+    x = rng.standard_normal((1, 4, 64, 64), dtype=np.float32)
+    d = rng.uniform(-1, 1, (1, 1, 64, 64)).astype(np.float32)
+    print("bundled tiny-sd15-controlnet-depth, 1 view at 64x64 (UNet batch 2); median ms per denoise")
+    for mode in ("normal", "guess"):
+        den = m.make_denoiser(mode)
+        ms = median_ms(lambda: den(x, 500, d, ["a wooden chair, front view"]), 20)
+        print(f"  {mode:6s} mode (ControlNet on {2 if mode == 'normal' else 1} of 2 branches + UNet): {ms:7.2f}")
+
+
 def bench_real(threads: int) -> None:
     import logging
 
@@ -128,6 +141,7 @@ def main() -> None:
     ap.add_argument("--real", action="store_true", help="also export and time the real-size UNet")
     args = ap.parse_args()
     bench_tiny(args.threads)
+    bench_controlnet(args.threads)
     if args.real:
         bench_real(args.threads)
 
