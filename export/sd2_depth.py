@@ -178,6 +178,9 @@ def load_single_file(ckpt: str | Path, config_dir: str | Path, allow_pickle: boo
     te = CLIPTextModel(CLIPTextConfig.from_pretrained(str(config_dir / "text_encoder"),
                                                       local_files_only=True))
     te_state = convert_open_clip_checkpoint(te, state)
+    if not any(k.startswith("text_model.") for k in te.state_dict()):
+        # transformers >= 5 keeps CLIPTextModel's weights without the "text_model." prefix
+        te_state = {k.removeprefix("text_model."): v for k, v in te_state.items()}
     # OpenCLIP's 24th layer (SD2 uses 23) comes out as unexpected keys: ignored. Missing weights
     # are an error (only the position_ids buffer may be absent).
     missing = [k for k in te.load_state_dict(te_state, strict=False).missing_keys
