@@ -284,3 +284,28 @@ def test_bundled_controlnet_graphs_match_torch_from_seed():
                 feeds.update({n: r.numpy() for n, r in zip(names, res)})
                 (out,) = model.graphs["unet"].run(feeds)
                 assert np.abs(ref.numpy() - out).max() <= TOL, (b, s)
+
+
+def test_diffusers_source_with_controlnet(tmp_path):
+    """--backbone sd15-controlnet-depth: an SD1.5 folder plus a ControlNet folder load back."""
+    from texfusion_rt.errors import ModelError
+    from texfusion_rt.export.configs import SCHEDULER
+    from texfusion_rt.export.sd2_depth import build_random, load_diffusers
+
+    comp = build_random("sd15-controlnet-depth", tiny=True, seed=5)
+    src = tmp_path / "sd15"
+    comp.unet.save_pretrained(src / "unet")
+    comp.vae.save_pretrained(src / "vae")
+    comp.text_encoder.save_pretrained(src / "text_encoder")
+    (src / "tokenizer").mkdir()
+    (src / "scheduler").mkdir()
+    (src / "scheduler" / "scheduler_config.json").write_text(json.dumps(SCHEDULER))
+    comp.controlnet.save_pretrained(tmp_path / "cnet")
+    loaded = load_diffusers(src, controlnet=tmp_path / "cnet")
+    sa, sb = comp.controlnet.state_dict(), loaded.controlnet.state_dict()
+    assert sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k]) for k in sa)
+    assert loaded.source["controlnet"] == "cnet"
+    with pytest.raises(ModelError, match="in_channels is 4"):
+        load_diffusers(src)  # without --controlnet a 4-channel UNet is not SD2-depth
+    with pytest.raises(ModelError, match="no config.json"):
+        load_diffusers(src, controlnet=tmp_path)
