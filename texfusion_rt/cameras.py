@@ -87,11 +87,12 @@ class Camera:
         q = np.arange(height, dtype=np.float64) + 0.5
         p = np.arange(width, dtype=np.float64) + 0.5
         if offsets is None:
-            x = (2.0 * p / width - 1.0) * t
-            y = (2.0 * q / height - 1.0) * t
-            d = np.empty((height, width, 3))
-            d[:] = fwd + x[:, None] * right  # (w, 3) broadcast over rows
-            d -= (y[:, None] * up)[:, None, :]
+            # one small matrix product: [x, -y, 1] @ [right; up; fwd]
+            grid = np.empty((height, width, 3))
+            grid[:, :, 0] = ((2.0 * p / width - 1.0) * t)[None, :]
+            grid[:, :, 1] = -((2.0 * q / height - 1.0) * t)[:, None]
+            grid[:, :, 2] = 1.0
+            d = grid @ np.stack([right, up, fwd])
         else:
             off = np.asarray(offsets, np.float64)
             x = (2.0 * (p[None, :, None] + off[:, 0]) / width - 1.0) * t  # (1, w, s)

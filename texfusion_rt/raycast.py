@@ -264,10 +264,11 @@ class RayCaster:
         n = h * w
         hit = hit_flat.reshape(h, w)
         face_img = face.astype(np.int32).reshape(h, w)
-        bary = _scatter(n, pix, b, 3).reshape(h, w, 3)
-        xyz = _scatter(n, pix, xyz_k, 3).reshape(h, w, 3)
-        normal = _scatter(n, pix, nrm_out, 3).reshape(h, w, 3)
-        uv = _scatter(n, pix, uv_k, 2).reshape(h, w, 2)
+        # one allocation for the per-pixel float images: bary (3), xyz (3), normal (3), uv (2)
+        packed = np.zeros((n, 11), np.float32)
+        packed[pix] = np.concatenate([b, xyz_k, nrm_out, uv_k], axis=1)
+        packed = packed.reshape(h, w, 11)
+        bary, xyz, normal, uv = packed[..., 0:3], packed[..., 3:6], packed[..., 6:9], packed[..., 9:11]
         texel_k = uv_to_texel(uv_k, (H, W))
         texel = np.full(n, -1, np.int64)
         texel[pix] = texel_k
@@ -401,12 +402,6 @@ def _extra_offsets(n: int) -> np.ndarray:
     off = np.array(_EXTRA_SAMPLES[n], np.float64)
     off.setflags(write=False)
     return off
-
-
-def _scatter(n: int, pix: np.ndarray, vals: np.ndarray, c: int) -> np.ndarray:
-    out = np.zeros((n, c), np.float32)
-    out[pix] = vals
-    return out
 
 
 def sample_surface(vertices: np.ndarray, faces: np.ndarray, count: int, rng: np.random.Generator):
