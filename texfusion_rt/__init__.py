@@ -8,7 +8,17 @@ from __future__ import annotations
 
 __version__ = "0.1.0"
 
+from pathlib import Path as _Path
+
 from .errors import ConfigError, MeshError, ModelError, OutputError, TexFusionError
+
+# Installed, the repository's top-level cli/ and export/ folders are the subpackages
+# texfusion_rt.cli and texfusion_rt.export (pyproject's package-dir). Imported straight from a
+# source checkout (python -m from the repository root), they sit beside this package instead:
+# extend the package path to the checkout so the same names resolve there too.
+_checkout = _Path(__file__).resolve().parent.parent
+if (_checkout / "pyproject.toml").is_file() and (_checkout / "cli" / "main.py").is_file():
+    __path__.append(str(_checkout))  # type: ignore[name-defined]
 
 _LAZY = {
     "texture_mesh": ("texfusion_rt.pipeline", "texture_mesh"),
