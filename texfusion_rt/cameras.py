@@ -22,7 +22,7 @@ front/rear, since such a camera sees the front or rear at least as much as the s
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from functools import cached_property
+from functools import cached_property, lru_cache
 from typing import Literal, Sequence
 
 import numpy as np
@@ -88,11 +88,7 @@ class Camera:
         p = np.arange(width, dtype=np.float64) + 0.5
         if offsets is None:
             # one small matrix product: [x, -y, 1] @ [right; up; fwd]
-            grid = np.empty((height, width, 3))
-            grid[:, :, 0] = ((2.0 * p / width - 1.0) * t)[None, :]
-            grid[:, :, 1] = -((2.0 * q / height - 1.0) * t)[:, None]
-            grid[:, :, 2] = 1.0
-            d = grid @ np.stack([right, up, fwd])
+            d = (_screen_grid(height, width, t) @ np.stack([right, up, fwd])).reshape(height, width, 3)
         else:
             off = np.asarray(offsets, np.float64)
             x = (2.0 * (p[None, :, None] + off[:, 0]) / width - 1.0) * t  # (1, w, s)
@@ -114,6 +110,21 @@ class Camera:
         y = (rel @ up) / z / t
         pq = np.stack([(x + 1.0) * 0.5 * width, (1.0 - y) * 0.5 * height], axis=-1)
         return pq, z
+
+
+@lru_cache(maxsize=16)
+def _screen_grid(height: int, width: int, tan_half: float) -> np.ndarray:
+    """(height * width, 3) rows ``[x, -y, 1]`` of the pixel centers on the image plane at
+    distance 1 (``x, y`` in [-tan, tan]), shared by all cameras with the same FOV (read-only)."""
+    x = (2.0 * (np.arange(width) + 0.5) / width - 1.0) * tan_half
+    y = (2.0 * (np.arange(height) + 0.5) / height - 1.0) * tan_half
+    grid = np.empty((height, width, 3))
+    grid[:, :, 0] = x[None, :]
+    grid[:, :, 1] = -y[:, None]
+    grid[:, :, 2] = 1.0
+    grid = grid.reshape(-1, 3)
+    grid.setflags(write=False)
+    return grid
 
 
 def view_label(azimuth_deg: float, elevation_deg: float) -> str:
