@@ -136,3 +136,15 @@ def test_face_limit_is_a_clear_error(meshes_dir):
 def test_keep_mode_refuses_invalid_uvs(meshes_dir):
     with pytest.raises(MeshError, match="cannot keep UVs"):
         load_mesh(meshes_dir / "bunny.ply", uv="keep")
+
+
+def test_triangle_soup_is_welded_before_the_atlas(tmp_path, meshes_dir):
+    soup = trimesh.load(meshes_dir / "rabbit.obj", process=False)
+    path = tmp_path / "rabbit.stl"
+    soup.export(path)  # STL stores three vertices per face
+    welded = load_mesh(path)
+    reference = load_mesh(meshes_dir / "rabbit.obj")
+    # the same connected surface goes to xatlas: about as many atlas vertices (seams split some)
+    # as the indexed OBJ's atlas, far from one chart per triangle (3 vertices per face)
+    assert welded.n_vertices <= 1.1 * reference.n_vertices
+    assert welded.n_vertices < 0.5 * 3 * welded.n_faces

@@ -169,8 +169,17 @@ def ensure_uvs(
             f"{name}: {len(faces)} faces is more than the {limit} an atlas is built for; decimate it first "
             "(for example with open3d: pip install 'texfusion-rt[repair]')"
         )
-    v, f, u, util = build_atlas(vertices, faces, options)
+    v, f = weld_vertices(vertices, faces)
+    v, f, u, util = build_atlas(v, f, options)
     return v, f, u, "xatlas", util
+
+
+def weld_vertices(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Merge vertices at identical positions, so that xatlas sees connected surfaces: a triangle
+    soup (STL) or a mesh split along discarded UV seams would otherwise become one chart per
+    piece. vertices (n, 3), faces (m, 3) -> (n', 3), (m, 3)."""
+    uniq, inverse = np.unique(np.asarray(vertices, np.float64), axis=0, return_inverse=True)
+    return uniq, inverse.reshape(-1)[np.asarray(faces)]
 
 
 def decimate_with_open3d(vertices: np.ndarray, faces: np.ndarray, target_faces: int):
