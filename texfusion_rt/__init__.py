@@ -14,11 +14,30 @@ from .errors import ConfigError, MeshError, ModelError, OutputError, TexFusionEr
 
 # Installed, the repository's top-level cli/ and export/ folders are the subpackages
 # texfusion_rt.cli and texfusion_rt.export (pyproject's package-dir). Imported straight from a
-# source checkout (python -m from the repository root), they sit beside this package instead:
-# extend the package path to the checkout so the same names resolve there too.
+# source checkout (python -m from the repository root, nothing installed), they sit beside this
+# package instead: a last-resort finder maps exactly those two names there.
 _checkout = _Path(__file__).resolve().parent.parent
 if (_checkout / "pyproject.toml").is_file() and (_checkout / "cli" / "main.py").is_file():
-    __path__.append(str(_checkout))  # type: ignore[name-defined]
+    import sys as _sys
+
+    class _CheckoutSubpackages:
+        """Finds ``texfusion_rt.cli`` / ``texfusion_rt.export`` in a source checkout."""
+
+        dirs = {"texfusion_rt.cli": _checkout / "cli", "texfusion_rt.export": _checkout / "export"}
+
+        @classmethod
+        def find_spec(cls, name, path=None, target=None):
+            folder = cls.dirs.get(name)
+            if folder is None:
+                return None
+            import importlib.util
+
+            return importlib.util.spec_from_file_location(
+                name, folder / "__init__.py", submodule_search_locations=[str(folder)]
+            )
+
+    if not any(getattr(f, "__name__", "") == "_CheckoutSubpackages" for f in _sys.meta_path):
+        _sys.meta_path.append(_CheckoutSubpackages)
 
 _LAZY = {
     "texture_mesh": ("texfusion_rt.pipeline", "texture_mesh"),
