@@ -35,6 +35,7 @@ sys.path.insert(0, str(ROOT))
 
 from texfusion_rt.cameras import fit_fov, object_cameras  # noqa: E402
 from texfusion_rt.colorfield import ColorFieldConfig, fit_color_field  # noqa: E402
+from texfusion_rt.raycast import RayCaster  # noqa: E402
 
 MESH = ROOT.parent / "shared" / "meshes" / "bunny.ply"
 TARGET_S = 10.0
@@ -61,19 +62,10 @@ def load_mesh():
 
 def cast_views(mesh, cameras, size: int, offset: float = 0.0):
     """Per camera: xyz (size, size, 3) float32 and mask (size, size) bool of the first hits."""
-    xyz, mask = [], []
-    off = None if offset == 0 else np.array([[offset, offset]])
-    for cam in cameras:
-        origin, d = cam.pixel_rays(size, size, off)
-        d = d.reshape(-1, 3)
-        loc, ray, _ = mesh.ray.intersects_location(np.broadcast_to(origin, d.shape), d, multiple_hits=False)
-        x = np.zeros((size * size, 3), np.float32)
-        m = np.zeros(size * size, bool)
-        x[ray] = loc
-        m[ray] = True
-        xyz.append(x.reshape(size, size, 3))
-        mask.append(m.reshape(size, size))
-    return xyz, mask
+    caster = RayCaster(mesh.vertices, mesh.faces)
+    off = None if offset == 0 else (offset, offset)
+    views = [caster.surface_points(cam, size, off) for cam in cameras]
+    return [v[0] for v in views], [v[1] for v in views]
 
 
 def parse_set(items):

@@ -31,7 +31,7 @@ sys.path.insert(0, str(REPO))
 
 from texfusion_rt.cameras import jitter_cameras, object_cameras  # noqa: E402
 from texfusion_rt.mesh import load_mesh  # noqa: E402
-from texfusion_rt.oracle import NullDenoiser, OracleDenoiser, smooth_field  # noqa: E402
+from texfusion_rt.oracle import NullDenoiser, OracleDenoiser, WriteTracker, smooth_field  # noqa: E402
 from texfusion_rt.raycast import RayCaster  # noqa: E402
 from texfusion_rt.rounds import RoundsConfig, guidance_for, round_schedules, texfusion_rounds  # noqa: E402
 from texfusion_rt.schedule import alphas_cumprod, ddim_schedule  # noqa: E402
@@ -145,37 +145,20 @@ def bench_table() -> None:
 
         for label, plan in plans.items():
             for mode in ("shared", "fresh"):
-                clean = np.ones(tex[0] * tex[1], bool)
-                single = np.ones(tex[0] * tex[1], bool)
-                st: dict = {}
-
-                def cb(ev):
-                    tx = ev.plan.texels
-                    if ev.view == 0:
-                        st["w"] = np.zeros(clean.size, int)
-                        st["seen"] = np.zeros(clean.size, bool)
-                    st["w"][tx[ev.written]] += 1
-                    st["seen"][tx] = True
-                    bad = tx[ev.written & (ev.plan.count[:, 0] > 1)]
-                    clean[bad] = False
-                    single[bad] = False
-                    if ev.view == ev.views - 1:
-                        clean[~st["seen"]] = False
-                        st["writes"] = st["w"]
-
+                cb = WriteTracker(tex[0] * tex[1])
                 z_T = np.random.default_rng(2).standard_normal(tex + (4,)).astype(np.float32)
                 res = sims(OracleDenoiser(mu, s, AB), z_T, plan, source, sched, np.random.default_rng(3),
                            eta=1.0, tau=1.0, renoise=mode, callback=cb)
                 a0 = sched.abar[0]
                 zs = (res.texture.reshape(-1, 4) - np.sqrt(a0) * mu.reshape(-1, 4)) / np.sqrt(a0 * s * s + 1 - a0)
                 seen = res.x0_seen.reshape(-1)
-                for crit, ok in (("visited every step, single-pixel writes", clean & seen),
-                                 ("single-pixel writes, any visits", single & seen)):
+                for crit, ok in (("visited every step, single-pixel writes", cb.clean & seen),
+                                 ("single-pixel writes, any visits", cb.single & seen)):
                     if ok.sum() < 20:
                         continue
                     cells = []
                     for k in range(1, 6):
-                        sel = ok & (st["writes"] == k)
+                        sel = ok & (cb.writes == k)
                         if sel.sum() >= 20:
                             cells.append(f"{k}: {zs[sel].std():.3f} (n={sel.sum()})")
                     print(f"[table] {name:11s} {label:11s} renoise={mode:6s} [{crit}] texels {ok.sum()}/{seen.sum()}: "

@@ -27,19 +27,13 @@ def known_colour(p: np.ndarray) -> np.ndarray:
 
 
 def _views_of(mesh, cameras, size, offset=0.0):
-    xyz, mask = [], []
-    off = None if offset == 0 else np.array([[offset, offset]])
-    for cam in cameras:
-        origin, d = cam.pixel_rays(size, size, off)
-        d = d.reshape(-1, 3)
-        loc, ray, _ = mesh.ray.intersects_location(np.broadcast_to(origin, d.shape), d, multiple_hits=False)
-        x = np.zeros((size * size, 3), np.float32)
-        m = np.zeros(size * size, bool)
-        x[ray] = loc
-        m[ray] = True
-        xyz.append(x.reshape(size, size, 3))
-        mask.append(m.reshape(size, size))
-    return xyz, mask
+    """Per camera: xyz (size, size, 3) float32 and mask (size, size) bool of the first hits."""
+    from texfusion_rt.raycast import RayCaster
+
+    caster = RayCaster(mesh.vertices, mesh.faces)
+    off = None if offset == 0 else (offset, offset)
+    views = [caster.surface_points(cam, size, off) for cam in cameras]
+    return [v[0] for v in views], [v[1] for v in views]
 
 
 @pytest.fixture(scope="module")

@@ -9,7 +9,14 @@ import pytest
 import texfusion_rt.sims as sims_mod
 from texfusion_rt.cameras import orbit_camera
 from texfusion_rt.errors import ConfigError
-from texfusion_rt.oracle import NullDenoiser, OracleDenoiser, quad_buffers, random_view_buffers, smooth_field
+from texfusion_rt.oracle import (
+    NullDenoiser,
+    OracleDenoiser,
+    WriteTracker,
+    quad_buffers,
+    random_view_buffers,
+    smooth_field,
+)
 from texfusion_rt.schedule import alphas_cumprod, ddim_coefficients, ddim_schedule, schedule_from_timesteps
 from texfusion_rt.sims import sims
 
@@ -28,27 +35,6 @@ def _views(n=6, coverage=0.5, shared=0.0, seed=0, size=(64, 64)):
 
 def _z_T(seed=0):
     return np.random.default_rng(seed).standard_normal(TEX + (C,)).astype(np.float32)
-
-
-class _Tracker:
-    """Per texel over the whole run: written at every step, only by single-pixel writes; and the
-    number of writes in the last step."""
-
-    def __init__(self, n_texels):
-        self.clean = np.ones(n_texels, bool)
-        self.writes = np.zeros(n_texels, int)
-
-    def __call__(self, ev):
-        tx = ev.plan.texels
-        if ev.view == 0:
-            self._w = np.zeros_like(self.writes)
-            self._seen = np.zeros_like(self.clean)
-        self._w[tx[ev.written]] += 1
-        self._seen[tx] = True
-        self.clean[tx[ev.written & (ev.plan.count[:, 0] > 1)]] = False
-        if ev.view == ev.views - 1:
-            self.clean &= self._seen
-            self.writes = self._w
 
 
 def test_quality_decides_not_order():
@@ -108,7 +94,7 @@ def test_oracle_gaussian_prior_marginal(renoise):
     s = 0.5
     mu = smooth_field(TEX, C, np.random.default_rng(4))
     sched = ddim_schedule(AB)
-    track = _Tracker(TEX[0] * TEX[1])
+    track = WriteTracker(TEX[0] * TEX[1])
     res = sims(OracleDenoiser(mu, s, AB), _z_T(2), [cams] * sched.steps, bufs.__getitem__, sched,
                np.random.default_rng(3), eta=1.0, tau=1.0, renoise=renoise, callback=track)
     a0 = sched.abar[0]

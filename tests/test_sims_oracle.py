@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from texfusion_rt.cameras import jitter_cameras, object_cameras
-from texfusion_rt.oracle import FieldOracle, NullDenoiser, OracleDenoiser, PlaneWaveField, smooth_field
+from texfusion_rt.oracle import FieldOracle, NullDenoiser, OracleDenoiser, PlaneWaveField, WriteTracker, smooth_field
 from texfusion_rt.schedule import alphas_cumprod, ddim_schedule
 from texfusion_rt.sims import sims
 
@@ -54,27 +54,6 @@ def _scene(name):
     return _CACHE[name]
 
 
-class Tracker:
-    """Per texel: ``clean`` = visited at every step and only ever written from a single pixel;
-    ``writes`` = number of views that wrote it in the last step."""
-
-    def __init__(self, n_texels):
-        self.clean = np.ones(n_texels, bool)
-        self.writes = np.zeros(n_texels, int)
-
-    def __call__(self, ev):
-        tx = ev.plan.texels
-        if ev.view == 0:
-            self._w = np.zeros_like(self.writes)
-            self._seen = np.zeros_like(self.clean)
-        self._w[tx[ev.written]] += 1
-        self._seen[tx] = True
-        self.clean[tx[ev.written & (ev.plan.count[:, 0] > 1)]] = False
-        if ev.view == ev.views - 1:
-            self.clean &= self._seen
-            self.writes = self._w
-
-
 def run_oracle(name, s, renoise, steps, jitter, tau=1.0, seed=0):
     m, lay, rc = _scene(name)
     tex = lay.tex_shape1
@@ -83,7 +62,7 @@ def run_oracle(name, s, renoise, steps, jitter, tau=1.0, seed=0):
     cam_rng = np.random.default_rng(seed)
     plan = [jitter_cameras(base, cam_rng) for _ in range(steps)] if jitter else [base] * steps
     mu = smooth_field(tex, C, np.random.default_rng(seed + 1))
-    track = Tracker(tex[0] * tex[1])
+    track = WriteTracker(tex[0] * tex[1])
     z_T = np.random.default_rng(seed + 2).standard_normal(tex + (C,)).astype(np.float32)
     res = sims(OracleDenoiser(mu, s, AB), z_T, plan, lambda cam: rc.buffers(cam, tex, 64), sched,
                np.random.default_rng(seed + 3), eta=1.0, tau=tau, renoise=renoise, callback=track)

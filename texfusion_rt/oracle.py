@@ -213,3 +213,31 @@ def random_view_buffers(
         uv=np.zeros((h, w, 2), np.float32), texel=texel.reshape(h, w), jacobian=jacobian.reshape(h, w),
         depth=depth.reshape(h, w), pix=pix, pix_texel=tex,
     )
+
+
+class WriteTracker:
+    """A SIMS callback that records, per texel (flat index), for instrument 2:
+
+    clean : (H*W,) bool, visited at every step and only ever written from a single pixel;
+    single : (H*W,) bool, only ever written from a single pixel (visited or not);
+    writes : (H*W,) int64, number of views that wrote it in the last step.
+    """
+
+    def __init__(self, n_texels: int):
+        self.clean = np.ones(n_texels, bool)
+        self.single = np.ones(n_texels, bool)
+        self.writes = np.zeros(n_texels, np.int64)
+
+    def __call__(self, ev) -> None:
+        tx = ev.plan.texels
+        if ev.view == 0:
+            self._w = np.zeros_like(self.writes)
+            self._seen = np.zeros_like(self.clean)
+        self._w[tx[ev.written]] += 1
+        self._seen[tx] = True
+        multi = tx[ev.written & (ev.plan.count[:, 0] > 1)]
+        self.clean[multi] = False
+        self.single[multi] = False
+        if ev.view == ev.views - 1:
+            self.clean &= self._seen
+            self.writes = self._w

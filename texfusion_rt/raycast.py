@@ -166,14 +166,16 @@ class DepthOptions:
 class RayCaster:
     """Geometry buffers of a mesh, for any camera and texture size.
 
-    vertices (n, 3), faces (m, 3), uv (n, 2): a :class:`~texfusion_rt.mesh.PreparedMesh`'s arrays.
+    vertices (n, 3), faces (m, 3), uv (n, 2): a :class:`~texfusion_rt.mesh.PreparedMesh`'s arrays;
+    uv None for surface points only (the UV, texel and Jacobian buffers are then zero).
     backend : "embree" (default) or "numpy" (the reference).
     """
 
-    def __init__(self, vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray, backend: str = "embree"):
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray | None = None,
+                 backend: str = "embree"):
         self.vertices = np.asarray(vertices, np.float64)
         self.faces = np.asarray(faces, np.int64)
-        self.uv = np.asarray(uv, np.float64)
+        self.uv = np.zeros((len(self.vertices), 2)) if uv is None else np.asarray(uv, np.float64)
         if backend == "embree":
             self.backend: RayBackend = EmbreeBackend(self.vertices, self.faces)
         elif backend == "numpy":
@@ -348,13 +350,19 @@ class RayCaster:
             out[rows, cols] = (out[rows, cols] + norm(ds, hs).sum(axis=1)) / (1.0 + ds.shape[1])
         return out.astype(np.float32)
 
-    def surface_points(self, camera: Camera, resolution: int | tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    def surface_points(
+        self, camera: Camera, resolution: int | tuple[int, int], offset: tuple[float, float] | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Surface point of every pixel center, for decoded views (paper 4.2.2).
 
+        offset : optional (dp, dq) sub-pixel shift of every ray (e.g. (0.5, 0.5): pixel corners).
         Returns xyz (h, w, 3) float32 (zeros on background) and hit (h, w) bool.
         """
         h, w = (resolution, resolution) if np.isscalar(resolution) else tuple(resolution)
-        eye, dirs = camera.pixel_rays(h, w)
+        if offset is None:
+            eye, dirs = camera.pixel_rays(h, w)
+        else:
+            eye, dirs = camera.pixel_rays(h, w, offsets=np.array([offset], np.float64))
         face, t, _, _ = self.intersect(eye, dirs)
         hit = face >= 0
         xyz = np.zeros((h * w, 3), np.float32)
