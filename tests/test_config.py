@@ -12,7 +12,8 @@ def test_defaults_follow_the_paper():
     c = TextureConfig()
     assert c.rounds.steps == 50 and (c.rounds.t_min, c.rounds.t_max) == (300, 1000)
     assert c.rounds.eta == 1.0 and c.rounds.tau1 == 0.5 and c.rounds.tau2 == 0.0
-    assert c.rounds.round2_t == 500 and c.rounds.resolution == 64
+    assert c.rounds.round2_t == 500 and c.rounds.resolution is None  # None: the model's sample_size
+    assert c.rounds.latent_resolution == 64 and c.rounds.sampler == "sims"
     assert c.guidance.w_joint == 5.0 and c.guidance.w_text == 3.0
     assert c.colorfield.lr == 0.01 and c.colorfield.iterations == 100
     assert c.bake.texture_size == 1024
@@ -44,6 +45,8 @@ def test_parse_value():
         ("nothing", "section.key=value"),
         ("colorfield.lr=-1", "lr"),
         ("output.formats=fbx", "expected one of"),
+        ("rounds.sampler=parallel", "expected one of"),
+        ("rounds.resolution=big", "expected an integer"),
     ],
 )
 def test_bad_overrides(item, needle):
@@ -59,3 +62,12 @@ def test_bad_toml_file(tmp_path):
         load_config(p)
     with pytest.raises(ConfigError, match="not found"):
         load_config(tmp_path / "missing.toml")
+
+
+def test_latent_resolution_and_sampler_settings():
+    c = load_config(None, ["rounds.resolution=32", "rounds.sampler=independent"])
+    assert c.rounds.resolution == 32 and c.rounds.sampler == "independent"
+    assert c.rounds.with_default_resolution(16).resolution == 32  # an explicit value wins
+    d = TextureConfig().rounds
+    assert d.with_default_resolution(16).resolution == 16 and d.resolution is None
+    assert load_config(None, ["rounds.resolution=none"]).rounds.resolution is None

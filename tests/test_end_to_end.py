@@ -63,6 +63,9 @@ def test_every_shared_mesh_end_to_end(tmp_path, model, prepared, name):
     rep = json.loads((tmp_path / "asset.json").read_text())
     assert rep["unet_calls"] > 0 and rep["seed"] == 1 and 0 < rep["texture_coverage"] <= 1
     assert rep["model"]["manifest_sha256"] and rep["config"]["rounds"]["steps"] == 2
+    assert rep["config"]["rounds"]["resolution"] == 32 and asset.views.shape[1:] == (256, 256, 3)
+    assert asset.seen.shape == (128, 128) and asset.texel_xyz.shape == (128, 128, 3)
+    assert not asset.seen.reshape(-1)[np.setdiff1d(np.arange(128 * 128), raster.texel)].any()
     for stage in ("prepare mesh", "sims", "decode", "colour field", "bake", "total"):
         assert stage in rep["timings_s"]
     # re-open: GLB and OBJ come back with UVs and an image
@@ -90,6 +93,60 @@ def test_same_seed_same_bytes_and_other_seed_differs(model, prepared, tmp_path):
     a.save(tmp_path / "a", cfg)
     b.save(tmp_path / "b", cfg)
     assert (tmp_path / "a.png").read_bytes() == (tmp_path / "b.png").read_bytes()
+
+
+def test_latent_resolution_comes_from_the_model(model, prepared, tmp_path):
+    """rounds.resolution unset: the model's sample_size (the bundled folder has no key: 64, as
+    before); the report shows the effective value and an explicit setting still wins."""
+    import shutil
+
+    from texfusion_rt.models import load_model
+    from texfusion_rt.pipeline import texture_mesh
+
+    assert model.sample_size == 64
+    folder = tmp_path / "m16"
+    shutil.copytree(MODEL, folder)
+    manifest = json.loads((folder / "manifest.json").read_text())
+    manifest["sample_size"] = 16
+    (folder / "manifest.json").write_text(json.dumps(manifest))
+    m16 = load_model(folder)
+    mesh = prepared("suzanne.ply")
+    unset = [s for s in FAST if not s.startswith("rounds.resolution")]
+    a = texture_mesh(mesh, "a toy", m16, config=_fast_config_from(unset), seed=4)
+    assert a.report["config"]["rounds"]["resolution"] == 16 and a.views.shape[1:] == (128, 128, 3)
+    b = texture_mesh(mesh, "a toy", m16, config=_fast_config_from(unset + ["rounds.resolution=16"]), seed=4)
+    assert a.texture.tobytes() == b.texture.tobytes() and a.views.tobytes() == b.views.tobytes()
+    c = texture_mesh(mesh, "a toy", m16, config=_fast_config_from(FAST), seed=4)
+    assert c.report["config"]["rounds"]["resolution"] == 32 and c.views.shape[1:] == (256, 256, 3)
+
+
+def _fast_config_from(items):
+    from texfusion_rt.config import load_config
+
+    return load_config(None, list(items))
+
+
+def test_independent_sampler_end_to_end_with_the_instruments(model, prepared):
+    """rounds.sampler = independent through the whole pipeline: one UNet call per step, the
+    same outputs' shapes, and the consistency instruments read what the asset exposes."""
+    from texfusion_rt.consistency import cross_view_disagreement, single_colour_fraction, two_tone_split
+    from texfusion_rt.pipeline import texture_mesh
+    from texfusion_rt.raycast import RayCaster
+
+    mesh = prepared("suzanne.ply")
+    asset = texture_mesh(mesh, "a red toy", model, config=_fast_config(["rounds.sampler=independent"]), seed=5)
+    rep = asset.report
+    assert rep["config"]["rounds"]["sampler"] == "independent"
+    assert rep["unet_calls"] == 2 + 1 and rep["views"] == 9 and len(asset.cameras) == 9
+    assert asset.views.shape == (9, 256, 256, 3) and np.all(np.isfinite(asset.texture))
+    again = texture_mesh(mesh, "a red toy", model, config=_fast_config(["rounds.sampler=independent"]), seed=5)
+    assert again.texture.tobytes() == asset.texture.tobytes()
+    dis = cross_view_disagreement(asset.views, asset.cameras, RayCaster.from_mesh(asset.mesh), n_points=4000)
+    assert dis.points > 500 and np.isfinite(dis.mean) and dis.mean >= 0
+    one = single_colour_fraction(asset.texture, asset.seen)
+    assert 0 < one.fraction <= 1 and one.texels == int(asset.seen.sum())
+    split = two_tone_split(asset.texel_xyz, asset.texture, "red", "blue", mask=asset.seen)
+    assert split.n_upper > 0 and split.n_lower > 0
 
 
 def _cli(*args, cwd=None):

@@ -378,3 +378,16 @@ def test_controlnet_depth_matters_and_image_resolution_depth(cnet_model):
     assert np.abs(a - b).max() > 1e-5
     assert not np.allclose(m.make_denoiser("guess")(x, 500, depth, ["a vase"]),
                            m.make_denoiser("normal")(x, 500, depth, ["a vase"]))
+
+
+def test_sample_size_comes_from_manifest(folder_copy, model):
+    assert model.sample_size == 64  # a folder without the key: SD2's latent side
+    _edit_manifest(folder_copy, lambda d: d.__setitem__("sample_size", 16))
+    assert load_model(folder_copy, provider="cpu").sample_size == 16
+
+
+@pytest.mark.parametrize("bad", [12, 0, -8, "64", True, 64.0])
+def test_bad_sample_size(folder_copy, bad):
+    _edit_manifest(folder_copy, lambda d: d.__setitem__("sample_size", bad))
+    with pytest.raises(ModelError, match=r"manifest.json: 'sample_size' is .*expected a positive multiple of 8"):
+        read_manifest(folder_copy, verify_checksums=False)

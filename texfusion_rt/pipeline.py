@@ -39,13 +39,23 @@ class TexturedAsset:
     mesh : the :class:`~texfusion_rt.mesh.PreparedMesh` (normalized frame, UV atlas).
     texture : (S, S, 3) float32 in [0, 1], row 0 at the top (v = 1).
     views : (N, 8h, 8w, 3) float32 in [0, 1], the decoded round-2 views.
-    report : dict (config, seed, model hash, coverage, UNet calls, timings, versions).
+    report : dict (config with the effective latent resolution, seed, model hash, coverage, UNet
+        calls, timings, versions).
+    seen : (S, S) bool, texels whose surface point some decoded view saw (the rest were filled
+        by the bake); False outside the UV atlas. None when not computed.
+    texel_xyz : (S, S, 3) float32, surface point of each texel center in the normalized frame
+        (+y up, centred on the bounding box); zeros outside the UV atlas. None when not computed.
+    cameras : the N cameras of ``views``.
+    Of these, only mesh, texture, views and report are written by :meth:`save`.
     """
 
     mesh: object
     texture: np.ndarray
     views: np.ndarray
     report: dict = field(default_factory=dict)
+    seen: np.ndarray | None = None
+    texel_xyz: np.ndarray | None = None
+    cameras: list = field(default_factory=list)
 
     def save(self, path: str | os.PathLike, config: TextureConfig | None = None) -> list[Path]:
         """Write ``OUT.glb``, ``OUT.obj`` (+ ``.mtl`` and texture), ``OUT.views.png``,
@@ -128,8 +138,9 @@ def _check_config(cfg: TextureConfig) -> None:
         raise ConfigError(f"rounds.t_min, t_max = {r.t_min}, {r.t_max}; expected 0 <= t_min < t_max <= 1000")
     if not (r.eta >= 0 and 0 <= r.tau1 <= 1 and 0 <= r.tau2 <= 1):
         raise ConfigError("rounds.eta must be >= 0 and rounds.tau1, tau2 in [0, 1]")
-    if r.resolution < 8 or r.resolution % 8:
-        raise ConfigError(f"rounds.resolution = {r.resolution}; expected a multiple of 8, at least 8")
+    if r.resolution is not None and (r.resolution < 8 or r.resolution % 8):
+        raise ConfigError(f"rounds.resolution = {r.resolution}; expected a multiple of 8, at least 8 "
+                          "(or none: the model's sample_size)")
     if not 16 <= cfg.bake.texture_size <= 4096:
         raise ConfigError(f"bake.texture_size = {cfg.bake.texture_size}; expected 16..4096")
     if cfg.bake.pad_texels < 0:
@@ -163,7 +174,7 @@ def texture_mesh(
     from .mesh import PreparedMesh, load_mesh
     from .models import Model, load_model
     from .raycast import RayCaster
-    from .rounds import guidance_for, texfusion_rounds
+    from .rounds import guidance_for, run_rounds
     from .schedule import alphas_cumprod
     from .texsize import round_layout
 
@@ -184,11 +195,12 @@ def texture_mesh(
             mc = cfg.mesh
             prepared = load_mesh(mesh, up=mc.up, front=mc.front, uv=mc.uv, max_faces=mc.max_faces)
         caster = RayCaster.from_mesh(prepared)
-        layout = round_layout(prepared, cfg.rounds.preset, cfg.rounds.resolution, cfg.bake.round2_fov_scale)
 
     with timer.stage("load model"):
         mdl = model if isinstance(model, Model) else load_model(
             model, provider=cfg.runtime.provider, threads=cfg.runtime.threads)
+        # rounds.resolution None: the latent side the model was trained at (its sample_size)
+        cfg = dataclasses.replace(cfg, rounds=cfg.rounds.with_default_resolution(mdl.sample_size))
         g = cfg.guidance
         preset_g = guidance_for(cfg.rounds.preset)
         mode = g.mode or preset_g["guidance"]
@@ -202,8 +214,9 @@ def texture_mesh(
                       "views": ev.views})
 
     with timer.stage("sims"):
-        two = texfusion_rounds(denoiser, prepared, prompt, abar, rng, cfg.rounds, raycaster=caster,
-                               layout=layout, channels=mdl.latent_channels, callback=on_event)
+        layout = round_layout(prepared, cfg.rounds.preset, cfg.rounds.resolution, cfg.bake.round2_fov_scale)
+        two = run_rounds(denoiser, prepared, prompt, abar, rng, cfg.rounds, raycaster=caster,
+                         layout=layout, channels=mdl.latent_channels, callback=on_event)
 
     with timer.stage("decode"):
         x0 = np.ascontiguousarray(two.x0_views, np.float32)
@@ -228,6 +241,10 @@ def texture_mesh(
         seen = seen_by_samples(raster.xyz, samples)
         texture = bake_texture(raster, colors, seen=seen, pad_texels=cfg.bake.pad_texels)
         texture = np.clip(texture, 0.0, 1.0).astype(np.float32)
+        seen_img = np.zeros(S * S, bool)
+        seen_img[raster.texel] = seen
+        texel_xyz = np.zeros((S * S, 3), np.float32)
+        texel_xyz[raster.texel] = raster.xyz
 
     report = {
         "texfusion_rt": __version__,
@@ -247,7 +264,9 @@ def texture_mesh(
         "timings_s": dict(timer.times, total=round(time.perf_counter() - t_start, 3)),
         "versions": _versions(),
     }
-    return TexturedAsset(mesh=prepared, texture=texture, views=views, report=report)
+    return TexturedAsset(mesh=prepared, texture=texture, views=views, report=report,
+                         seen=seen_img.reshape(S, S), texel_xyz=texel_xyz.reshape(S, S, 3),
+                         cameras=[buf.camera for buf in two.views])
 
 
 def _versions() -> dict:

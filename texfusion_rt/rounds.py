@@ -23,21 +23,33 @@ Randomness, in order from the one generator: round-1 camera jitter for all steps
 ``2 * copies * 9`` uniforms, see :func:`~texfusion_rt.cameras.jitter_cameras`), z_T (H1, W1, C)
 float32, round 1's SIMS draws (see :func:`~texfusion_rt.sims.sims`), the round-2 encoding noise
 (H2, W2, C) float32, round 2's SIMS draws.
+
+``rounds.sampler = "independent"`` replaces both rounds by :func:`independent_rounds`: every view
+denoised on its own with the same schedules, the baseline the paper argues against, kept to
+measure what SIMS buys (:mod:`texfusion_rt.consistency`).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Callable, Literal
+from dataclasses import dataclass, replace
+from typing import Callable, Literal, Sequence
 
 import numpy as np
 
-from .cameras import Preset, jitter_cameras, preset_cameras
+from .cameras import Camera, Preset, jitter_cameras, preset_cameras
 from .errors import ConfigError
-from .schedule import DEFAULT_STEPS, DEFAULT_T_MAX, DEFAULT_T_MIN, Schedule, ddim_schedule, forward_diffuse
-from .sims import Denoiser, Renoise, SimsEvent, SimsResult, sims
+from .gbuffer import ViewBuffers
+from .schedule import (
+    DEFAULT_STEPS, DEFAULT_T_MAX, DEFAULT_T_MIN, Schedule, ddim_coefficients, ddim_schedule, ddim_step,
+    forward_diffuse,
+)
+from .sims import Denoiser, Renoise, SimsEvent, SimsResult, sims, view_prompt
 
 Guidance = Literal["joint", "text", "joint+text"]
+Sampler = Literal["sims", "independent"]
+# Latent view side when neither the config nor a model says otherwise (SD2's 64 x 64 latents);
+# the pipeline fills ``RoundsConfig.resolution`` from the model's ``sample_size``.
+DEFAULT_RESOLUTION = 64
 
 
 @dataclass(frozen=True)
@@ -52,7 +64,11 @@ class RoundsConfig:
         2 copies x 9 = 18 views per step; human: the 24 fixed cameras in both rounds).
     jitter_copies, jitter_deg : 2 draws per camera, up to 10 degrees on azimuth and elevation.
     renoise : "shared" (Algorithm 1, eps_i once per step) or "fresh".
-    resolution : latent view size h = w (64 for SD2).
+    resolution : latent view size h = w; None means the model's ``sample_size`` (64 for SD2),
+        filled in by the pipeline (:meth:`with_default_resolution`); the rounds run at
+        :data:`DEFAULT_RESOLUTION` when it is still None.
+    sampler : "sims" (both rounds of SIMS, :func:`texfusion_rounds`) or "independent" (every view
+        on its own, :func:`independent_rounds`: the ablation baseline).
     """
 
     preset: Preset = "object"
@@ -68,7 +84,18 @@ class RoundsConfig:
     jitter_copies: int = 2
     jitter_deg: float = 10.0
     renoise: Renoise = "shared"
-    resolution: int = 64
+    resolution: int | None = None
+    sampler: Sampler = "sims"
+
+    def with_default_resolution(self, sample_size: int) -> "RoundsConfig":
+        """This config with ``resolution`` set to ``sample_size`` (the model's latent side) when
+        it is None; an explicit resolution is kept."""
+        return self if self.resolution is not None else replace(self, resolution=int(sample_size))
+
+    @property
+    def latent_resolution(self) -> int:
+        """The effective latent view side: ``resolution``, or :data:`DEFAULT_RESOLUTION` when None."""
+        return DEFAULT_RESOLUTION if self.resolution is None else int(self.resolution)
 
 
 def guidance_for(preset: Preset) -> dict:
@@ -144,6 +171,7 @@ def texfusion_rounds(
     prefetch: int = 24,
 ) -> TwoRounds:
     """Run both rounds of SIMS on a prepared mesh (paper 4.2.3; module doc for the choices).
+    This is ``rounds.sampler = "sims"``; :func:`run_rounds` dispatches on the sampler.
 
     denoiser : guided denoiser for the preset (see :func:`guidance_for`).
     mesh : :class:`~texfusion_rt.mesh.PreparedMesh`. prompt : the text prompt.
@@ -160,10 +188,10 @@ def texfusion_rounds(
     if layout is None:
         from .texsize import round_layout
 
-        layout = round_layout(mesh, cfg.preset, resolution=cfg.resolution)
+        layout = round_layout(mesh, cfg.preset, resolution=cfg.latent_resolution)
     s1, s2 = round_schedules(abar_train, cfg)
     jitter = cfg.jitter if cfg.jitter is not None else cfg.preset == "object"
-    res = cfg.resolution
+    res = cfg.latent_resolution
 
     # Round 1: jittered cameras, drawn for all steps up front so their buffers can be computed ahead.
     tex1 = tuple(layout.tex_shape1)
@@ -190,3 +218,183 @@ def texfusion_rounds(
         eta=cfg.eta, tau=cfg.tau2, renoise=cfg.renoise, callback=callback, round_label=2, prefetch=prefetch,
     )
     return TwoRounds(round1=r1, round2=r2, layout=layout, schedules=(s1, s2), round2_start=z_start)
+
+
+@dataclass(frozen=True, eq=False)
+class IndependentEvent:
+    """What the progress callback of :func:`independent_rounds` receives after each step, i.e.
+    after one denoiser call that carried every view.
+
+    round : 1 or 2; step : 0-based (0 .. steps-1); level : the paper's i (T .. 1), going from
+    t = ``t`` to t = ``t_prev``; view : ``views - 1`` (the call covered all views); views : N.
+    """
+
+    round: int
+    step: int
+    steps: int
+    level: int
+    t: int
+    t_prev: int
+    view: int
+    views: int
+
+
+@dataclass(frozen=True, eq=False)
+class IndependentViews:
+    """Output of :func:`independent_rounds`; the pipeline reads ``x0_views`` and ``views`` from it
+    as it does from :class:`TwoRounds`.
+
+    x0_views : (N, C, h, w) float32, every view's x0 prediction of round 2's last step (the
+        output to decode), background pixels included.
+    views : the N :class:`~texfusion_rt.gbuffer.ViewBuffers` (round-2 texture size);
+    cameras : their cameras. layout : the texture sizes and FOVs. schedules : (round 1, round 2).
+    x0_round1 : (N, C, h, w) float32, round 1's last-step x0 predictions.
+    round2_start : (N, C, h, w) float32, those encoded to t = round2_t (where round 2 starts).
+    steps : denoiser steps run (round 1 + round 2), each one call with all N views.
+    """
+
+    x0_views: np.ndarray
+    views: list[ViewBuffers]
+    cameras: list[Camera]
+    layout: object
+    schedules: tuple[Schedule, Schedule]
+    x0_round1: np.ndarray
+    round2_start: np.ndarray
+    steps: int
+
+
+def _denoise_views(
+    denoiser: Denoiser, x: np.ndarray, t: int, depth: np.ndarray, prompts: Sequence[str], bufs: Sequence[ViewBuffers]
+) -> np.ndarray:
+    """eps (V, C, h, w) float32 for all views in one denoiser call; a denoiser with
+    ``observe_view`` (an oracle, which takes V = 1) is called once per view after observing it."""
+    observe = getattr(denoiser, "observe_view", None)
+    if observe is None:
+        return np.asarray(denoiser(x, t, depth, list(prompts)), np.float32).reshape(x.shape)
+    eps = np.empty_like(x)
+    for n, buf in enumerate(bufs):
+        observe(buf)
+        eps[n] = np.asarray(denoiser(x[n : n + 1], t, depth[n : n + 1], [prompts[n]]), np.float32)[0]
+    return eps
+
+
+def _ddim_views(
+    denoiser: Denoiser,
+    x: np.ndarray,
+    schedule: Schedule,
+    depth: np.ndarray,
+    prompts: Sequence[str],
+    bufs: Sequence[ViewBuffers],
+    rng: np.random.Generator,
+    eta: float,
+    tau: float,
+    callback: Callable[[IndependentEvent], None] | None,
+    round_label: int,
+) -> np.ndarray:
+    """Plain DDIM (with eta and temperature tau) on every view at once, from level T to level 0;
+    returns the last step's x0 predictions (V, C, h, w) float32. Draws (V, C, h, w) float32 from
+    ``rng`` at each step where tau * sigma_i > 0.
+
+    Notation (code -> paper): ``x`` -> x_i of every view, ``coef`` -> the DDIM scalars of step
+    i -> i-1 (alpha_i, alpha_{i-1}, sigma_i, tau), ``x0`` -> hat x_0.
+    """
+    x0 = np.zeros_like(x)
+    for step in range(schedule.steps):
+        i = schedule.steps - step
+        t, t_prev = int(schedule.timesteps[i]), int(schedule.timesteps[i - 1])
+        coef = ddim_coefficients(float(schedule.abar[i]), float(schedule.abar[i - 1]), eta=eta, tau=tau)
+        eps = _denoise_views(denoiser, x, t, depth, prompts, bufs)
+        noise = rng.standard_normal(x.shape, dtype=np.float32) if coef.prev_noise > 0 else None
+        x, x0 = ddim_step(x, eps, coef, noise)
+        if callback is not None:
+            callback(IndependentEvent(round=round_label, step=step, steps=schedule.steps, level=i, t=t,
+                                      t_prev=t_prev, view=len(bufs) - 1, views=len(bufs)))
+    return x0
+
+
+def independent_rounds(
+    denoiser: Denoiser,
+    mesh,
+    prompt: str,
+    abar_train: np.ndarray,
+    rng: np.random.Generator,
+    cfg: RoundsConfig = RoundsConfig(),
+    *,
+    raycaster=None,
+    layout=None,
+    channels: int = 4,
+    callback: Callable[[IndependentEvent], None] | None = None,
+) -> IndependentViews:
+    """Independent per-view sampling: each camera runs its own DDIM trajectory on its own latent
+    image, with no shared latent texture, no interlacing and no aggregation.
+
+    This is the baseline the paper argues against (TexFusion, Cao et al., ICCV 2023, opening of
+    Section 4: "image diffusion models in each view have no information about the generated
+    results in other views, thus there is no coherency"; the colour field then distils views that
+    disagree into a patchwork), kept for measurement only (``rounds.sampler = "independent"``; see
+    :mod:`texfusion_rt.consistency`). Everything else is SIMS's two rounds, so a comparison
+    isolates the sampler: round 2's cameras (``preset_cameras(preset, layout.fov2_deg)``, the 9
+    fixed views of ``object``), their depth (``raycaster.buffers(cam, tex2, res).depth``) and view
+    prompts, the same guided denoiser, round 1's levels with tau1, then round 1's last x0
+    predictions encoded to t = round2_t with q(z_t | z_0) and round 2's levels with tau2, the
+    same eta (:func:`round_schedules`). One denoiser call per step carries all N views: steps1 +
+    steps2 calls of N views each (a denoiser with ``observe_view``, i.e. an oracle, is called per
+    view instead).
+
+    Arguments as :func:`texfusion_rounds` (``prefetch`` aside). Returns :class:`IndependentViews`.
+
+    Randomness, in order from ``rng``: x_T (N, C, h, w) float32 ~ N(0, I) (each view's own noise
+    over the whole latent image); at each round-1 step with tau1 * sigma_i > 0 the DDIM noise
+    (N, C, h, w) float32; the encoding noise (N, C, h, w) float32; at each round-2 step with
+    tau2 * sigma_i > 0 its DDIM noise (N, C, h, w) float32. Same seed, same bytes.
+
+    Notation (code -> paper): ``x_T`` -> x_T of every view, ``x0_lr`` -> round 1's hat x_0,
+    ``x_start`` -> x_{t=round2_t} = sqrt(alpha) hat x_0 + sqrt(1 - alpha) e.
+    """
+    if raycaster is None:
+        from .raycast import RayCaster
+
+        raycaster = RayCaster.from_mesh(mesh)
+    if layout is None:
+        from .texsize import round_layout
+
+        layout = round_layout(mesh, cfg.preset, resolution=cfg.latent_resolution)
+    s1, s2 = round_schedules(abar_train, cfg)
+    res = cfg.latent_resolution
+    tex2 = tuple(layout.tex_shape2)
+    cams = preset_cameras(cfg.preset, layout.fov2_deg)
+    bufs = [raycaster.buffers(cam, tex2, res) for cam in cams]
+    depth = np.stack([np.asarray(b.depth, np.float32)[None] for b in bufs])  # (N, 1, h, w)
+    prompts = [view_prompt(prompt, cam) for cam in cams]
+    N = len(cams)
+
+    x_T = rng.standard_normal((N, channels, res, res), dtype=np.float32)  # x_T ~ N(0, I), per view
+    x0_lr = _ddim_views(denoiser, x_T, s1, depth, prompts, bufs, rng, cfg.eta, cfg.tau1, callback, 1)
+    noise = rng.standard_normal(x0_lr.shape, dtype=np.float32)
+    x_start = forward_diffuse(x0_lr, float(s2.abar[-1]), noise)  # q(x_{round2_t} | x0)
+    x0 = _ddim_views(denoiser, x_start, s2, depth, prompts, bufs, rng, cfg.eta, cfg.tau2, callback, 2)
+    return IndependentViews(
+        x0_views=np.ascontiguousarray(x0, np.float32), views=bufs, cameras=list(cams), layout=layout,
+        schedules=(s1, s2), x0_round1=x0_lr, round2_start=x_start, steps=s1.steps + s2.steps,
+    )
+
+
+SAMPLERS = {"sims": texfusion_rounds, "independent": independent_rounds}
+
+
+def run_rounds(
+    denoiser: Denoiser,
+    mesh,
+    prompt: str,
+    abar_train: np.ndarray,
+    rng: np.random.Generator,
+    cfg: RoundsConfig = RoundsConfig(),
+    **options,
+) -> TwoRounds | IndependentViews:
+    """The sampler ``cfg.sampler`` names: :func:`texfusion_rounds` ("sims") or
+    :func:`independent_rounds` ("independent"); ``options`` go to it (raycaster, layout,
+    channels, callback). Both results have ``x0_views`` (N, C, h, w) and ``views``."""
+    fn = SAMPLERS.get(cfg.sampler)
+    if fn is None:
+        raise ConfigError(f"rounds.sampler = {cfg.sampler!r}; expected one of {', '.join(map(repr, SAMPLERS))}")
+    return fn(denoiser, mesh, prompt, abar_train, rng, cfg, **options)

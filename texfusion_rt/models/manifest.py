@@ -3,8 +3,12 @@
 The format is documented in ``models/README.md``. :func:`read_manifest` refuses, each with a
 :class:`~texfusion_rt.errors.ModelError` whose message names the file: a missing or unparsable
 manifest, an unknown ``format_version``, a missing key, a file name that leaves the folder, a
-missing file, and a sha256 mismatch. Graph signatures are checked later against the ONNX sessions
-(:mod:`texfusion_rt.models.session`).
+missing file, a sha256 mismatch, and an optional key of the wrong kind. Graph signatures are
+checked later against the ONNX sessions (:mod:`texfusion_rt.models.session`).
+
+Optional top-level keys: ``sample_size`` (int, the UNet's latent side h = w it was trained at, a
+positive multiple of 8: 64 for SD2, 16 for a toy model; folders written before the key existed
+get :data:`DEFAULT_SAMPLE_SIZE`).
 """
 
 from __future__ import annotations
@@ -21,6 +25,8 @@ from .graphs import CONTROLNET_ROLES, GRAPH_ROLES, GraphSpec, TensorSpec
 FORMAT_NAME = "texfusion-rt-model"
 FORMAT_VERSION = 1
 MANIFEST_NAME = "manifest.json"
+# latent side of a folder whose manifest has no "sample_size" (SD2's 64 x 64 latents)
+DEFAULT_SAMPLE_SIZE = 64
 
 # backbone kind -> graph roles it must name, and where its depth goes
 BACKBONE_GRAPHS = {"sd2-depth": GRAPH_ROLES, "sd15-controlnet-depth": CONTROLNET_ROLES}
@@ -74,6 +80,7 @@ class Manifest:
     exporter: dict
     sha256: str
     raw: dict = field(repr=False)
+    sample_size: int = DEFAULT_SAMPLE_SIZE
 
     def __getitem__(self, key: str) -> Any:  # dict-like access to the raw JSON
         return self.raw[key]
@@ -106,6 +113,17 @@ def _check_keys(obj: dict, required: dict, where: str, mpath: Path) -> None:
         if isinstance(val, bool) or not isinstance(val, typ):
             names = typ.__name__ if isinstance(typ, type) else "/".join(t.__name__ for t in typ)
             raise ModelError(f"{mpath}: '{where}{key}' should be {names}, got {type(val).__name__}")
+
+
+def _sample_size(raw: dict, mpath: Path) -> int:
+    """The optional ``sample_size``: a positive multiple of 8, DEFAULT_SAMPLE_SIZE when absent."""
+    if "sample_size" not in raw:
+        return DEFAULT_SAMPLE_SIZE
+    val = raw["sample_size"]
+    if isinstance(val, bool) or not isinstance(val, int) or val < 8 or val % 8:
+        raise ModelError(f"{mpath}: 'sample_size' is {val!r}; expected a positive multiple of 8 "
+                         "(the UNet's latent side, e.g. 64 for SD2)")
+    return val
 
 
 def _inside(folder: Path, name: str, mpath: Path) -> Path:
@@ -175,6 +193,7 @@ def read_manifest(folder: str | Path, verify_checksums: bool = True) -> Manifest
     if raw["depth"]["position"] != DEPTH_POSITION[backbone]:
         raise ModelError(f"{mpath}: depth.position {raw['depth']['position']!r}; a {backbone} model "
                          f"takes {DEPTH_POSITION[backbone]!r}")
+    sample_size = _sample_size(raw, mpath)
 
     files: dict[str, str] = {}
     for name, digest in raw["files"].items():
@@ -228,4 +247,5 @@ def read_manifest(folder: str | Path, verify_checksums: bool = True) -> Manifest
         exporter=dict(raw["exporter"]),
         sha256=hashlib.sha256(data_bytes).hexdigest(),
         raw=raw,
+        sample_size=sample_size,
     )

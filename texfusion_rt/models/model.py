@@ -28,7 +28,8 @@ class Model:
     Attributes: ``manifest`` (:class:`Manifest`), ``scheduler_config`` (diffusers-style dict:
     ``num_train_timesteps``, ``beta_start``, ``beta_end``, ``beta_schedule``, ``prediction_type``,
     ...), ``latent_channels`` (4), ``vae_scale_factor`` (8), ``scaling_factor`` (e.g. 0.18215,
-    from the manifest), ``manifest_sha256``, ``provider`` (``"cpu"``/``"cuda"``), ``graphs``
+    from the manifest), ``sample_size`` (the UNet's latent side h = w it was trained at, from the
+    manifest; 64 for folders without the key), ``manifest_sha256``, ``provider`` (``"cpu"``/``"cuda"``), ``graphs``
     (role -> :class:`Graph`).
     """
 
@@ -42,6 +43,7 @@ class Model:
         self.latent_channels = manifest.latent_channels
         self.vae_scale_factor = manifest.vae_scale_factor
         self.scaling_factor = manifest.scaling_factor
+        self.sample_size = manifest.sample_size
         self.manifest_sha256 = manifest.sha256
         self.text_length = int(manifest.text["max_length"])
         self.hidden_size = int(manifest.text["hidden_size"])
