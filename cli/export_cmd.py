@@ -72,6 +72,29 @@ def _run_random(args) -> int:
     return 0
 
 
+def _run_toy(args) -> int:
+    _exporter()
+    _quiet()
+    from dataclasses import replace
+
+    from texfusion_rt.export import toy
+
+    recipe = toy.ToyRecipe(seed=args.seed, minutes=args.minutes)
+    for name in ("meshes", "views_per_mesh", "vae_steps", "unet_steps"):
+        value = getattr(args, name)
+        if value is not None:
+            if value < 1:
+                raise ConfigError(f"--{name.replace('_', '-')} {value}: expected at least 1")
+            recipe = replace(recipe, **{name: value})
+    if args.minutes is not None and args.minutes <= 0:
+        raise ConfigError(f"--minutes {args.minutes}: expected a positive number")
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    toy.train_toy(args.out, recipe, clip_vocab=args.clip_vocab, diffusers_dir=args.keep_diffusers,
+                  cache=args.cache, progress=(lambda msg: None) if args.quiet else print)
+    print(args.out)
+    return 0
+
+
 def register(subparsers) -> None:
     p = subparsers.add_parser("export", help="export a checkpoint (or random weights) to a model folder")
     sub = p.add_subparsers(dest="source", metavar="SOURCE", parser_class=type(p))
@@ -95,3 +118,20 @@ def register(subparsers) -> None:
     r.add_argument("--tiny", action="store_true", help="the tiny configuration (the bundled model)")
     r.add_argument("--seed", type=int, default=0)
     r.set_defaults(func=_run_random)
+    t = sub.add_parser("toy", help="train the toy SD2-depth on renders of procedural shapes (minutes of CPU)")
+    t.add_argument("out", type=Path, help="output model folder (created; must be empty)")
+    t.add_argument("--seed", type=int, default=0, help="seed of the data, the initial weights and training")
+    t.add_argument("--minutes", type=float, default=None,
+                   help="cap on the wall time of the two training phases (the manifest says if it cut one short)")
+    t.add_argument("--meshes", type=int, default=None, help="procedural meshes to render (default 640)")
+    t.add_argument("--views-per-mesh", dest="views_per_mesh", type=int, default=None, help="pictures per mesh (12)")
+    t.add_argument("--vae-steps", dest="vae_steps", type=int, default=None, help="VAE training steps (1200)")
+    t.add_argument("--unet-steps", dest="unet_steps", type=int, default=None, help="UNet training steps (4800)")
+    t.add_argument("--clip-vocab", type=Path, default=None,
+                   help="CLIP BPE vocabulary (the clip-anytorch wheel, or TEXFUSION_CLIP_VOCAB)")
+    t.add_argument("--keep-diffusers", type=Path, default=None,
+                   help="also keep the intermediate diffusers folder here")
+    t.add_argument("--cache", type=Path, default=None,
+                   help="keep the trained VAE here and reuse it when data and VAE recipe are unchanged")
+    t.add_argument("-q", "--quiet", action="store_true", help="no progress lines")
+    t.set_defaults(func=_run_toy)

@@ -286,6 +286,7 @@ def write_folder(comp: Components, out: str | Path, *, fp16: bool = False, opset
         "precision": "fp16" if fp16 else "fp32",
         "latent_channels": n_latent,
         "vae_scale_factor": scale,
+        "sample_size": int(unet.config.sample_size),
         "scaling_factor": float(vae.config.scaling_factor),
         "prediction_type": sched.get("prediction_type", "epsilon"),
         "scheduler": sched,

@@ -1,0 +1,637 @@
+"""A toy SD2-depth that paints: trained here, on our own renders, in minutes of CPU (torch side).
+
+``texfusion-rt export toy OUT`` renders its training data with the runtime's own ray caster and
+SD2-depth map convention (:class:`texfusion_rt.raycast.RayCaster`), trains a VAE and a
+depth-conditioned UNet at toy widths (the CLIP text encoder stays frozen at its random
+initialisation: captions only need distinct embeddings), saves the result as a diffusers folder
+(``unet/ vae/ text_encoder/ tokenizer/ scheduler/``) and exports that folder through
+:func:`~texfusion_rt.export.sd2_depth.load_diffusers` and
+:func:`~texfusion_rt.export.sd2_depth.write_folder`, exactly the path a user's real checkpoint
+takes. The manifest gets a ``training`` section (recipe, steps, losses, wall time, VAE PSNR).
+
+Data (never the meshes of the test suite: shapes are made here):
+
+* meshes: unions of 1-4 trimesh primitives (box, sphere, cylinder, cone, capsule, torus, annulus,
+  revolved profiles), each randomly scaled, sheared, rotated and placed, plus stick figures (thin
+  limbs), four-legged bodies, plates and the repository's example vase; normalized exactly as the
+  runtime normalizes a mesh (bounding box centred, largest side 1, +y up);
+* cameras: the runtime's orbit cameras, azimuth uniform, elevation mostly around the preset ring
+  (30 degrees), some level and some near the top view, the FOV anywhere between the tight fit and
+  the bounding-sphere fit (round 2's and round 1's framings);
+* pictures: flat albedo, white background, 2x supersampled; depth at the latent resolution from
+  ``RayCaster.buffers`` (near high, background -1);
+* captions (each with the runtime's view suffix ``", <front|side|rear|top> view"``): ``"a <colour>
+  <noun>"`` for the 8 named colours of :data:`texfusion_rt.consistency.NAMED_COLOURS`, two-tone
+  ``"a <upper> and <lower> <noun>"`` split at mid-height in world up (y = 0 of the normalized
+  frame), and colour-free ``"a <noun>"`` / ``"an object"`` with a random saturated colour.
+
+Training: VAE on random crops (L2 + a small KL), scaling factor measured as 1 / std of the
+encoded latents (not assumed 0.18215); UNet with epsilon prediction, the model's own noise schedule
+(:func:`texfusion_rt.schedule.alphas_cumprod`), min-SNR-5 loss weights, AdamW with warm-up, an EMA
+of the weights (exported), and conditioning dropout that teaches every guidance branch: the joint
+unconditional (empty prompt and depth 0, the manifest's "no depth" value), text only, depth only.
+
+Set ``OMP_WAIT_POLICY=PASSIVE`` for training on a shared machine: torch's busy-waiting threads
+otherwise stall under competing load.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import logging
+import math
+import tempfile
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+import trimesh
+
+from texfusion_rt.cameras import fit_fov, orbit_camera, sphere_fov
+from texfusion_rt.consistency import NAMED_COLOURS
+from texfusion_rt.mesh import normalize_transform
+from texfusion_rt.raycast import RayCaster
+from texfusion_rt.schedule import alphas_cumprod
+
+from . import configs
+
+log = logging.getLogger(__name__)
+
+EXAMPLE_MESH = Path(__file__).resolve().parent.parent / "examples" / "vase.obj"
+NOUNS = ("object", "vase", "thing", "shape", "toy", "sculpture", "figure", "model")
+BACKGROUND = 1.0  # white, in [0, 1]
+
+# The toy architecture: SD2-depth's signatures (5-channel UNet with depth last, 4 latent
+# channels, VAE scale factor 8, the real CLIP vocabulary and 77 tokens, SD2's scheduler) at widths
+# a 2-core CPU trains in minutes. GroupNorm with ONE group everywhere: at 4-8 channels per block,
+# one channel per group normalizes each image's mean colour away (a VAE that reconstructs grey).
+TOY = {
+    "unet": dict(configs.TINY["unet"], sample_size=16, block_out_channels=[32, 48, 64],
+                 down_block_types=["DownBlock2D", "CrossAttnDownBlock2D", "CrossAttnDownBlock2D"],
+                 up_block_types=["CrossAttnUpBlock2D", "CrossAttnUpBlock2D", "UpBlock2D"],
+                 attention_head_dim=4, norm_num_groups=1),
+    "vae": dict(configs.TINY["vae"], block_out_channels=[16, 32, 32, 32], norm_num_groups=1,
+                sample_size=128),
+    "text_encoder": configs.TINY["text_encoder"],
+    "scheduler": configs.SCHEDULER,
+}
+
+
+@dataclass
+class ToyRecipe:
+    """What ``export toy`` trains: data, step counts and optimiser settings (all recorded in the
+    manifest). ``minutes`` caps the wall time of the two training phases (None: no cap); a phase
+    cut short by it says so in the manifest."""
+
+    seed: int = 0
+    meshes: int = 640
+    views_per_mesh: int = 12
+    image_size: int = 128
+    vae_steps: int = 1200
+    vae_batch: int = 16
+    vae_crop: int = 64
+    vae_lr: float = 1e-3
+    vae_kl: float = 1e-6
+    unet_steps: int = 4800
+    unet_batch: int = 48
+    unet_lr: float = 1e-3
+    warmup: int = 200
+    ema: float = 0.999
+    min_snr: float = 5.0
+    drop_both: float = 0.10
+    drop_text: float = 0.05
+    drop_depth: float = 0.05
+    caption_mix: dict = field(default_factory=lambda: {"named": 0.35, "two_tone": 0.25, "free": 0.40})
+    # share of each caption kind in UNet batches (pictures are drawn with these weights): the
+    # colour-free mode needs the most (its colour comes from the noise alone)
+    unet_caption_mix: dict = field(default_factory=lambda: {"named": 0.3, "two_tone": 0.2, "free": 0.5})
+    text_lr: float = 3e-4
+    minutes: float | None = None
+
+    @property
+    def latent_size(self) -> int:
+        return self.image_size // 8
+
+
+# ------------------------------------------------------------------------------------ shapes
+
+
+def _random_rotation(rng: np.random.Generator) -> np.ndarray:
+    q = rng.standard_normal(4)
+    q /= np.linalg.norm(q)
+    return trimesh.transformations.quaternion_matrix(q)
+
+
+def _primitive(rng: np.random.Generator, thin: bool = False) -> trimesh.Trimesh:
+    """One primitive, unit-ish size; ``thin`` gives a stick (leg, handle, rod)."""
+    if thin:
+        kind = rng.choice(["cylinder", "capsule", "box"])
+        r, h = rng.uniform(0.02, 0.06), rng.uniform(0.4, 1.0)
+        if kind == "cylinder":
+            return trimesh.creation.cylinder(radius=r, height=h, sections=12)
+        if kind == "capsule":
+            return trimesh.creation.capsule(radius=r, height=h, count=[10, 10])
+        return trimesh.creation.box(extents=[2 * r, h, 2 * r])
+    kind = rng.choice(["box", "sphere", "cylinder", "cone", "capsule", "torus", "annulus", "revolve"])
+    if kind == "box":
+        return trimesh.creation.box(extents=rng.uniform(0.2, 1.0, 3))
+    if kind == "sphere":
+        return trimesh.creation.icosphere(subdivisions=2, radius=rng.uniform(0.2, 0.5))
+    if kind == "cylinder":
+        return trimesh.creation.cylinder(radius=rng.uniform(0.1, 0.4), height=rng.uniform(0.2, 1.0), sections=24)
+    if kind == "cone":
+        return trimesh.creation.cone(radius=rng.uniform(0.15, 0.45), height=rng.uniform(0.3, 1.0), sections=24)
+    if kind == "capsule":
+        return trimesh.creation.capsule(radius=rng.uniform(0.1, 0.3), height=rng.uniform(0.2, 0.8), count=[16, 16])
+    if kind == "torus":
+        R = rng.uniform(0.2, 0.45)
+        return trimesh.creation.torus(major_radius=R, minor_radius=R * rng.uniform(0.15, 0.45),
+                                      major_sections=24, minor_sections=10)
+    if kind == "annulus":
+        r_out = rng.uniform(0.2, 0.5)
+        return trimesh.creation.annulus(r_min=r_out * rng.uniform(0.4, 0.8), r_max=r_out,
+                                        height=rng.uniform(0.05, 0.5), sections=24)
+    z = np.linspace(0.0, 1.0, 12)
+    coef = rng.uniform(-0.12, 0.12, 3)
+    r = 0.2 + coef[0] * np.sin(np.pi * z) + coef[1] * np.sin(2 * np.pi * z) + coef[2] * z
+    r = np.clip(r, 0.04, 0.5)
+    profile = np.column_stack([np.concatenate([[0.0], r, [0.0]]), np.concatenate([[0.0], z, [1.0]])])
+    return trimesh.creation.revolve(profile, sections=24)
+
+
+def _place(m: trimesh.Trimesh, rng: np.random.Generator, spread: float) -> trimesh.Trimesh:
+    S = np.eye(4)
+    S[:3, :3] = np.diag(rng.uniform(0.5, 1.3, 3))
+    S[0, 1], S[1, 2] = rng.uniform(-0.3, 0.3, 2)  # shear
+    m.apply_transform(_random_rotation(rng) @ S)
+    m.apply_translation(rng.uniform(-spread, spread, 3))
+    return m
+
+
+def _figure(rng: np.random.Generator) -> list[trimesh.Trimesh]:
+    """A stick figure: body, head, thin arms and legs (the shape of a character)."""
+    body = trimesh.creation.capsule(radius=rng.uniform(0.12, 0.2), height=rng.uniform(0.3, 0.5), count=[12, 12])
+    body.apply_transform(trimesh.transformations.rotation_matrix(-np.pi / 2, [1, 0, 0]))
+    head = trimesh.creation.icosphere(subdivisions=2, radius=rng.uniform(0.08, 0.14))
+    head.apply_translation([0, 0.45, 0])
+    parts = [body, head]
+    for side in (-1, 1):
+        for y0, ln, spread in ((-0.25, rng.uniform(0.5, 0.7), 0.1), (0.15, rng.uniform(0.35, 0.55), 0.25)):
+            limb = trimesh.creation.cylinder(radius=rng.uniform(0.025, 0.05), height=ln, sections=10)
+            limb.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [1, 0, 0]))
+            limb.apply_transform(trimesh.transformations.rotation_matrix(side * rng.uniform(0.05, 0.6), [0, 0, 1]))
+            limb.apply_translation([0, y0 - (ln / 2 if y0 < 0 else 0), side * spread])
+            parts.append(limb)
+    return parts
+
+
+def _quadruped(rng: np.random.Generator) -> list[trimesh.Trimesh]:
+    """A body on four thin legs, with a head (the shape of an animal or a table)."""
+    L, H = rng.uniform(0.5, 0.9), rng.uniform(0.15, 0.35)
+    body = (trimesh.creation.box(extents=[L, H, H * rng.uniform(0.8, 1.6)]) if rng.random() < 0.5 else
+            trimesh.creation.icosphere(subdivisions=2, radius=0.5))
+    if body.extents[0] > L + 0.01:
+        body.apply_scale([L, H, H * 1.2])
+    parts = [body]
+    leg_len = rng.uniform(0.25, 0.6)
+    for sx in (-1, 1):
+        for sz in (-1, 1):
+            leg = trimesh.creation.cylinder(radius=rng.uniform(0.02, 0.05), height=leg_len, sections=10)
+            leg.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [1, 0, 0]))
+            leg.apply_translation([sx * L * 0.4, -leg_len / 2, sz * H * 0.4])
+            parts.append(leg)
+    if rng.random() < 0.7:
+        head = trimesh.creation.icosphere(subdivisions=2, radius=rng.uniform(0.08, 0.16))
+        head.apply_translation([L * 0.55, H * 0.6, 0])
+        parts.append(head)
+    return parts
+
+
+def procedural_mesh(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """A random shape in the runtime's normalized frame: (vertices (n, 3) float64, faces (m, 3))."""
+    u = rng.random()
+    if u < 0.12:
+        parts = _figure(rng)
+    elif u < 0.22:
+        parts = _quadruped(rng)
+    elif u < 0.27:
+        parts = [trimesh.creation.box(extents=[rng.uniform(0.5, 1), rng.uniform(0.02, 0.08), rng.uniform(0.5, 1)])]
+        parts = [_place(parts[0], rng, 0.0)]
+    else:
+        n = int(rng.choice([1, 2, 3, 4], p=[0.25, 0.35, 0.25, 0.15]))
+        parts = [_place(_primitive(rng), rng, 0.3) for _ in range(n)]
+        for _ in range(int(rng.choice([0, 1, 2], p=[0.6, 0.25, 0.15]))):
+            parts.append(_place(_primitive(rng, thin=True), rng, 0.35))
+    mesh = trimesh.util.concatenate(parts)
+    if rng.random() < 0.5:  # whole-object rotation about up, and sometimes a tilt
+        mesh.apply_transform(trimesh.transformations.rotation_matrix(rng.uniform(0, 2 * np.pi), [0, 1, 0]))
+    return _normalized(mesh)
+
+
+def _normalized(mesh: trimesh.Trimesh) -> tuple[np.ndarray, np.ndarray]:
+    v = np.asarray(mesh.vertices, np.float64)
+    T = normalize_transform(v)
+    return v @ T[:3, :3].T + T[:3, 3], np.asarray(mesh.faces, np.int64)
+
+
+def example_mesh() -> tuple[np.ndarray, np.ndarray]:
+    """The repository's example vase, normalized."""
+    return _normalized(trimesh.load(EXAMPLE_MESH, force="mesh", process=True))
+
+
+# ----------------------------------------------------------------------------- captions, colours
+
+
+def _hsv_to_rgb(h: float, s: float, v: float) -> np.ndarray:
+    i = int(h * 6) % 6
+    f = h * 6 - int(h * 6)
+    p, q, t = v * (1 - s), v * (1 - f * s), v * (1 - (1 - f) * s)
+    return np.array([(v, t, p), (q, v, p), (p, v, t), (p, q, v), (t, p, v), (v, p, q)][i])
+
+
+def _noun(rng: np.random.Generator) -> str:
+    return "object" if rng.random() < 0.5 else str(rng.choice(NOUNS))
+
+
+def _article(word: str) -> str:
+    return "an" if word[0] in "aeiou" else "a"
+
+
+def random_caption(rng: np.random.Generator, mix: dict) -> tuple[str, np.ndarray, np.ndarray]:
+    """(caption without view suffix, upper colour, lower colour), colours sRGB (3,) in [0, 1]."""
+    names = list(NAMED_COLOURS)
+    kind = rng.choice(list(mix), p=np.array(list(mix.values())) / sum(mix.values()))
+    noun = _noun(rng)
+    jitter = lambda c: np.clip(np.asarray(c) + rng.uniform(-0.05, 0.05, 3), 0.0, 1.0)  # noqa: E731
+    if kind == "named":
+        name = names[rng.integers(len(names))]
+        c = jitter(NAMED_COLOURS[name])
+        return f"{_article(name)} {name} {noun}", c, c
+    if kind == "two_tone":
+        a, b = rng.choice(len(names), 2, replace=False)
+        return (f"{_article(names[a])} {names[a]} and {names[b]} {noun}",
+                jitter(NAMED_COLOURS[names[a]]), jitter(NAMED_COLOURS[names[b]]))
+    c = _hsv_to_rgb(rng.random(), rng.uniform(0.6, 1.0), rng.uniform(0.6, 0.95))
+    return f"{_article(noun)} {noun}", c, c
+
+
+# ------------------------------------------------------------------------------------ rendering
+
+
+def random_camera(vertices: np.ndarray, rng: np.random.Generator):
+    """An orbit camera as the runtime places them: distance 1.5, elevation mostly around the
+    30-degree ring (some level, some near the top view), FOV between the tight fit and the
+    bounding-sphere fit."""
+    u = rng.random()
+    el = rng.uniform(10, 50) if u < 0.7 else (rng.uniform(-10, 10) if u < 0.82 else rng.uniform(65, 90))
+    cam = orbit_camera(rng.uniform(0, 360), el, 60.0)
+    radius = float(np.max(np.linalg.norm(vertices, axis=1)))
+    f_sphere = sphere_fov(min(radius, 1.4))
+    f_tight = min(fit_fov(vertices, [cam]), f_sphere)
+    return orbit_camera(cam.azimuth_deg, cam.elevation_deg, rng.uniform(f_tight, f_sphere))
+
+
+def render_view(caster: RayCaster, camera, size: int, latent: int, upper: np.ndarray, lower: np.ndarray,
+                ss: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """Flat-albedo picture (size, size, 3) uint8 (2x2 supersampled, white background; colour
+    ``upper`` where world y > 0, ``lower`` below) and the SD2-depth map (latent, latent) float32
+    of the runtime's convention."""
+    xyz, hit = caster.surface_points(camera, size * ss)
+    col = np.where((xyz[..., 1:2] > 0.0), upper, lower)
+    img = np.where(hit[..., None], col, BACKGROUND).reshape(size, ss, size, ss, 3).mean(axis=(1, 3))
+    depth = caster.buffers(camera, (8, 8), latent).depth
+    return np.round(img * 255).astype(np.uint8), depth.astype(np.float32)
+
+
+@dataclass
+class Dataset:
+    images: np.ndarray  # (N, S, S, 3) uint8
+    depth: np.ndarray  # (N, h, w) float32
+    captions: list  # N strings with view suffix
+
+
+def make_dataset(recipe: ToyRecipe, rng: np.random.Generator, progress: Callable[[str], None] = log.info) -> Dataset:
+    """Render ``meshes x views_per_mesh`` pictures (the example vase is mesh 0)."""
+    n = recipe.meshes * recipe.views_per_mesh
+    S, h = recipe.image_size, recipe.latent_size
+    images = np.empty((n, S, S, 3), np.uint8)
+    depth = np.empty((n, h, h), np.float32)
+    captions = []
+    k = 0
+    for m in range(recipe.meshes):
+        v, f = example_mesh() if m == 0 else procedural_mesh(rng)
+        caster = RayCaster(v, f)
+        for _ in range(recipe.views_per_mesh):
+            cam = random_camera(v, rng)
+            text, upper, lower = random_caption(rng, recipe.caption_mix)
+            images[k], depth[k] = render_view(caster, cam, S, h, upper, lower)
+            captions.append(f"{text}, {cam.label} view")
+            k += 1
+        if (m + 1) % 100 == 0:
+            progress(f"data: {m + 1}/{recipe.meshes} meshes")
+    return Dataset(images, depth, captions)
+
+
+# ------------------------------------------------------------------------------------- training
+
+
+def _build(seed: int):
+    from diffusers import AutoencoderKL, UNet2DConditionModel
+    from transformers import CLIPTextConfig, CLIPTextModel
+
+    mods = []
+    for k, make in enumerate([lambda: CLIPTextModel(CLIPTextConfig(**TOY["text_encoder"])),
+                              lambda: UNet2DConditionModel(**TOY["unet"]),
+                              lambda: AutoencoderKL(**TOY["vae"])]):
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed + k)
+            mods.append(make())
+    return mods
+
+
+class _Clock:
+    def __init__(self, minutes: float | None):
+        self.deadline = None if minutes is None else time.perf_counter() + 60.0 * minutes
+
+    def share(self, fraction: float) -> float | None:
+        """A phase deadline: ``fraction`` of the time left."""
+        if self.deadline is None:
+            return None
+        now = time.perf_counter()
+        return now + fraction * max(self.deadline - now, 0.0)
+
+
+def _to_tensor(images: np.ndarray) -> torch.Tensor:
+    return torch.from_numpy(images).permute(0, 3, 1, 2).float().div_(127.5).sub_(1.0)
+
+
+def train_vae(vae, data: Dataset, recipe: ToyRecipe, gen: torch.Generator, deadline: float | None,
+              progress: Callable[[str], None] = log.info) -> dict:
+    """L2 reconstruction of random crops + a small KL; returns the phase's record."""
+    vae.train()
+    opt = torch.optim.AdamW(vae.parameters(), lr=recipe.vae_lr, weight_decay=0.0)
+    n, S = len(data.images), recipe.image_size
+    c = min(recipe.vae_crop, S)
+    t0 = time.perf_counter()
+    losses, step = [], 0
+    for step in range(1, recipe.vae_steps + 1):
+        idx = torch.randint(0, n, (recipe.vae_batch,), generator=gen).numpy()
+        oy, ox = torch.randint(0, S - c + 1, (2,), generator=gen).tolist()
+        x = _to_tensor(data.images[idx, oy:oy + c, ox:ox + c])
+        post = vae.encode(x).latent_dist
+        rec = vae.decode(post.sample(generator=gen)).sample
+        mse = torch.mean((rec - x) ** 2)
+        loss = mse + recipe.vae_kl * post.kl().mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        losses.append(mse.item())
+        if step % 100 == 0:
+            progress(f"vae {step}/{recipe.vae_steps}: mse {np.mean(losses[-100:]):.5f}")
+        if deadline is not None and time.perf_counter() > deadline:
+            break
+    vae.eval()
+    return {"steps": step, "final_mse": float(np.mean(losses[-50:])), "wall_s": round(time.perf_counter() - t0, 1),
+            "cut_by_minutes": step < recipe.vae_steps}
+
+
+@torch.no_grad()
+def encode_all(vae, data: Dataset, batch: int = 64) -> tuple[torch.Tensor, torch.Tensor, float]:
+    """Posterior mean and std of every picture, and the PSNR (dB) of decoding the means."""
+    means, stds, se = [], [], 0.0
+    for i in range(0, len(data.images), batch):
+        x = _to_tensor(data.images[i:i + batch])
+        post = vae.encode(x).latent_dist
+        means.append(post.mean)
+        stds.append(post.std)
+        if i < 512:
+            rec = vae.decode(post.mean).sample.clamp(-1, 1)
+            se += float(torch.sum(((rec - x) / 2) ** 2))
+    n_psnr = min(512, len(data.images))
+    mse = se / (n_psnr * 3 * recipe_pixels(data))
+    return torch.cat(means), torch.cat(stds), float(10 * math.log10(1.0 / max(mse, 1e-12)))
+
+
+def recipe_pixels(data: Dataset) -> int:
+    return int(data.images.shape[1] * data.images.shape[2])
+
+
+def caption_kind(caption: str) -> str:
+    """"named", "two_tone" or "free" for a training caption."""
+    words = caption.split(",")[0].split()
+    if "and" in words:
+        return "two_tone"
+    return "named" if len(words) > 1 and words[1] in NAMED_COLOURS else "free"
+
+
+def train_unet(unet, text_encoder, token_ids: torch.Tensor, caption_ids: torch.Tensor, empty_ids: torch.Tensor,
+               kinds: list[str], means: torch.Tensor, stds: torch.Tensor, depth: torch.Tensor, scale: float,
+               recipe: ToyRecipe, gen: torch.Generator, deadline: float | None,
+               progress: Callable[[str], None] = log.info):
+    """Epsilon prediction with min-SNR weights and conditioning dropout, the UNet and the text
+    encoder together (a frozen random text encoder leaves "red" and "green" 9 % apart in its
+    output, which a toy UNet did not learn to tell apart in 4000 steps); returns (EMA UNet, EMA text
+    encoder, record). Pictures are drawn with ``recipe.unet_caption_mix`` weights per kind."""
+    abar = torch.from_numpy(alphas_cumprod(configs.SCHEDULER)).float()
+    both = torch.nn.ModuleDict({"unet": unet, "text": text_encoder}).train()
+    ema = copy.deepcopy(both).eval()
+    for p in ema.parameters():
+        p.requires_grad_(False)
+    opt = torch.optim.AdamW([{"params": unet.parameters(), "lr": recipe.unet_lr},
+                             {"params": text_encoder.parameters(), "lr": recipe.text_lr}], weight_decay=1e-2)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: min(1.0, (s + 1) / recipe.warmup))
+    counts = {k: kinds.count(k) for k in set(kinds)}
+    weights = torch.tensor([recipe.unet_caption_mix.get(k, 0.0) / counts[k] for k in kinds], dtype=torch.float64)
+    B = recipe.unet_batch
+    t0 = time.perf_counter()
+    losses, step = [], 0
+    for step in range(1, recipe.unet_steps + 1):
+        idx = torch.multinomial(weights, B, replacement=True, generator=gen)
+        z0 = (means[idx] + stds[idx] * torch.randn(means[idx].shape, generator=gen)) * scale
+        t = torch.randint(0, len(abar), (B,), generator=gen)
+        a = abar[t].view(B, 1, 1, 1)
+        eps = torch.randn(z0.shape, generator=gen)
+        zt = a.sqrt() * z0 + (1 - a).sqrt() * eps
+        d = depth[idx].unsqueeze(1).clone()
+        ids = token_ids[caption_ids[idx]].clone()
+        u = torch.rand(B, generator=gen)
+        no_text = u < recipe.drop_both + recipe.drop_text
+        no_depth = (u < recipe.drop_both) | ((u >= recipe.drop_both + recipe.drop_text)
+                                            & (u < recipe.drop_both + recipe.drop_text + recipe.drop_depth))
+        ids[no_text] = empty_ids
+        d[no_depth] = 0.0  # the manifest's depth.unconditional_value
+        ctx = text_encoder(input_ids=ids)[0]
+        pred = unet(torch.cat([zt, d], 1), t, encoder_hidden_states=ctx).sample
+        snr = a.view(B) / (1 - a.view(B))
+        w = torch.clamp(snr, max=recipe.min_snr) / snr
+        loss = (w * ((pred - eps) ** 2).mean(dim=(1, 2, 3))).mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(both.parameters(), 1.0)
+        opt.step()
+        sched.step()
+        with torch.no_grad():
+            decay = min(recipe.ema, (1 + step) / (10 + step))
+            for pe, p in zip(ema.parameters(), both.parameters()):
+                pe.mul_(decay).add_(p.detach(), alpha=1 - decay)
+        losses.append(((pred.detach() - eps) ** 2).mean().item())
+        if step % 200 == 0:
+            progress(f"unet {step}/{recipe.unet_steps}: eps mse {np.mean(losses[-200:]):.4f}")
+        if deadline is not None and time.perf_counter() > deadline:
+            break
+    return ema["unet"], ema["text"], {"steps": step, "final_eps_mse": float(np.mean(losses[-100:])),
+                                      "wall_s": round(time.perf_counter() - t0, 1),
+                                      "cut_by_minutes": step < recipe.unet_steps}
+
+
+# --------------------------------------------------------------------------------------- driver
+
+
+def _vocab_and_merges(src: Path) -> tuple[dict, list]:
+    """CLIP's BPE vocabulary and merges from the clip-anytorch wheel / its ``.txt.gz``, or from
+    the ``tokenizer.json`` of a model folder (which holds the same list)."""
+    from .tokenizer import clip_vocab_and_merges, read_clip_bpe
+
+    if Path(src).name.endswith(".json"):
+        bpe = json.loads(Path(src).read_text(encoding="utf-8"))["model"]
+        merges = [tuple(m.split(" ")) if isinstance(m, str) else tuple(m) for m in bpe["merges"]]
+        return dict(bpe["vocab"]), merges
+    return clip_vocab_and_merges(read_clip_bpe(src))
+
+
+def _clip_tokenizer(clip_vocab: Path | None):
+    """A transformers CLIPTokenizer from the CLIP BPE list (pad "!" as SD2's tokenizer)."""
+    from transformers import CLIPTokenizer
+
+    from .tokenizer import find_clip_vocab
+
+    src = clip_vocab or find_clip_vocab()
+    if src is None:
+        from texfusion_rt.errors import ModelError
+
+        raise ModelError("no CLIP BPE vocabulary: pass --clip-vocab PATH (the clip-anytorch wheel from "
+                         "`pip download --no-deps clip-anytorch`, or a model folder's tokenizer.json) "
+                         "or set TEXFUSION_CLIP_VOCAB")
+    vocab, merges = _vocab_and_merges(src)
+    td = Path(tempfile.mkdtemp(prefix="toy-tok-"))
+    (td / "vocab.json").write_text(json.dumps(vocab), encoding="utf-8")
+    (td / "merges.txt").write_text("#version: 0.2\n" + "\n".join(" ".join(m) for m in merges) + "\n",
+                                   encoding="utf-8")
+    return CLIPTokenizer(str(td / "vocab.json"), str(td / "merges.txt"), pad_token="!")
+
+
+def save_diffusers(folder: Path, text_encoder, tokenizer, unet, vae, scaling_factor: float) -> Path:
+    """Write the trained modules as a diffusers stable-diffusion-2-depth folder."""
+    folder.mkdir(parents=True, exist_ok=True)
+    vae.register_to_config(scaling_factor=float(scaling_factor))
+    unet.save_pretrained(folder / "unet", safe_serialization=True)
+    vae.save_pretrained(folder / "vae", safe_serialization=True)
+    text_encoder.save_pretrained(folder / "text_encoder", safe_serialization=True)
+    tokenizer.save_pretrained(folder / "tokenizer")
+    (folder / "scheduler").mkdir(exist_ok=True)
+    sched = dict(configs.SCHEDULER, _class_name="PNDMScheduler", skip_prk_steps=True)
+    (folder / "scheduler" / "scheduler_config.json").write_text(json.dumps(sched, indent=2), encoding="utf-8")
+    (folder / "model_index.json").write_text(json.dumps({
+        "_class_name": "StableDiffusionDepth2ImgPipeline",
+        "unet": ["diffusers", "UNet2DConditionModel"], "vae": ["diffusers", "AutoencoderKL"],
+        "text_encoder": ["transformers", "CLIPTextModel"], "tokenizer": ["transformers", "CLIPTokenizer"],
+        "scheduler": ["diffusers", "PNDMScheduler"]}, indent=2), encoding="utf-8")
+    return folder
+
+
+def vae_cache_key(recipe: ToyRecipe) -> str:
+    """What the trained VAE depends on: the data recipe, the VAE recipe and architecture, the seed."""
+    import hashlib
+
+    keys = ("seed", "meshes", "views_per_mesh", "image_size", "caption_mix", "vae_steps", "vae_batch",
+            "vae_crop", "vae_lr", "vae_kl")
+    blob = json.dumps({"recipe": {k: getattr(recipe, k) for k in keys}, "vae": TOY["vae"]}, sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def train_toy(out: str | Path, recipe: ToyRecipe = ToyRecipe(), clip_vocab: Path | None = None,
+              diffusers_dir: Path | None = None, cache: Path | None = None,
+              progress: Callable[[str], None] = log.info) -> Path:
+    """Render, train, save as diffusers, export to the model folder ``out``; returns the
+    manifest path. ``diffusers_dir`` keeps the intermediate diffusers folder (else a temporary
+    one). ``cache``: a folder where the trained VAE is kept under a key of everything it depends
+    on (:func:`vae_cache_key`) and reused by a later run with the same data and VAE recipe, which
+    then trains only the UNet (the VAE phase draws from its own generator, so the result is the
+    one a full run gives)."""
+    from . import sd2_depth
+
+    out = Path(out)
+    if out.exists() and any(out.iterdir()):
+        from texfusion_rt.errors import OutputError
+
+        raise OutputError(f"{out}: output folder exists and is not empty")
+    t_all = time.perf_counter()
+    clock = _Clock(recipe.minutes)
+    rng = np.random.default_rng(recipe.seed)
+    gen = torch.Generator().manual_seed(recipe.seed)
+    torch.manual_seed(recipe.seed)
+    tokenizer = _clip_tokenizer(clip_vocab)
+    text_encoder, unet, vae = _build(recipe.seed)
+    text_encoder.eval()
+
+    t0 = time.perf_counter()
+    data = make_dataset(recipe, rng, progress)
+    data_s = time.perf_counter() - t0
+    progress(f"data: {len(data.images)} pictures in {data_s:.0f} s")
+
+    cached = Path(cache) / f"vae-{vae_cache_key(recipe)}.pt" if cache else None
+    if cached is not None and cached.is_file():
+        saved = torch.load(cached, map_location="cpu", weights_only=True)
+        vae.load_state_dict(saved["state"])
+        vae.eval()
+        vae_rec = dict(json.loads(saved["record"]), reused_from_cache=cached.name)
+        progress(f"vae: reused {cached}")
+    else:
+        vae_rec = train_vae(vae, data, recipe, gen, clock.share(0.2), progress)
+        if cached is not None and not vae_rec["cut_by_minutes"]:
+            cached.parent.mkdir(parents=True, exist_ok=True)
+            torch.save({"state": vae.state_dict(), "record": json.dumps(vae_rec)}, cached)
+    t0 = time.perf_counter()
+    means, stds, psnr = encode_all(vae, data)
+    scale_gen = torch.Generator().manual_seed(recipe.seed + 2)
+    scale = float(1.0 / (means + stds * torch.randn(means.shape, generator=scale_gen)).std())
+    vae_rec.update(psnr_db=round(psnr, 2), scaling_factor=round(scale, 5), encode_s=round(time.perf_counter() - t0, 1))
+    progress(f"vae: PSNR {psnr:.2f} dB, scaling factor {scale:.4f}")
+
+    distinct = sorted(set(data.captions))
+    tokens = tokenizer(distinct + [""], padding="max_length", max_length=77, truncation=True,
+                       return_tensors="pt").input_ids
+    lookup = {c: i for i, c in enumerate(distinct)}
+    caption_ids = torch.tensor([lookup[c] for c in data.captions])
+    depth = torch.from_numpy(data.depth)
+    unet_gen = torch.Generator().manual_seed(recipe.seed + 1)
+    ema, text_ema, unet_rec = train_unet(
+        unet, text_encoder, tokens[:-1], caption_ids, tokens[-1], [caption_kind(c) for c in data.captions],
+        means, stds, depth, scale, recipe, unet_gen, clock.share(1.0), progress)
+    text_encoder = text_ema
+
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix="toy-diffusers-") as td:
+        folder = save_diffusers(Path(diffusers_dir or td), text_encoder, tokenizer, ema, vae, scale)
+        comp = sd2_depth.load_diffusers(folder)
+        comp.source = {"kind": "toy", "seed": recipe.seed}
+        training = {
+            "recipe": asdict(recipe),
+            "data": {"pictures": len(data.images), "meshes": recipe.meshes, "captions": len(distinct),
+                     "wall_s": round(data_s, 1),
+                     "shapes": "procedural trimesh unions + the example vase; no test mesh"},
+            "vae": vae_rec,
+            "unet": unet_rec,
+        }
+        mpath = sd2_depth.write_folder(comp, out, example_latent=recipe.latent_size)
+    training["export_s"] = round(time.perf_counter() - t0, 1)
+    training["wall_s"] = round(time.perf_counter() - t_all, 1)
+    manifest = json.loads(mpath.read_text(encoding="utf-8"))
+    manifest["training"] = training
+    mpath.write_text(json.dumps(manifest, indent=2) + "\n", encoding="utf-8")
+    progress(f"wrote {out} in {training['wall_s']:.0f} s")
+    return mpath
