@@ -6,7 +6,6 @@ import importlib.metadata as md
 import os
 import platform
 import sys
-from pathlib import Path
 
 PACKAGES = ("texfusion-rt", "numpy", "onnxruntime", "onnxruntime-gpu", "tokenizers", "trimesh",
             "embreex", "xatlas", "OpenImageIO", "scipy", "pillow", "torch", "diffusers",
@@ -34,8 +33,16 @@ def report() -> list[str]:
         lines.append(f"default         {resolve_provider(None)} (texture --provider overrides)")
     except Exception as exc:  # report, do not fail: doctor is for diagnosing broken installs
         lines.append(f"providers       unavailable ({exc})")
-    bundled = Path(__file__).resolve().parents[1] / "models" / "tiny-sd2-depth"
-    lines.append(f"bundled model   {bundled if bundled.is_dir() else 'not found next to the package'}")
+    from texfusion_rt.models import MODEL_ENV, default_model
+
+    folder, origin = default_model()
+    if folder is None:
+        where = f"none (no bundled model in this install; set {MODEL_ENV} or pass texture -m)"
+    elif origin == MODEL_ENV:
+        where = f"{folder} (from {MODEL_ENV}{'' if folder.is_dir() else '; folder not found'})"
+    else:
+        where = f"{folder} (bundled; {MODEL_ENV} overrides)"
+    lines.append(f"default model   {where}")
     return lines
 
 

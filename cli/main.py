@@ -3,6 +3,9 @@
 Each subcommand lives in its own module with ``register(subparsers)``; the module is imported only
 when needed so that ``texfusion-rt inspect`` never loads onnxruntime or torch. Any
 :class:`~texfusion_rt.errors.TexFusionError` becomes one line on stderr and exit status 2.
+SIGINT (Ctrl-C), SIGTERM and SIGHUP all raise in the main thread, so the same cleanup runs
+(temporary files removed, the previous outputs kept), and exit with 128 + the signal number:
+130, 143, 129. Python warnings (numpy's RuntimeWarnings, trimesh's) go to the debug log (-v).
 """
 
 from __future__ import annotations
@@ -10,6 +13,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import signal
 import sys
 
 from texfusion_rt.errors import TexFusionError
@@ -23,6 +27,35 @@ COMMANDS = {
     "doctor": "doctor_cmd",
     "export": "export_cmd",
 }
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM or SIGHUP as an exception, so that everything Ctrl-C cleans up is cleaned up."""
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
+
+
+_SIGNALS = tuple(getattr(signal, n) for n in ("SIGINT", "SIGTERM", "SIGHUP") if hasattr(signal, n))
+
+
+def _on_signal(signum, frame) -> None:
+    # the first signal wins: another one must not cut short the cleanup that this one starts
+    for sig in _SIGNALS:
+        signal.signal(sig, signal.SIG_IGN)
+    if signum == signal.SIGINT:
+        raise KeyboardInterrupt
+    raise Terminated(signum)
+
+
+def _install_signal_handlers() -> dict:
+    """Route SIGINT/SIGTERM/SIGHUP to :func:`_on_signal`; returns the old handlers (none when
+    not on the main thread, where Python cannot set handlers)."""
+    try:
+        return {sig: signal.signal(sig, _on_signal) for sig in _SIGNALS}
+    except ValueError:
+        return {}
 
 
 class _Parser(argparse.ArgumentParser):
@@ -57,14 +90,26 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help(sys.stderr)
         return 2
+    logging.captureWarnings(True)
+    logging.getLogger("py.warnings").setLevel(logging.DEBUG if args.verbose else logging.ERROR)
+    old_handlers = _install_signal_handlers()
     try:
         return int(args.func(args) or 0)
     except TexFusionError as exc:
         sys.stderr.write(f"texfusion-rt: error: {exc}\n")
         return 2
+    except Terminated as exc:
+        sys.stderr.write(f"texfusion-rt: stopped by {signal.Signals(exc.signum).name}\n")
+        return 128 + exc.signum
     except KeyboardInterrupt:
         sys.stderr.write("texfusion-rt: interrupted\n")
-        return 130
+        return 128 + signal.SIGINT
+    finally:
+        for sig, handler in old_handlers.items():
+            if handler is not None:
+                signal.signal(sig, handler)
+        logging.captureWarnings(False)
+        logging.getLogger("py.warnings").setLevel(logging.NOTSET)
 
 
 if __name__ == "__main__":

@@ -17,7 +17,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "OUT.views.png, OUT.preview.png and OUT.json.")
     p.add_argument("mesh", help="mesh file (OBJ, PLY, STL, OFF, GLB, glTF)")
     p.add_argument("-p", "--prompt", required=True, help="what the texture should show")
-    p.add_argument("-m", "--model", required=True, help="model folder (e.g. models/tiny-sd2-depth)")
+    p.add_argument("-m", "--model", help="model folder (default: $TEXFUSION_MODEL, else the bundled model; "
+                                          "texfusion-rt doctor says which)")
     p.add_argument("-o", "--output", required=True, help="output path stem OUT (OUT.glb, OUT.obj, ...)")
     p.add_argument("--seed", type=int, default=0, help="seed of every random draw (default 0)")
     p.add_argument("--preset", choices=("object", "human"), help="camera preset (default object)")
@@ -102,7 +103,25 @@ class Progress:
             self.stream.flush()
 
 
+def model_folder(arg: str | None) -> Path:
+    """The model folder of ``-m`` or, without it, the default one (``$TEXFUSION_MODEL``, else the
+    bundled model)."""
+    from texfusion_rt.models import MODEL_ENV, default_model
+
+    if arg is not None:
+        folder, origin = Path(arg), ""
+    else:
+        folder, origin = default_model()
+        if folder is None:
+            raise ConfigError(f"no model: pass -m MODEL or set {MODEL_ENV} (this install has no bundled model)")
+        origin = f", from {MODEL_ENV}" if origin == MODEL_ENV else ", the bundled model"
+    if not folder.is_dir():
+        raise ConfigError(f"{folder.name}: model folder not found ({folder}{origin})")
+    return folder
+
+
 def run(args: argparse.Namespace) -> int:
+    from texfusion_rt.outputs import output_lock, output_stem
     from texfusion_rt.pipeline import texture_mesh
 
     cfg = build_config(args)
@@ -112,16 +131,17 @@ def run(args: argparse.Namespace) -> int:
         raise OutputError(f"cannot write {out}: folder {folder} does not exist")
     if not os.access(folder, os.W_OK):
         raise OutputError(f"cannot write {out}: folder {folder} is not writable")
-    model = Path(args.model)
-    if not model.is_dir():
-        raise ConfigError(f"{model.name}: model folder not found ({model})")
+    model = model_folder(args.model)
     progress = Progress(args.quiet)
-    try:
-        asset = texture_mesh(args.mesh, args.prompt, str(model), config=cfg, seed=args.seed, progress=progress)
-        progress({"stage": "write"})
-        written = asset.save(out, cfg)
-    finally:
-        progress.close()
+    # held for the whole run: a second run on the same OUT stops now instead of after its work
+    with output_lock(output_stem(out), wait=False):
+        try:
+            asset = texture_mesh(args.mesh, args.prompt, str(model), config=cfg, seed=args.seed,
+                                 progress=progress)
+            progress({"stage": "write"})
+            written = asset.save(out, cfg)
+        finally:
+            progress.close()
     if not args.quiet:
         rep = asset.report
         print(f"textured {Path(args.mesh).name}: {rep['unet_calls']} UNet calls, "

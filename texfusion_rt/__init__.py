@@ -10,7 +10,7 @@ __version__ = "0.1.0"
 
 from pathlib import Path as _Path
 
-from .errors import ConfigError, MeshError, ModelError, OutputError, TexFusionError
+from .errors import Cancelled, ConfigError, MeshError, ModelError, OutputError, TexFusionError
 
 # Installed, the repository's top-level cli/ and export/ folders are the subpackages
 # texfusion_rt.cli and texfusion_rt.export (pyproject's package-dir). Imported straight from a
@@ -67,4 +67,5 @@ __all__ = [
     "ModelError",
     "ConfigError",
     "OutputError",
+    "Cancelled",
 ]

@@ -68,9 +68,13 @@ class BakeConfig:
 @dataclass(frozen=True)
 class OutputConfig:
     """formats : mesh files to write. texture_format : png (8-bit), png16 or exr.
-    views, preview : write OUT.views.png and OUT.preview.png."""
+    views, preview : write OUT.views.png and OUT.preview.png. frame : coordinates of the written
+    GLB/OBJ: "input" (the input file's own, flattened frame: the inverse of
+    ``PreparedMesh.to_normalized``) or "normalized" (+y up, +x front, unit cube); OUT.json records
+    ``to_normalized`` either way."""
 
     formats: tuple[Literal["glb", "obj"], ...] = ("glb", "obj")
+    frame: Literal["input", "normalized"] = "input"
     texture_format: Literal["png", "png16", "exr"] = "png"
     views: bool = True
     preview: bool = True

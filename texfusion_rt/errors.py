@@ -24,3 +24,11 @@ class ConfigError(TexFusionError):
 
 class OutputError(TexFusionError):
     """An output path cannot be written."""
+
+
+class Cancelled(Exception):
+    """A run stopped because its ``cancel`` event was set (not bad input: no exit status 2).
+
+    Raised by :func:`~texfusion_rt.pipeline.texture_mesh` at the next camera-step or stage after
+    ``cancel.set()``; nothing has been written.
+    """

@@ -38,8 +38,9 @@ class PreparedMesh:
     uv : (n, 2) float64 per-vertex UVs in [0, 1] (u right, v up; see gbuffer.py).
     uv_source : "kept" (the file's UVs were valid) or "xatlas" (built here).
     atlas_utilization : fraction of the unit UV square covered by charts.
-    to_normalized : (4, 4) float64 transform from the input file's (flattened) frame.
-    source : path of the file it came from.
+    to_normalized : (4, 4) float64 transform from the input file's (flattened) frame:
+        ``vertices = input_vertices @ to_normalized[:3, :3].T + to_normalized[:3, 3]``.
+    source : absolute path of the file it came from.
     removed_faces : dict counting faces dropped by validation ("degenerate", "duplicate").
     """
 
@@ -67,6 +68,12 @@ class PreparedMesh:
     def uv_areas(self) -> np.ndarray:
         """(m,) float64 UV-space area of each face (unit square = 1)."""
         return triangle_areas(self.uv[self.faces])
+
+    def input_frame_vertices(self) -> np.ndarray:
+        """(n, 3) float64 vertices mapped back into the input file's (flattened) frame: the
+        inverse of :attr:`to_normalized` (axes, centre and scale as in the file)."""
+        T = np.asarray(self.to_normalized, np.float64)
+        return np.linalg.solve(T[:3, :3], (self.vertices - T[:3, 3]).T).T
 
     def to_trimesh(self):
         """The mesh as a ``trimesh.Trimesh`` with TextureVisuals carrying the UVs."""
@@ -236,7 +243,7 @@ def read_mesh(path: str | os.PathLike) -> RawMesh:
     f = remap[f]
     if uv is not None:
         uv = uv[used]
-    return RawMesh(vertices=v, faces=f, uv=uv, source=str(path), removed_faces=removed)
+    return RawMesh(vertices=v, faces=f, uv=uv, source=str(path.absolute()), removed_faces=removed)
 
 
 def axis_rotation(up: str = "+y", front: str = "+x") -> np.ndarray:

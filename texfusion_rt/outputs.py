@@ -1,10 +1,16 @@
 """Output files: textured GLB, OBJ + MTL + texture, texture images, JSON report, views grid.
 
 Every writer is atomic: it writes a temporary file in the destination folder (a hidden name
-ending in the real extension, so format-by-extension libraries pick the right encoder) and
-renames it over the destination with :func:`os.replace`. On any exception, KeyboardInterrupt
+ending in the real extension, so format-by-extension libraries pick the right encoder), fsyncs it
+and renames it over the destination with :func:`os.replace`. On any exception, KeyboardInterrupt
 included, the temporary files are removed and the destination is left as it was; a destination
-that cannot be written raises :class:`~texfusion_rt.errors.OutputError` naming the path.
+that cannot be written (missing folder, no permission, disk full) raises
+:class:`~texfusion_rt.errors.OutputError` naming the path.
+
+Several writes become one with :func:`transaction`: inside it, writers leave their files under
+the temporary names, and only when the block ends without an error are all of them renamed, in
+the order written, with SIGINT/SIGTERM/SIGHUP held back meanwhile. :func:`output_lock` keeps two
+processes from writing the same outputs at once (an advisory ``fcntl.flock`` on ``STEM.lock``).
 
 Conventions (see :mod:`texfusion_rt.gbuffer`): UV ``u`` right, ``v`` up, origin at the
 bottom-left of the texture image; images and textures are ``(H, W, C)`` arrays with row 0 at the
@@ -18,16 +24,23 @@ trimesh, Pillow and OpenImageIO are imported inside the functions that need them
 from __future__ import annotations
 
 import contextlib
+import contextvars
+import hashlib
 import json
+import logging
 import math
 import os
+import signal
 import tempfile
+import threading
 from pathlib import Path
 from typing import Any, Iterator, Sequence
 
 import numpy as np
 
 from .errors import OutputError
+
+log = logging.getLogger(__name__)
 
 TEXTURE_FORMATS = (".png", ".exr")
 
@@ -64,18 +77,231 @@ def check_destination(path: str | os.PathLike) -> None:
         raise OutputError(f"cannot write {path}: folder {parent} is not writable")
 
 
+def _fsync_file(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _fsync_folder(folder: Path) -> None:
+    """Make renames in ``folder`` durable; a file system without folder fsync is left as it is."""
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def sha256_file(path: str | os.PathLike) -> str:
+    """Hex sha256 of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+# signals whose handlers must not run between two renames of one transaction
+_HELD_SIGNALS = {getattr(signal, n) for n in ("SIGINT", "SIGTERM", "SIGHUP") if hasattr(signal, n)}
+
+
+@contextlib.contextmanager
+def _signals_held() -> Iterator[None]:
+    """Hold SIGINT/SIGTERM/SIGHUP back for the block: a signal that arrives meanwhile is sent
+    again when the block ends, so its handler (or default action) runs after it.
+
+    Python runs signal handlers in the main thread only, so only there can one interrupt the
+    block; there a recorder stands in for the handlers (a thread's signal mask would not do:
+    the kernel may deliver to any thread that does not block the signal)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    arrived: list[int] = []
+    old = {}
+    for sig in _HELD_SIGNALS:
+        if signal.getsignal(sig) is not None:  # None: a handler not set from Python; leave it
+            old[sig] = signal.signal(sig, lambda signum, frame: arrived.append(signum))
+    try:
+        yield
+    finally:
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+        for sig in dict.fromkeys(arrived):
+            os.kill(os.getpid(), sig)
+
+
+class Transaction:
+    """Files written inside :func:`transaction`, waiting under their temporary names.
+
+    ``staged``: (temporary path, destination) in the order written. :meth:`sha256` gives the
+    digest of a staged destination's bytes (for a report that records them).
+    """
+
+    def __init__(self) -> None:
+        self.staged: list[tuple[Path, Path]] = []
+
+    def _stage(self, tmp: Path, dest: Path) -> None:
+        if any(d == dest for _, d in self.staged):
+            raise ValueError(f"{dest} is written twice in one transaction")
+        self.staged.append((tmp, dest))
+
+    def sha256(self) -> dict[str, str]:
+        """Destination file name -> hex sha256 of its staged bytes, in write order."""
+        return {dest.name: sha256_file(tmp) for tmp, dest in self.staged}
+
+    def _commit(self) -> None:
+        with _signals_held():
+            for tmp, dest in self.staged:
+                try:
+                    os.replace(tmp, dest)
+                except OSError as exc:
+                    raise OutputError(f"cannot write {dest}: {exc.strerror or exc}") from None
+        for folder in dict.fromkeys(dest.parent for _, dest in self.staged):
+            _fsync_folder(folder)
+
+    def _discard(self) -> None:
+        for tmp, _ in self.staged:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(tmp)
+
+
+_TRANSACTION: contextvars.ContextVar[Transaction | None] = contextvars.ContextVar(
+    "texfusion_rt_output_transaction", default=None)
+
+
+@contextlib.contextmanager
+def transaction() -> Iterator[Transaction]:
+    """Make the atomic writes inside the block one all-or-nothing write.
+
+    Each writer called inside leaves its file, complete and fsynced, under its temporary name;
+    on leaving the block normally every staged file is renamed onto its destination in the order
+    written (write the file that vouches for the others last), with SIGINT/SIGTERM/SIGHUP held
+    back during the renames, and the folders are fsynced. On any exception, KeyboardInterrupt
+    included, every temporary is removed and no destination has been touched. Only a crash of
+    the machine or SIGKILL between two renames can leave some destinations new and others old
+    (plus the unrenamed ``.NAME.*.tmp*`` files).
+    """
+    if _TRANSACTION.get() is not None:
+        raise ValueError("output transactions do not nest")
+    txn = Transaction()
+    token = _TRANSACTION.set(txn)
+    try:
+        yield txn
+        _TRANSACTION.reset(token)
+        token = None
+        txn._commit()
+    finally:
+        if token is not None:
+            _TRANSACTION.reset(token)
+        txn._discard()
+
+
+# ---------------------------------------------------------------------------------------------
+# advisory lock beside the outputs
+
+try:
+    import fcntl
+except ImportError:  # pragma: no cover - not on POSIX: no lock
+    fcntl = None  # type: ignore[assignment]
+
+# (lock path, thread id) -> depth, for the locks this process holds
+_LOCKS_HELD: dict[tuple[str, int], int] = {}
+
+
+def output_stem(path: str | os.PathLike) -> Path:
+    """The stem ``OUT`` of a set of outputs named by ``OUT`` or by one of its ``OUT.glb``,
+    ``OUT.obj``, ``OUT.json``."""
+    stem = Path(path)
+    return stem.with_suffix("") if stem.suffix.lower() in (".glb", ".obj", ".json") else stem
+
+
+@contextlib.contextmanager
+def output_lock(stem: str | os.PathLike, wait: bool = True) -> Iterator[Path]:
+    """Hold the advisory lock ``STEM.lock`` (``fcntl.flock``, exclusive) for the block.
+
+    Two processes that write the same output stem serialize on it: with ``wait`` the caller
+    blocks until the other is done, without it :class:`OutputError` says that another process
+    is writing ``STEM``. Re-entering in the thread that holds it is a no-op. The lock file holds
+    the owner's pid and is removed on release (a file left by a killed process is harmless: the
+    kernel drops its lock, and the next writer takes and removes it).
+    """
+    stem = Path(stem)
+    path = stem.with_name(stem.name + ".lock")
+    key = (os.path.abspath(path), threading.get_ident())
+    if fcntl is None or key in _LOCKS_HELD:
+        _LOCKS_HELD[key] = _LOCKS_HELD.get(key, 0) + 1
+        try:
+            yield path
+        finally:
+            _LOCKS_HELD[key] -= 1
+            if not _LOCKS_HELD[key]:
+                del _LOCKS_HELD[key]
+        return
+    while True:
+        try:
+            fd = os.open(path, os.O_RDWR | os.O_CREAT | getattr(os, "O_CLOEXEC", 0), 0o666)
+        except OSError as exc:
+            raise OutputError(f"cannot write {stem}: cannot create lock {path}: {exc.strerror or exc}") from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | (0 if wait else fcntl.LOCK_NB))
+        except BlockingIOError:
+            owner = os.read(fd, 32).decode("ascii", "replace").strip()
+            os.close(fd)
+            raise OutputError(f"cannot write {stem}: another process{f' (pid {owner})' if owner else ''} "
+                              f"is writing it (lock {path})") from None
+        except OSError as exc:  # a file system without flock (some network mounts): write unlocked
+            os.close(fd)
+            with contextlib.suppress(OSError):
+                os.unlink(path)  # nobody can hold a lock on this file system
+            log.warning("%s: cannot lock (%s); writing without the lock", path, exc.strerror or exc)
+            yield path
+            return
+        except BaseException:
+            os.close(fd)
+            raise
+        # the previous holder removes the file on release: if it did so after our open, the lock
+        # we hold is on a file nobody else will find; take the one at the path instead
+        try:
+            same = os.fstat(fd).st_ino == os.stat(path).st_ino
+        except FileNotFoundError:
+            same = False
+        if same:
+            break
+        os.close(fd)
+    _LOCKS_HELD[key] = 1
+    try:
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()}\n".encode("ascii"))
+        yield path
+    finally:
+        del _LOCKS_HELD[key]
+        with contextlib.suppress(OSError):
+            os.unlink(path)  # while still holding it (see the inode check above)
+        os.close(fd)
+
+
 @contextlib.contextmanager
 def atomic_paths(*paths: str | os.PathLike) -> Iterator[list[Path]]:
     """Temporary paths to write, renamed onto ``paths`` (in the given order) on success.
 
     Yields one temporary :class:`~pathlib.Path` per destination, each in its destination's folder
-    (``.<name>.<random>.tmp<ext>``). On leaving the block normally each is renamed onto its
-    destination with :func:`os.replace`, in order (so a reader that sees the last file sees the
-    others complete); on any exception, KeyboardInterrupt included, all temporaries are removed
-    and the exception propagates. File mode follows the umask, as a plain ``open`` would.
+    (``.<name>.<random>.tmp<ext>``). On leaving the block normally each is fsynced and renamed
+    onto its destination with :func:`os.replace`, in order (so a reader that sees the last file
+    sees the others complete), or, inside a :func:`transaction`, staged there for its renames;
+    on any exception, KeyboardInterrupt included, all temporaries are removed and the exception
+    propagates. File mode follows the umask, as a plain ``open`` would.
     """
     dests = [Path(p) for p in paths]
     temps: list[Path] = []
+    txn = _TRANSACTION.get()
+    staged = False
     try:
         for dest in dests:
             check_destination(dest)
@@ -92,16 +318,29 @@ def atomic_paths(*paths: str | os.PathLike) -> Iterator[list[Path]]:
                 raise OutputError(f"cannot write {dest}: the writer produced no file")
             os.chmod(tmp, mode)
             try:
+                _fsync_file(tmp)  # disk full can surface only here (delayed allocation)
+            except OSError as exc:
+                raise OutputError(f"cannot write {dest}: {exc.strerror or exc}") from None
+        if txn is not None:
+            for tmp, dest in zip(temps, dests):
+                txn._stage(tmp, dest)
+            staged = True
+            return
+        for tmp, dest in zip(temps, dests):
+            try:
                 os.replace(tmp, dest)
             except OSError as exc:
                 raise OutputError(f"cannot write {dest}: {exc.strerror or exc}") from None
+        for folder in dict.fromkeys(d.parent for d in dests):
+            _fsync_folder(folder)
     except OSError as exc:
         names = ", ".join(str(d) for d in dests)
         raise OutputError(f"cannot write {names}: {exc.strerror or exc}") from None
     finally:
-        for tmp in temps:
-            with contextlib.suppress(FileNotFoundError):
-                os.unlink(tmp)
+        if not staged:
+            for tmp in temps:
+                with contextlib.suppress(FileNotFoundError):
+                    os.unlink(tmp)
 
 
 def write_bytes(path: str | os.PathLike, data: bytes) -> Path:
@@ -216,10 +455,21 @@ def _oiio_write(tmp: Path, dest: Path, pixels: np.ndarray, fmt: str, attrs: dict
     try:
         if not out.open(str(tmp), spec):
             raise OutputError(f"cannot write {dest}: {out.geterror() or oiio.geterror()}")
-        if not out.write_image(np.ascontiguousarray(pixels)):
-            raise OutputError(f"cannot write {dest}: {out.geterror() or oiio.geterror()}")
+        ok = out.write_image(np.ascontiguousarray(pixels))
+        # a short write (disk full) can leave ok True with only the error message to tell
+        err = out.geterror()
+        if not ok or err:
+            raise OutputError(f"cannot write {dest}: {_first_line(err or oiio.geterror())}")
     finally:
-        out.close()
+        closed = out.close()
+    err = out.geterror()
+    if not closed or err:
+        raise OutputError(f"cannot write {dest}: {_first_line(err or oiio.geterror()) or 'closing the file failed'}")
+
+
+def _first_line(text: str) -> str:
+    lines = [ln.strip() for ln in str(text).splitlines() if ln.strip()]
+    return lines[0] if lines else ""
 
 
 def _texture_pixels(path: Path, image: np.ndarray, bits: int | None) -> tuple[np.ndarray, str, dict[str, Any]]:

@@ -15,6 +15,7 @@ import dataclasses
 import logging
 import os
 import platform
+import threading
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -25,7 +26,7 @@ import numpy as np
 
 from . import __version__
 from .config import TextureConfig
-from .errors import ConfigError, OutputError
+from .errors import Cancelled, ConfigError, OutputError
 
 log = logging.getLogger(__name__)
 
@@ -60,67 +61,82 @@ class TexturedAsset:
     def save(self, path: str | os.PathLike, config: TextureConfig | None = None) -> list[Path]:
         """Write ``OUT.glb``, ``OUT.obj`` (+ ``.mtl`` and texture), ``OUT.views.png``,
         ``OUT.preview.png`` and ``OUT.json`` for ``path`` = ``OUT`` (a ``.glb``/``.obj`` suffix is
-        dropped). Each file is written to a temporary name and renamed."""
+        dropped), meshes in the frame ``config.output.frame`` names (default: the input's own).
+
+        One transaction (:func:`~texfusion_rt.outputs.transaction`): every file is written under a
+        temporary name and fsynced, then all are renamed into place with ``OUT.json`` last; the JSON
+        records the sha256 of each other file. Until those renames a previous result at ``OUT`` is
+        untouched, and an error or interrupt before them (disk full included) leaves it so, with no
+        temporary file behind. The advisory lock ``OUT.lock`` is held meanwhile
+        (:func:`~texfusion_rt.outputs.output_lock`): a second writer of ``OUT`` waits its turn.
+        Returns the written paths, ``OUT.json`` last."""
+        from . import outputs
+
         cfg = config or TextureConfig()
-        stem = Path(path)
-        if stem.suffix.lower() in (".glb", ".obj", ".json"):
-            stem = stem.with_suffix("")
+        stem = outputs.output_stem(path)
         folder = stem.parent
         if not folder.exists():
             raise OutputError(f"cannot write {stem}: folder {folder} does not exist")
         if not os.access(folder, os.W_OK):
             raise OutputError(f"cannot write {stem}: folder {folder} is not writable")
         t0 = time.perf_counter()
-        written: list[Path] = []
-        try:
-            self._write_all(stem, cfg, written, t0)
-        except BaseException:
-            # Ctrl-C or an error part-way: every file is whole (atomic writes), but a half set of
-            # outputs is not a result either, so remove what this call wrote
-            for p in written:
-                try:
-                    p.unlink()
-                except OSError:
-                    pass
-            raise
-        return written
+        with outputs.output_lock(stem), outputs.transaction() as txn:
+            self._write_all(stem, cfg, txn, t0)
+        return [dest for _, dest in txn.staged]
 
-    def _write_all(self, stem: Path, cfg: TextureConfig, written: list[Path], t0: float) -> None:
-        """Write every output of :meth:`save`, appending each finished path to ``written``."""
+    def _write_all(self, stem: Path, cfg: TextureConfig, txn, t0: float) -> None:
+        """Write every output of :meth:`save` inside the transaction ``txn``, the JSON last."""
         from . import outputs
 
         m = self.mesh
         fmt = cfg.output.texture_format
         ext, bits = {"png": (".png", 8), "png16": (".png", 16), "exr": (".exr", 32)}[fmt]
-        if "glb" in cfg.output.formats:
-            written.append(outputs.write_glb(stem.with_name(stem.name + ".glb"), m.vertices, m.faces, m.uv, self.texture))
-        if "obj" in cfg.output.formats:
-            written.extend(outputs.write_obj(
-                stem.with_name(stem.name + ".obj"), m.vertices, m.faces, m.uv, self.texture,
-                texture_name=stem.name + ext, bits=bits,
-            ))
+        T = np.asarray(m.to_normalized, np.float64)
+        if cfg.output.frame == "input":
+            vertices = m.input_frame_vertices()  # normals follow: the writers compute them from these
+            faces = m.faces if np.linalg.det(T[:3, :3]) > 0 else m.faces[:, ::-1]
         else:
-            written.append(outputs.write_texture(stem.with_name(stem.name + ext), self.texture, bits=bits))
+            vertices, faces = m.vertices, m.faces
+        if "glb" in cfg.output.formats:
+            outputs.write_glb(stem.with_name(stem.name + ".glb"), vertices, faces, m.uv, self.texture)
+        if "obj" in cfg.output.formats:
+            outputs.write_obj(stem.with_name(stem.name + ".obj"), vertices, faces, m.uv, self.texture,
+                              texture_name=stem.name + ext, bits=bits)
+        else:
+            outputs.write_texture(stem.with_name(stem.name + ext), self.texture, bits=bits)
         if cfg.output.views and len(self.views):
-            written.append(outputs.write_views_grid(stem.with_name(stem.name + ".views.png"), list(self.views)))
+            outputs.write_views_grid(stem.with_name(stem.name + ".views.png"), list(self.views))
         if cfg.output.preview:
             from .preview import TexturedPart, render_turntable
 
             part = TexturedPart(m.vertices, m.faces, m.uv, self.texture)
             grid = render_turntable([part], n_views=8, size=cfg.output.preview_size)
-            written.append(outputs.write_texture(stem.with_name(stem.name + ".preview.png"), grid, bits=8))
-        self.report.setdefault("timings_s", {})["write"] = round(time.perf_counter() - t0, 3)
-        self.report["outputs"] = [p.name for p in written] + [stem.name + ".json"]
-        written.append(outputs.write_json(stem.with_name(stem.name + ".json"), self.report))
+            outputs.write_texture(stem.with_name(stem.name + ".preview.png"), grid, bits=8)
+        # the frame of the written meshes, and the input -> normalized map (x_norm = T @ (x_in, 1))
+        self.report["frame"] = {"written": cfg.output.frame, "to_normalized": T.tolist()}
+        # total = texture_mesh's time + this write (a second save replaces the first one's write)
+        timings = self.report.setdefault("timings_s", {})
+        before = timings.pop("total", 0.0) - timings.get("write", 0.0)
+        timings["write"] = round(time.perf_counter() - t0, 3)
+        timings["total"] = round(before + timings["write"], 3)
+        self.report["outputs"] = [dest.name for _, dest in txn.staged] + [stem.name + ".json"]
+        self.report["sha256"] = txn.sha256()
+        outputs.write_json(stem.with_name(stem.name + ".json"), self.report)
 
 
 class _Timer:
-    def __init__(self, progress: ProgressFn | None):
+    def __init__(self, progress: ProgressFn | None, cancel=None):
         self.times: dict[str, float] = {}
         self.progress = progress
+        self.cancel = cancel
+
+    def check_cancel(self) -> None:
+        if self.cancel is not None and self.cancel.is_set():
+            raise Cancelled("texture_mesh was cancelled")
 
     @contextmanager
     def stage(self, name: str):
+        self.check_cancel()
         if self.progress:
             self.progress({"stage": name})
         t0 = time.perf_counter()
@@ -158,6 +174,7 @@ def texture_mesh(
     config: TextureConfig | None = None,
     seed: int = 0,
     progress: ProgressFn | None = None,
+    cancel: threading.Event | None = None,
 ) -> TexturedAsset:
     """Texture ``mesh`` from ``prompt`` with TexFusion.
 
@@ -168,6 +185,9 @@ def texture_mesh(
     1, round 2, colour field), so the same seed, inputs and provider give the same bytes.
     progress : called with dicts ``{"stage": ...}`` and per-view ``{"round", "step", "steps",
     "view", "views"}`` events.
+    cancel : a :class:`threading.Event`; once set (from any thread), the run raises
+    :class:`~texfusion_rt.errors.Cancelled` after the current camera-step (or before the next
+    stage). Nothing is written either way: writing is :meth:`TexturedAsset.save`.
     """
     from .bake import bake_texture, rasterize_uv, seen_by_samples
     from .colorfield import fit_color_field
@@ -184,13 +204,16 @@ def texture_mesh(
         raise ConfigError("the prompt is empty; say what the texture should look like")
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ConfigError(f"seed {seed!r} must be a non-negative integer")
-    timer = _Timer(progress)
+    timer = _Timer(progress, cancel)
     t_start = time.perf_counter()
     rng = np.random.default_rng(int(seed))
 
     with timer.stage("prepare mesh"):
         if isinstance(mesh, PreparedMesh):
             prepared = mesh
+        elif not isinstance(mesh, (str, os.PathLike)):
+            raise ConfigError(f"mesh is a {type(mesh).__name__}; expected a mesh file path or a PreparedMesh "
+                              "(texfusion_rt.load_mesh)")
         else:
             mc = cfg.mesh
             prepared = load_mesh(mesh, up=mc.up, front=mc.front, uv=mc.uv, max_faces=mc.max_faces)
@@ -208,7 +231,8 @@ def texture_mesh(
                                      negative_prompt=g.negative_prompt)
         abar = alphas_cumprod(mdl.scheduler_config, source=f"{mdl.folder}/manifest.json")
 
-    def on_event(ev) -> None:
+    def on_event(ev) -> None:  # after every camera-step
+        timer.check_cancel()
         if progress:
             progress({"round": ev.round, "step": ev.step + 1, "steps": ev.steps, "view": ev.view + 1,
                       "views": ev.views})
@@ -248,15 +272,18 @@ def texture_mesh(
 
     report = {
         "texfusion_rt": __version__,
-        "mesh": {"source": str(prepared.source), "faces": prepared.n_faces, "vertices": prepared.n_vertices,
+        "mesh": {"source": os.path.abspath(prepared.source), "faces": prepared.n_faces, "vertices": prepared.n_vertices,
                  "uv": prepared.uv_source, "atlas_utilization": round(prepared.atlas_utilization, 4)},
         "prompt": prompt,
         "seed": int(seed),
         "model": {"folder": str(mdl.folder), "manifest_sha256": mdl.manifest_sha256,
-                  "backbone": mdl.manifest.backbone, "provider": mdl.provider},
-        "config": cfg.to_dict(),
+                  "backbone": mdl.manifest.backbone, "provider": mdl.active_provider},
+        "config": _effective(cfg, mode, mdl.active_provider).to_dict(),
         "layout": dataclasses.asdict(layout),
         "unet_calls": int(denoiser.unet_calls),
+        # share of the texels round 2's last views see that start round 2 from 0 (no round-1 x0)
+        "round2_start_from_zero": (round(float(two.round2_from_zero), 4)
+                                   if hasattr(two, "round2_from_zero") else None),
         "views": int(views.shape[0]),
         "texture_size": S,
         "texture_coverage": round(float(seen.mean()) if seen.size else 0.0, 4),
@@ -267,6 +294,14 @@ def texture_mesh(
     return TexturedAsset(mesh=prepared, texture=texture, views=views, report=report,
                          seen=seen_img.reshape(S, S), texel_xyz=texel_xyz.reshape(S, S, 3),
                          cameras=[buf.camera for buf in two.views])
+
+
+def _effective(cfg: TextureConfig, guidance_mode: str, provider: str) -> TextureConfig:
+    """``cfg`` with the values a None stood for: the preset's guidance mode and the execution
+    provider the model's sessions run on."""
+    return dataclasses.replace(
+        cfg, guidance=dataclasses.replace(cfg.guidance, mode=guidance_mode),
+        runtime=dataclasses.replace(cfg.runtime, provider=provider))
 
 
 def _versions() -> dict:

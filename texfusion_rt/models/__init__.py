@@ -8,8 +8,8 @@ this package is imported.
 from __future__ import annotations
 
 from .manifest import FORMAT_VERSION, Manifest, read_manifest
-from .model import Denoiser, Model, load_model
+from .model import DEFAULT_MODEL_NAME, MODEL_ENV, Denoiser, Model, default_model, load_model
 from .session import available_providers, resolve_provider
 
 __all__ = ["FORMAT_VERSION", "Manifest", "read_manifest", "Model", "Denoiser", "load_model",
-           "available_providers", "resolve_provider"]
+           "available_providers", "resolve_provider", "default_model", "DEFAULT_MODEL_NAME", "MODEL_ENV"]

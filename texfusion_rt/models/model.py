@@ -8,6 +8,7 @@ formulas. Shapes are channel-first: latents ``(B, 4, h, w)``, images ``(B, 3, H,
 from __future__ import annotations
 
 import logging
+import os
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -20,6 +21,27 @@ from .session import Graph, resolve_provider
 from .text import PromptTokenizer
 
 log = logging.getLogger(__name__)
+
+# The model used when none is named (``texfusion-rt texture`` without -m): the folder the
+# environment variable MODEL_ENV names, else the repository's models/DEFAULT_MODEL_NAME, which
+# pyproject.toml ships inside the package as texfusion_rt/default_model (keep the two in step).
+DEFAULT_MODEL_NAME = "tiny-sd2-depth"
+MODEL_ENV = "TEXFUSION_MODEL"
+_PACKAGE = Path(__file__).resolve().parents[1]
+
+
+def default_model() -> tuple[Path | None, str]:
+    """(folder, where it comes from) of the default model: ``$TEXFUSION_MODEL`` when set (the
+    folder may not exist: loading it then fails), else the bundled folder (installed:
+    ``texfusion_rt/default_model``; a source checkout: ``models/DEFAULT_MODEL_NAME``), else
+    (None, "bundled")."""
+    env = os.environ.get(MODEL_ENV, "").strip()
+    if env:
+        return Path(env).expanduser(), MODEL_ENV
+    for folder in (_PACKAGE / "default_model", _PACKAGE.parent / "models" / DEFAULT_MODEL_NAME):
+        if (folder / "manifest.json").is_file():
+            return folder, "bundled"
+    return None, "bundled"
 
 
 class Model:
@@ -52,6 +74,15 @@ class Model:
                        for role, spec in manifest.graphs.items()}
         self.tokenizer = PromptTokenizer(manifest.path_of(manifest.text["tokenizer"]), manifest.text)
         self._text_cache: dict[str, np.ndarray] = {}
+        if self.active_provider != provider:
+            log.warning("%s: asked for the %s provider, onnxruntime runs the UNet on %s",
+                        self.folder.name, provider, self.active_provider)
+
+    @property
+    def active_provider(self) -> str:
+        """``"cuda"`` or ``"cpu"``: what the UNet session actually runs on (``provider`` is what
+        was asked for; onnxruntime falls back to CPU when CUDA cannot start)."""
+        return self.graphs["unet"].active_provider
 
     def __repr__(self) -> str:
         return (f"Model({str(self.folder)!r}, backbone={self.manifest.backbone!r}, "

@@ -104,6 +104,13 @@ class Graph:
         self.input_dtypes = {i.name: _ORT_TYPES[i.type][1] for i in self.session.get_inputs()}
         self.runs = 0
 
+    @property
+    def active_provider(self) -> str:
+        """The provider the session really runs on, ``"cuda"`` or ``"cpu"``: onnxruntime falls
+        back to CPU when the CUDA provider cannot start (missing CUDA or cuDNN libraries)."""
+        first = self.session.get_providers()[0]
+        return next((k for k, v in PROVIDERS.items() if v == first), first)
+
     def _check_signature(self) -> None:
         for kind, got, want in (("input", self.session.get_inputs(), self.spec.inputs),
                                 ("output", self.session.get_outputs(), self.spec.outputs)):
@@ -129,7 +136,7 @@ class Graph:
             raise ModelError(f"{self.path}: missing inputs {sorted(missing)}")
         arrays = {n: np.ascontiguousarray(feeds[n], dtype=self.input_dtypes[n]) for n in self.inputs}
         self.runs += 1
-        if self.provider == "cuda":
+        if self.active_provider == "cuda":  # not self.provider: onnxruntime may have fallen back to CPU
             return self._run_cuda(arrays)
         return self.session.run(self.outputs, arrays)
 

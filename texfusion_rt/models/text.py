@@ -3,7 +3,8 @@
 Layout of one row (SD2): ``[49406 (begin), ids..., 49407 (end), pad...]``, 77 tokens, padded with
 the manifest's ``text.pad_id`` (``"!"`` = 0 for SD2). A prompt longer than 75 tokens is cut to
 its first 75 and still ends with the end token, as ``CLIPTokenizer(truncation=True)`` does; a
-warning names the prompt.
+warning names the prompt, once per distinct cut (the view-dependent prompts of one long prompt,
+", front view", ", side view", ..., lose the same tail and warn once).
 """
 
 from __future__ import annotations
@@ -40,6 +41,7 @@ class PromptTokenizer:
         self.max_length = int(text["max_length"])
         self.bos_id, self.eos_id, self.pad_id = int(text["bos_id"]), int(text["eos_id"]), int(text["pad_id"])
         self.path = path
+        self._warned_cuts: set[tuple[int, ...]] = set()  # kept ids of the prompts warned about
 
     def encode(self, prompts: Sequence[str]) -> np.ndarray:
         """``(B, max_length)`` int64 ids, one row per prompt."""
@@ -51,9 +53,12 @@ class PromptTokenizer:
             if ids[-1] != self.eos_id:
                 ids = list(ids) + [self.eos_id]
             if len(ids) > self.max_length:
-                log.warning("prompt %r is %d tokens; CLIP reads %d, the rest is dropped",
-                            prompt if len(prompt) < 80 else prompt[:77] + "...", len(ids),
-                            self.max_length)
-                ids = list(ids[: self.max_length - 1]) + [self.eos_id]
+                kept = tuple(ids[: self.max_length - 1])
+                if kept not in self._warned_cuts:
+                    self._warned_cuts.add(kept)
+                    log.warning("prompt %r is %d tokens; CLIP reads %d, the rest is dropped",
+                                prompt if len(prompt) < 80 else prompt[:77] + "...", len(ids),
+                                self.max_length)
+                ids = list(kept) + [self.eos_id]
             out[row, : len(ids)] = ids
         return out
