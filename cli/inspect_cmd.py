@@ -8,14 +8,17 @@ import json
 import numpy as np
 
 from texfusion_rt.errors import ConfigError
+from texfusion_rt.mesh import AXES
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("inspect", help="load a mesh and report faces, UVs, texture sizes and camera coverage")
     p.add_argument("mesh", help="mesh file (OBJ, PLY, STL, OFF, GLB, glTF)")
     p.add_argument("--preset", choices=("object", "human"), default="object", help="camera preset")
-    p.add_argument("--up", default="+y", help="input axis that points up (default +y)")
-    p.add_argument("--front", default="+x", help="input axis that points to the front (default +x)")
+    p.add_argument("--up", default="+y", choices=AXES, metavar="AXIS",
+                   help="input axis that points up: +x -x +y -y +z -z (default +y)")
+    p.add_argument("--front", default="+x", choices=AXES, metavar="AXIS",
+                   help="input axis that points to the front (default +x)")
     p.add_argument("--uv", choices=("auto", "keep", "xatlas"), default="auto", help="UV policy")
     p.add_argument("--resolution", type=int, default=64, help="latent view resolution (default 64)")
     p.add_argument("--samples", type=int, default=20000, help="surface samples for the coverage estimate")

@@ -1,4 +1,4 @@
-"""Entry point of the ``texfusion-rt`` command.
+"""The ``texfusion-rt`` command: argument parsing, one line per error, exit statuses.
 
 Each subcommand lives in its own module with ``register(subparsers)``; the module is imported only
 when needed so that ``texfusion-rt inspect`` never loads onnxruntime or torch. Any
@@ -6,6 +6,8 @@ when needed so that ``texfusion-rt inspect`` never loads onnxruntime or torch. A
 SIGINT (Ctrl-C), SIGTERM and SIGHUP all raise in the main thread, so the same cleanup runs
 (temporary files removed, the previous outputs kept), and exit with 128 + the signal number:
 130, 143, 129. Python warnings (numpy's RuntimeWarnings, trimesh's) go to the debug log (-v).
+``-v``/``-q`` are accepted before the subcommand and after it; ``--up -z`` (an axis value that
+looks like an option) is read as ``--up=-z``.
 """
 
 from __future__ import annotations
@@ -13,10 +15,23 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import re
 import signal
 import sys
 
+from texfusion_rt import __version__
 from texfusion_rt.errors import TexFusionError
+
+DESCRIPTION = """\
+Paint a texture onto a 3D mesh (OBJ, PLY, STL, OFF, GLB, glTF) from a text prompt with
+TexFusion (Cao et al., ICCV 2023): Stable Diffusion 2 depth as ONNX graphs under onnxruntime,
+no PyTorch. The result is a textured GLB and OBJ in the input's own coordinates, its texture,
+previews and a JSON report."""
+EPILOG = """\
+example:
+  texfusion-rt texture chair.glb -p "a red leather armchair" -o chair
+
+texfusion-rt COMMAND --help shows a command's options. Bad input: one line on stderr, exit 2."""
 
 # subcommand name -> module under texfusion_rt.cli that defines register(subparsers)
 COMMANDS = {
@@ -64,9 +79,63 @@ class _Parser(argparse.ArgumentParser):
         raise SystemExit(2)
 
 
+_VERBOSITY = {"verbose": (("-v", "--verbose"), "debug logging"),
+              "quiet": (("-q", "--quiet"), "no progress output, warnings and errors only")}
+
+
+def _verbosity_everywhere(parser: argparse.ArgumentParser) -> None:
+    """Accept ``-v``/``-q`` in every subcommand (at any depth) as well as before it.
+
+    A subcommand's own flag gets the default SUPPRESS, so that leaving it out there keeps what
+    was given before the subcommand (argparse copies a subparser's defaults over the top level's).
+    """
+    for action in parser._actions:
+        if not isinstance(action, argparse._SubParsersAction):
+            continue
+        for sub in dict.fromkeys(action.choices.values()):  # aliases map to the same parser
+            for dest, (flags, help_) in _VERBOSITY.items():
+                own = [a for a in sub._actions if a.dest == dest]
+                if own:
+                    for a in own:
+                        a.default = argparse.SUPPRESS
+                else:
+                    free = [f for f in flags if f not in sub._option_string_actions]
+                    if free:
+                        sub.add_argument(*free, dest=dest, action="store_true", default=argparse.SUPPRESS,
+                                         help=help_)
+            _verbosity_everywhere(sub)
+
+
+# options whose values are input axes; "-z" after one of them is its value, not an option
+_AXIS_OPTIONS = ("--up", "--front")
+_NEGATIVE_AXIS = re.compile(r"-[xyzXYZ]")
+
+
+def join_axis_values(argv: list[str]) -> list[str]:
+    """``--up -z`` -> ``--up=-z`` (argparse would take ``-z`` for an option and report "expected
+    one argument"); nothing after a ``--`` is touched."""
+    out: list[str] = []
+    i = 0
+    while i < len(argv):
+        tok = argv[i]
+        if tok == "--":
+            out += argv[i:]
+            break
+        if tok in _AXIS_OPTIONS and i + 1 < len(argv) and _NEGATIVE_AXIS.fullmatch(argv[i + 1]):
+            out.append(f"{tok}={argv[i + 1]}")
+            i += 2
+            continue
+        out.append(tok)
+        i += 1
+    return out
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="texfusion-rt", description=__doc__.splitlines()[0])
-    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    parser = _Parser(prog="texfusion-rt", description=DESCRIPTION, epilog=EPILOG,
+                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--version", action="version", version=f"texfusion-rt {__version__}")
+    for dest, (flags, help_) in _VERBOSITY.items():
+        parser.add_argument(*flags, dest=dest, action="store_true", help=help_)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     for name, module in COMMANDS.items():
         try:
@@ -76,14 +145,15 @@ def build_parser() -> argparse.ArgumentParser:
                 continue  # subcommand not built yet in this checkout
             raise
         mod.register(sub)
+    _verbosity_everywhere(parser)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args = parser.parse_args(join_axis_values(sys.argv[1:] if argv is None else list(argv)))
     logging.basicConfig(
-        level=logging.DEBUG if args.verbose else logging.INFO,
+        level=logging.DEBUG if args.verbose else logging.WARNING if args.quiet else logging.INFO,
         format="texfusion-rt: %(message)s",
         stream=sys.stderr,
     )

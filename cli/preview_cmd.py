@@ -46,11 +46,13 @@ def _check(args: argparse.Namespace) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from texfusion_rt.outputs import check_destination, write_texture
+    from texfusion_rt.mesh import input_files
+    from texfusion_rt.outputs import check_destination, refuse_inputs, write_texture
     from texfusion_rt.preview import load_textured, render_turntable
 
     _check(args)
     check_destination(args.output)
+    refuse_inputs([args.output], input_files(args.mesh))
     parts = load_textured(args.mesh)
     grid = render_turntable(
         parts, n_views=args.views, size=args.size, elevation_deg=args.elevation, cols=args.cols, ssaa=args.ssaa

@@ -9,61 +9,90 @@ import time
 from pathlib import Path
 
 from texfusion_rt.errors import ConfigError, OutputError
+from texfusion_rt.mesh import AXES
+
+
+class Setting(argparse.Action):
+    """A flag that sets one config key (``key``), or ``--set KEY=VALUE`` (``key`` None).
+
+    Every such option appends to one list, ``args.settings``, in command-line order: flags as
+    typed ``(key, value)`` pairs, ``--set`` as its text; :func:`build_config` applies them in that
+    order, so of a flag and a ``--set`` for the same key the later one wins."""
+
+    def __init__(self, option_strings, dest, key: str | None = None, **kwargs):
+        super().__init__(option_strings, "settings", default=None, **kwargs)
+        self.key = key
+
+    def __call__(self, parser, namespace, values, option_string=None) -> None:
+        settings = list(getattr(namespace, "settings", None) or [])
+        settings.append(values if self.key is None else (self.key, values))
+        namespace.settings = settings
+
+
+def positive_int(text: str) -> int:
+    """argparse type: an integer >= 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return value
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("texture", help="texture a mesh from a text prompt (TexFusion)",
                        description="Texture MESH from PROMPT with TexFusion; writes OUT.glb, OUT.obj/.mtl/.png, "
-                                   "OUT.views.png, OUT.preview.png and OUT.json.")
+                                   "OUT.views.png, OUT.preview.png and OUT.json. Settings: defaults, then "
+                                   "--config, then the flags below and --set in command-line order (of a flag "
+                                   "and a --set for the same key, the later one wins).")
     p.add_argument("mesh", help="mesh file (OBJ, PLY, STL, OFF, GLB, glTF)")
     p.add_argument("-p", "--prompt", required=True, help="what the texture should show")
     p.add_argument("-m", "--model", help="model folder (default: $TEXFUSION_MODEL, else the bundled model; "
                                           "texfusion-rt doctor says which)")
     p.add_argument("-o", "--output", required=True, help="output path stem OUT (OUT.glb, OUT.obj, ...)")
     p.add_argument("--seed", type=int, default=0, help="seed of every random draw (default 0)")
-    p.add_argument("--preset", choices=("object", "human"), help="camera preset (default object)")
-    p.add_argument("--negative-prompt", help="prompt for the unconditional guidance branch")
+    p.add_argument("--preset", action=Setting, key="rounds.preset", choices=("object", "human"),
+                   help="camera preset (default object)")
+    p.add_argument("--negative-prompt", action=Setting, key="guidance.negative_prompt", metavar="TEXT",
+                   help="prompt for the unconditional guidance branch")
     p.add_argument("--config", help="TOML file with settings (sections: mesh, rounds, guidance, colorfield, "
                                     "bake, output, runtime)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+    p.add_argument("--set", action=Setting, metavar="KEY=VALUE",
                    help="override one setting, e.g. --set rounds.steps=20 (repeatable)")
-    p.add_argument("--texture-size", type=int, help="output texture side in texels (default 1024)")
-    p.add_argument("--steps", type=int, help="round-1 DDIM steps (default 50)")
-    p.add_argument("--provider", choices=("cpu", "cuda"), help="onnxruntime execution provider")
-    p.add_argument("--threads", type=int, help="onnxruntime intra-op threads")
-    p.add_argument("--up", help="input axis that points up (default +y)")
-    p.add_argument("--front", help="input axis that faces front (default +x)")
+    p.add_argument("--texture-size", action=Setting, key="bake.texture_size", type=int, metavar="N",
+                   help="output texture side in texels (default 1024)")
+    p.add_argument("--steps", action=Setting, key="rounds.steps", type=int, metavar="N", help="round-1 DDIM steps (default 50)")
+    p.add_argument("--provider", action=Setting, key="runtime.provider", choices=("cpu", "cuda"),
+                   help="onnxruntime execution provider")
+    p.add_argument("--threads", action=Setting, key="runtime.threads", type=positive_int, metavar="N",
+                   help="onnxruntime intra-op threads (a positive integer)")
+    p.add_argument("--up", action=Setting, key="mesh.up", choices=AXES, metavar="AXIS",
+                   help="input axis that points up: +x -x +y -y +z -z (default +y)")
+    p.add_argument("--front", action=Setting, key="mesh.front", choices=AXES, metavar="AXIS",
+                   help="input axis that faces front (default +x)")
+    p.add_argument("--uv", action=Setting, key="mesh.uv", choices=("auto", "keep", "xatlas"),
+                   help="auto: keep the file's UVs when valid, else build an atlas (default); keep: "
+                        "insist on them; xatlas: always build a new atlas")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress output")
     p.set_defaults(func=run)
 
 
 def build_config(args: argparse.Namespace):
+    """Defaults, ``--config``, then the flags and ``--set`` items in command-line order."""
     from texfusion_rt.config import load_config
 
-    overrides = list(args.overrides)
-    for flag, key in (("preset", "rounds.preset"), ("texture_size", "bake.texture_size"),
-                      ("steps", "rounds.steps"), ("provider", "runtime.provider"),
-                      ("threads", "runtime.threads"), ("up", "mesh.up"), ("front", "mesh.front")):
-        value = getattr(args, flag)
-        if value is not None:
-            overrides.append(f"{key}={value!r}" if isinstance(value, str) else f"{key}={value}")
-    if args.negative_prompt is not None:
-        overrides.append(f"guidance.negative_prompt={_toml_str(args.negative_prompt)}")
-    return load_config(args.config, overrides)
-
-
-def _toml_str(s: str) -> str:
-    return '"' + s.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    return load_config(args.config, getattr(args, "settings", None) or [])
 
 
 class Progress:
     """A one-line progress bar on a terminal (stage, round, step, view, ETA); plain log lines
     otherwise (one per stage and per step); nothing when quiet."""
 
-    def __init__(self, quiet: bool, stream=sys.stderr):
+    def __init__(self, quiet: bool, stream=None):
         self.quiet = quiet
-        self.stream = stream
-        self.tty = stream.isatty()
+        self.stream = sys.stderr if stream is None else stream  # the stderr of now, not of import time
+        self.tty = self.stream.isatty()
         self.stage = ""
         self.t0 = time.perf_counter()
         self.round_t0: dict[int, float] = {}
@@ -121,8 +150,9 @@ def model_folder(arg: str | None) -> Path:
 
 
 def run(args: argparse.Namespace) -> int:
-    from texfusion_rt.outputs import output_lock, output_stem
-    from texfusion_rt.pipeline import texture_mesh
+    from texfusion_rt.mesh import input_files
+    from texfusion_rt.outputs import output_lock, output_stem, refuse_inputs
+    from texfusion_rt.pipeline import output_files, texture_mesh
 
     cfg = build_config(args)
     out = Path(args.output)
@@ -132,6 +162,10 @@ def run(args: argparse.Namespace) -> int:
     if not os.access(folder, os.W_OK):
         raise OutputError(f"cannot write {out}: folder {folder} is not writable")
     model = model_folder(args.model)
+    # before anything is written (the lock file included): no output may replace an input file,
+    # the mesh's or the model's
+    refuse_inputs(output_files(output_stem(out), cfg),
+                  [*input_files(args.mesh), *(str(f) for f in sorted(model.iterdir()) if f.is_file())])
     progress = Progress(args.quiet)
     # held for the whole run: a second run on the same OUT stops now instead of after its work
     with output_lock(output_stem(out), wait=False):

@@ -203,6 +203,23 @@ def test_seen_by_samples_radius():
     assert not bake.seen_by_samples(xyz, np.zeros((0, 3))).any()
 
 
+def test_seen_radius_ignores_samples_that_coincide():
+    # two cameras mirrored across a plane hit the same points of it: every sample comes twice
+    # (to rounding), and the nearest other sample of each is its own copy
+    rng = np.random.default_rng(3)
+    xs = np.linspace(0.0, 1.0, 60)
+    grid = np.stack(np.meshgrid(xs, xs), -1).reshape(-1, 2)
+    samples = np.concatenate([grid, np.zeros((len(grid), 1))], 1)
+    twice = np.concatenate([samples, samples + rng.normal(scale=1e-16, size=samples.shape)])
+    texels = np.concatenate([rng.uniform(size=(500, 2)), np.zeros((500, 1))], 1)
+    once = bake.seen_by_samples(texels, samples)
+    assert once.mean() > 0.99
+    np.testing.assert_array_equal(bake.seen_by_samples(texels, twice), once)
+    np.testing.assert_array_equal(bake.seen_by_samples(texels, np.repeat(samples, 70, axis=0)), once)
+    # all samples one point: no spacing, only that point is seen
+    assert not bake.seen_by_samples(texels, np.zeros((10, 3)) + 0.5).any()
+
+
 def test_bake_real_atlas_padding_reaches_every_filter_footprint(rabbit_atlas):
     v, f, uv = rabbit_atlas
     S = 256

@@ -95,6 +95,22 @@ def test_same_seed_same_bytes_and_other_seed_differs(model, prepared, tmp_path):
     assert (tmp_path / "a.png").read_bytes() == (tmp_path / "b.png").read_bytes()
 
 
+@pytest.mark.parametrize("normal", ["z", "y"])
+def test_a_two_triangle_quad_is_seen(tmp_path, model, normal):
+    """A plane facing a pair of cameras mirrored across it (normal +z: azimuths +a and -a) is hit
+    at the same points by both; the texels the views saw must still count as seen."""
+    from texfusion_rt.pipeline import texture_mesh
+
+    corners = {"z": [[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], "y": [[0, 0, 0], [1, 0, 0], [1, 0, 1], [0, 0, 1]]}
+    path = tmp_path / "quad.obj"
+    trimesh.Trimesh(np.array(corners[normal], float), [[0, 1, 2], [0, 2, 3]], process=False).export(path)
+    asset = texture_mesh(path, "a painting", model, config=_fast_config(["bake.texture_size=64"]), seed=0)
+    assert asset.mesh.n_faces == 2
+    assert asset.report["texture_coverage"] > 0.95
+    atlas = asset.texel_xyz.any(axis=-1)
+    assert asset.seen[atlas].mean() > 0.95
+
+
 def test_latent_resolution_comes_from_the_model(model, prepared, tmp_path):
     """rounds.resolution unset: the model's sample_size (the bundled folder has no key: 64, as
     before); the report shows the effective value and an explicit setting still wins."""

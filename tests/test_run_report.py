@@ -190,13 +190,11 @@ def test_cancel_from_another_thread(model):
 
 
 def test_mesh_argument_of_the_wrong_type_is_a_config_error(model):
-    import trimesh
-
     from texfusion_rt.errors import ConfigError
     from texfusion_rt.pipeline import texture_mesh
 
-    with pytest.raises(ConfigError, match="expected a mesh file path or a PreparedMesh"):
-        texture_mesh(trimesh.creation.box(), "a toy", model, config=_config())
+    with pytest.raises(ConfigError, match="mesh is a ndarray; expected a mesh file path, a trimesh.Trimesh"):
+        texture_mesh(np.zeros((3, 3)), "a toy", model, config=_config())
 
 
 # ----------------------------------------------------------------------------- the default model

@@ -335,11 +335,14 @@ def seen_by_samples(
         Surface points of the hit pixels of all views.
     radius : float, optional
         World-space distance. Default: twice the 99th percentile of the distance between a
-        sample and its nearest other sample (from at most 20 000 samples at a fixed stride, so
-        deterministic): the sparsest regularly sampled surface -- seen by one view, obliquely --
-        still counts as seen, with room for a missed pixel. On the bunny with the 9 object
-        cameras at 512 x 512 this agrees with exact ray visibility on 98% of the texels (the
-        median spacing instead would miss 8% of visible texels at grazing angles).
+        sample and its nearest other *distinct* sample (from at most 20 000 samples at a fixed
+        stride, so deterministic): the sparsest regularly sampled surface -- seen by one view,
+        obliquely -- still counts as seen, with room for a missed pixel. On the bunny with the 9
+        object cameras at 512 x 512 this agrees with exact ray visibility on 98% of the texels
+        (the median spacing instead would miss 8% of visible texels at grazing angles).
+        Samples closer than ``1e-7`` of the samples' extent count as one point: two cameras
+        mirrored across a plane hit the same points of it, and with every sample's nearest
+        neighbour its own copy the spacing (and with it the radius and the coverage) would be 0.
 
     Returns
     -------
@@ -353,15 +356,41 @@ def seen_by_samples(
         return np.zeros(q.shape[0], dtype=bool)
     tree = cKDTree(pts, balanced_tree=False, compact_nodes=False)
     if radius is None:
-        probe = pts[:: max(1, pts.shape[0] // 20000)]
-        d, _ = tree.query(probe, k=2)
-        spacing = float(np.quantile(d[:, 1], 0.99)) if pts.shape[0] > 1 else 0.0
-        radius = 2.0 * spacing
+        radius = 2.0 * _sample_spacing(tree, pts)
     radius = float(radius)
     if not np.isfinite(radius) or radius < 0:
         raise ConfigError(f"seen radius {radius} must be a finite distance >= 0")
     d, _ = tree.query(q, k=1, distance_upper_bound=radius * (1.0 + 1e-9) + 1e-12, workers=-1)
     return np.isfinite(d)
+
+
+def _sample_spacing(tree, pts: np.ndarray, n_probe: int = 20000, tol: float = 1e-7) -> float:
+    """99th percentile of the distance from a sample to its nearest distinct sample.
+
+    tree : cKDTree of pts, (n, 3) float64. Probes at most ``n_probe`` samples at a fixed stride.
+    Samples within ``tol`` times the samples' extent of each other are the same point
+    (coinciding samples of mirrored cameras). 0 when there are no two distinct samples.
+    """
+    from scipy.spatial import cKDTree
+
+    n = pts.shape[0]
+    extent = float(np.max(np.ptp(pts, axis=0))) if n else 0.0
+    if n < 2 or extent <= 0:
+        return 0.0
+    same = tol * extent
+    probe = pts[:: max(1, n // n_probe)]
+    d, _ = tree.query(probe, k=min(8, n))
+    nearest = np.where(d > same, d, np.inf).min(axis=1)  # a copy of the probe is no neighbour
+    todo = ~np.isfinite(nearest)
+    if todo.any():
+        # more copies than neighbours asked for: search the distinct points (one per cell of
+        # side ``same``; two copies on either side of a cell border are still within 2 cells)
+        distinct = np.unique(np.floor((pts - pts.min(axis=0)) / same), axis=0) * same + pts.min(axis=0)
+        if distinct.shape[0] > 1:
+            d, _ = cKDTree(distinct).query(probe[todo], k=min(8, distinct.shape[0]))
+            nearest[todo] = np.where(d > 2.0 * same, d, np.inf).min(axis=1)
+    nearest = nearest[np.isfinite(nearest)]
+    return float(np.quantile(nearest, 0.99)) if nearest.size else 0.0
 
 
 def fill_unseen(colors: np.ndarray, xyz: np.ndarray, seen: np.ndarray, *, eps: float = HOLE_FILL_EPS) -> np.ndarray:

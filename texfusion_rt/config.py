@@ -88,6 +88,11 @@ class RuntimeConfig:
     provider: Literal["cpu", "cuda"] | None = None
     threads: int | None = None
 
+    def __post_init__(self) -> None:
+        if self.threads is not None and self.threads < 1:
+            raise ConfigError(f"runtime.threads = {self.threads}; expected a positive integer (or none: "
+                              "onnxruntime's default)")
+
 
 @dataclass(frozen=True)
 class TextureConfig:
@@ -207,8 +212,13 @@ def _merge(base, updates: dict, where: str = ""):
         raise ConfigError(f"{where or type(base).__name__}: {exc}") from None
 
 
-def load_config(path: str | Path | None = None, overrides: list[str] | tuple[str, ...] = ()) -> TextureConfig:
-    """Defaults, then the TOML file (if any), then ``key=value`` overrides in order."""
+Override = str | tuple[str, Any]
+
+
+def load_config(path: str | Path | None = None, overrides: typing.Iterable[Override] = ()) -> TextureConfig:
+    """Defaults, then the TOML file (if any), then the overrides in order (a later one for the
+    same key wins). An override is a ``"section.key=value"`` string (``--set``, value in TOML
+    syntax) or a ``("section.key", value)`` pair of an already typed value (a command-line flag)."""
     cfg = TextureConfig()
     if path is not None:
         p = Path(path)
@@ -222,7 +232,7 @@ def load_config(path: str | Path | None = None, overrides: list[str] | tuple[str
             raise ConfigError(f"{p.name}: invalid TOML: {exc}") from None
         cfg = _merge(cfg, data)
     for item in overrides:
-        cfg = apply_override(cfg, item)
+        cfg = apply_override(cfg, item) if isinstance(item, str) else apply_setting(cfg, *item)
     return cfg
 
 
@@ -234,18 +244,26 @@ def parse_value(text: str) -> Any:
         return text
 
 
-def apply_override(cfg: TextureConfig, item: str) -> TextureConfig:
-    """Apply one ``section.key=value`` override."""
-    if "=" not in item:
-        raise ConfigError(f"--set {item!r}: expected section.key=value")
-    key, text = item.split("=", 1)
+def apply_setting(cfg: TextureConfig, key: str, value: Any) -> TextureConfig:
+    """``cfg`` with the setting ``key`` (``"section.key"``) set to ``value``, checked against its
+    annotated type like a TOML value."""
     parts = [p for p in key.strip().split(".") if p]
     if len(parts) < 2:
-        raise ConfigError(f"--set {item!r}: expected section.key=value (e.g. rounds.steps=20)")
+        raise ConfigError(f"setting {key!r}: expected section.key (e.g. rounds.steps)")
     nested: dict = {}
     cur = nested
     for p in parts[:-1]:
         cur[p] = {}
         cur = cur[p]
-    cur[parts[-1]] = parse_value(text.strip())
+    cur[parts[-1]] = value
     return _merge(cfg, nested)
+
+
+def apply_override(cfg: TextureConfig, item: str) -> TextureConfig:
+    """Apply one ``section.key=value`` override."""
+    if "=" not in item:
+        raise ConfigError(f"--set {item!r}: expected section.key=value")
+    key, text = item.split("=", 1)
+    if len([p for p in key.strip().split(".") if p]) < 2:
+        raise ConfigError(f"--set {item!r}: expected section.key=value (e.g. rounds.steps=20)")
+    return apply_setting(cfg, key, parse_value(text.strip()))

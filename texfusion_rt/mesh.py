@@ -1,19 +1,29 @@
 """Stage 1 of DESIGN.md: load any supported mesh file into one normalized triangle mesh.
 
-``load_mesh`` reads OBJ (with MTL), PLY, STL, OFF, GLB/glTF through trimesh, flattens a scene
-with its node transforms, validates the geometry, removes degenerate and duplicate faces (with a
+``load_mesh`` reads OBJ (with MTL), PLY, STL, OFF, GLB/glTF through trimesh (or takes a
+``trimesh.Trimesh`` / ``trimesh.Scene`` already loaded), flattens a scene with its node transforms, validates the geometry, removes degenerate and duplicate faces (with a
 warning that counts them), rotates it so that +y is up and +x is front, centers its bounding box at
 the origin and scales it into a cube of side 1 (paper, 4.2.3), then gives it a UV atlas
 (:mod:`texfusion_rt.uv`).
 
 The returned :class:`PreparedMesh` has one UV per vertex (vertices are split along UV seams), the
 layout every output format (glTF, OBJ) and the ray caster want.
+
+:func:`file_references` lists the files a mesh file names (an OBJ's MTL and its images, a glTF's
+buffers and images, a PLY's texture), :func:`input_files` the existing ones with the mesh file
+itself: the files no output may replace.
 """
 
 from __future__ import annotations
 
+import io
+import json
 import logging
 import os
+import re
+import struct
+import sys
+import urllib.parse
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -27,6 +37,10 @@ log = logging.getLogger(__name__)
 SUPPORTED_EXTENSIONS = (".obj", ".ply", ".stl", ".off", ".glb", ".gltf")
 UVMode = Literal["auto", "keep", "xatlas"]
 AXES = ("+x", "-x", "+y", "-y", "+z", "-z")
+#: Largest coordinate magnitude accepted in a mesh file. No object is 10^15 units across (10^15 m
+#: is a tenth of a light-year); beyond it a value is a sentinel or corruption (FLT_MAX, 1e38), and
+#: one such vertex would squash every other into a point when the mesh is scaled to the unit cube.
+MAX_COORDINATE = 1e15
 
 
 @dataclass(frozen=True, eq=False)
@@ -40,8 +54,12 @@ class PreparedMesh:
     atlas_utilization : fraction of the unit UV square covered by charts.
     to_normalized : (4, 4) float64 transform from the input file's (flattened) frame:
         ``vertices = input_vertices @ to_normalized[:3, :3].T + to_normalized[:3, 3]``.
-    source : absolute path of the file it came from.
+    source : absolute path of the file it came from (for a mesh passed in memory: the file trimesh
+        loaded it from, else a description such as ``"<trimesh.Trimesh>"``).
     removed_faces : dict counting faces dropped by validation ("degenerate", "duplicate").
+    source_files : absolute paths of the input's files as loaded (:func:`input_files`): the mesh
+        file and the files it names; :meth:`~texfusion_rt.pipeline.TexturedAsset.save` refuses to
+        replace any of them.
     """
 
     vertices: np.ndarray
@@ -52,6 +70,7 @@ class PreparedMesh:
     to_normalized: np.ndarray
     source: str
     removed_faces: dict = field(default_factory=dict)
+    source_files: tuple[str, ...] = ()
 
     @property
     def n_faces(self) -> int:
@@ -88,7 +107,8 @@ class PreparedMesh:
 class RawMesh:
     """A flattened, cleaned mesh in the input frame, before normalization.
 
-    vertices (n, 3) float64, faces (m, 3) int64, uv (n, 2) float64 or None.
+    vertices (n, 3) float64, faces (m, 3) int64, uv (n, 2) float64 or None. source, source_files:
+    as :class:`PreparedMesh`.
     """
 
     vertices: np.ndarray
@@ -96,6 +116,7 @@ class RawMesh:
     uv: np.ndarray | None
     source: str
     removed_faces: dict
+    source_files: tuple[str, ...] = ()
 
 
 def triangle_areas(tri: np.ndarray) -> np.ndarray:
@@ -108,9 +129,160 @@ def triangle_areas(tri: np.ndarray) -> np.ndarray:
     return 0.5 * np.linalg.norm(np.cross(e1, e2), axis=1)
 
 
-def _read_trimesh(path: Path):
+# --------------------------------------------------------------------------- files a mesh names
+
+# MTL statements whose argument is an image file (options such as ``-bm 0.5`` may come first)
+_MTL_MAPS = re.compile(rb"^[ \t]*(map_\w+|bump|disp|decal|refl|norm)[ \t]+(.+?)[ \t]*$", re.M | re.I)
+_OBJ_MTLLIB = re.compile(rb"^[ \t]*mtllib[ \t]+(.+?)[ \t]*$", re.M)
+_PLY_TEXTURE = re.compile(rb"^comment[ \t]+TextureFile[ \t]+(.+?)[ \t]*$", re.M)
+
+
+def _text(data: bytes) -> str:
+    """Bytes of a text file as str: UTF-8 when they are, else Latin-1 (which decodes any bytes)."""
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError:
+        return data.decode("latin-1")
+
+
+def _utf8(data: bytes) -> bytes:
+    """Text bytes as UTF-8: unchanged when they are, else read as Latin-1 and re-encoded."""
+    try:
+        data.decode("utf-8")
+        return data
+    except UnicodeDecodeError:
+        return data.decode("latin-1").encode("utf-8")
+
+
+def _resolve(folder: Path, name: str) -> Path | None:
+    """Where a file name written in a mesh file points, as trimesh's resolver looks for it: the
+    name, without leading slashes, or its base name, in ``folder``; None when none exists."""
+    for cand in (name.strip(), name.strip().lstrip("/"), os.path.split(name.strip())[-1]):
+        if cand and (folder / cand).is_file():
+            return Path(os.path.abspath(folder / cand))
+    return None
+
+
+def _names(arg: bytes) -> list[str]:
+    """Candidate file names of a statement's argument: all of it (names with spaces, as trimesh
+    reads it), then each word (several names, or options before the name)."""
+    text = _text(arg).strip()
+    return list(dict.fromkeys([text, *text.split()]))
+
+
+def _gltf_uris(doc: dict) -> list[tuple[str, str]]:
+    """("buffer" or "image", file name) of each external ``uri`` in a glTF document."""
+    out = []
+    for kind in ("buffers", "images"):
+        for item in doc.get(kind) or []:
+            uri = item.get("uri") if isinstance(item, dict) else None
+            if isinstance(uri, str) and uri and not uri.startswith("data:"):
+                out.append((kind[:-1], urllib.parse.unquote(uri)))
+    return out
+
+
+def _glb_json(data: bytes) -> dict:
+    """The JSON chunk of a GLB (header: magic, version, length; then chunk length and type)."""
+    if len(data) < 20 or data[:4] != b"glTF":
+        return {}
+    n, kind = struct.unpack_from("<I4s", data, 12)
+    if kind != b"JSON":
+        return {}
+    return json.loads(data[20:20 + n].decode("utf-8"))
+
+
+def file_references(path: str | os.PathLike) -> list[tuple[str, str, Path | None]]:
+    """The files a mesh file names: ``(kind, name as written, resolved path or None)``.
+
+    kind : "mtllib" (OBJ), "map" (an image an MTL names: ``map_Kd``, ``bump``, ...), "buffer" and
+    "image" (glTF/GLB ``uri``s, data URIs left out), "texture" (PLY ``comment TextureFile``).
+    Resolved as trimesh resolves them (relative to the naming file's folder); None when the file
+    is not there. Of an unreadable or malformed file, what could be read before the problem.
+    """
+    path = Path(path)
+    ext = path.suffix.lower()
+    try:
+        data = path.read_bytes()
+    except OSError:
+        return []
+    folder = path.parent
+    refs: list[tuple[str, str, Path | None]] = []
+    try:
+        if ext == ".obj":
+            for m in _OBJ_MTLLIB.finditer(data):
+                names = _names(m.group(1))
+                found = [(n, _resolve(folder, n)) for n in names]
+                hits = [(n, r) for n, r in found if r is not None]
+                for name, mtl in hits or [(names[0], None)]:
+                    refs.append(("mtllib", name, mtl))
+                    if mtl is None:
+                        continue
+                    for mm in _MTL_MAPS.finditer(mtl.read_bytes()):
+                        names2 = _names(mm.group(2))
+                        imgs = [(n, _resolve(mtl.parent, n)) for n in names2]
+                        refs += [("map", n, r) for n, r in imgs if r is not None] or [("map", names2[0], None)]
+        elif ext in (".gltf", ".glb"):
+            doc = json.loads(_text(data)) if ext == ".gltf" else _glb_json(data)
+            refs += [(kind, uri, _resolve(folder, uri)) for kind, uri in _gltf_uris(doc)]
+        elif ext == ".ply":
+            header = data[: data.find(b"end_header")] if b"end_header" in data else b""
+            for m in _PLY_TEXTURE.finditer(header):
+                name = _text(m.group(1)).strip()
+                refs.append(("texture", name, _resolve(folder, name)))
+    except (OSError, ValueError, struct.error, AttributeError):
+        return refs
+    return list(dict.fromkeys(refs))
+
+
+def input_files(path: str | os.PathLike) -> tuple[str, ...]:
+    """Absolute paths of a mesh file and of every existing file it names (:func:`file_references`);
+    empty when ``path`` is not a file."""
+    path = Path(path)
+    if not path.is_file():
+        return ()
+    found = [os.path.abspath(path)] + [str(r) for _, _, r in file_references(path) if r is not None]
+    return tuple(dict.fromkeys(found))
+
+
+# ------------------------------------------------------------------------------------ reading
+
+
+class _TextResolver:
+    """trimesh's file resolver, but MTL files that are not UTF-8 come back as UTF-8 (read as
+    Latin-1), so reading them never needs an encoding guess."""
+
+    def __init__(self, folder: Path):
+        import trimesh
+
+        self._inner = trimesh.resolvers.FilePathResolver(str(folder))
+
+    def get(self, name: str) -> bytes:
+        data = self._inner.get(name)
+        return _utf8(data) if name.lower().endswith(".mtl") else data
+
+    def __getitem__(self, name: str) -> bytes:
+        return self.get(name)
+
+    def __getattr__(self, attr):
+        if attr == "_inner":  # not set yet: no recursion
+            raise AttributeError(attr)
+        return getattr(self._inner, attr)
+
+
+def trimesh_load(path: str | os.PathLike, **kwargs):
+    """``trimesh.load(path, process=False, **kwargs)``, except that an OBJ (and the MTL it names)
+    that is not UTF-8 text (a Latin-1 comment) is decoded here, as Latin-1, so trimesh never has
+    to guess an encoding (it would need charset-normalizer for that)."""
     import trimesh
 
+    path = Path(path)
+    if path.suffix.lower() == ".obj":
+        return trimesh.load(io.BytesIO(_utf8(path.read_bytes())), file_type="obj",
+                            resolver=_TextResolver(path.parent), process=False, **kwargs)
+    return trimesh.load(str(path), process=False, **kwargs)
+
+
+def _read_trimesh(path: Path):
     name = path.name
     if not path.exists():
         raise MeshError(f"{name}: no such file ({path})")
@@ -122,7 +294,7 @@ def _read_trimesh(path: Path):
     if path.stat().st_size == 0:
         raise MeshError(f"{name}: file is empty")
     try:
-        return trimesh.load(str(path), process=False, maintain_order=True)
+        return trimesh_load(path, maintain_order=True)
     except MeshError:
         raise
     except Exception as exc:  # trimesh raises many kinds on malformed files
@@ -189,16 +361,39 @@ def _uv_in_unit_square(uv: np.ndarray, tol: float = 1e-6) -> bool:
     return bool(np.all(np.isfinite(uv)) and uv.min() >= -tol and uv.max() <= 1.0 + tol)
 
 
-def read_mesh(path: str | os.PathLike) -> RawMesh:
-    """Read, flatten and clean a mesh file (no normalization, no atlas).
+def is_trimesh(mesh) -> bool:
+    """Whether ``mesh`` is a loaded ``trimesh.Trimesh`` / ``trimesh.Scene`` (looked up only when
+    trimesh is already imported: an object of trimesh's means it is)."""
+    trimesh = sys.modules.get("trimesh")
+    return trimesh is not None and isinstance(mesh, (trimesh.Trimesh, trimesh.Scene))
 
-    Raises MeshError for an unreadable or unknown file, no faces, NaN/inf coordinates, zero extent,
-    or all faces degenerate. Degenerate (zero-area or repeated-index) and duplicate faces are
-    removed with one warning that counts them; unreferenced vertices are dropped.
+
+def _open(source) -> tuple[object, str, str, tuple[str, ...]]:
+    """(loaded trimesh object, name for messages, source, source files) of a path or of a
+    ``trimesh.Trimesh`` / ``trimesh.Scene``."""
+    if is_trimesh(source):
+        # the file trimesh loaded it from: ``.source.file_path`` (trimesh 4), or older metadata
+        origin = (getattr(getattr(source, "source", None), "file_path", None)
+                  or (getattr(source, "metadata", None) or {}).get("file_path"))
+        files = input_files(origin) if isinstance(origin, str) else ()
+        kind = f"<trimesh.{type(source).__name__}>"
+        if files:
+            return source, Path(origin).name, files[0], files
+        return source, kind, kind, ()
+    path = Path(source)
+    return _read_trimesh(path), path.name, os.path.abspath(path), input_files(path)
+
+
+def read_mesh(source) -> RawMesh:
+    """Read, flatten and clean a mesh file, or a ``trimesh.Trimesh`` / ``trimesh.Scene`` already
+    loaded (no normalization, no atlas).
+
+    Raises MeshError for an unreadable or unknown file, no faces, NaN/inf coordinates or ones
+    beyond :data:`MAX_COORDINATE`, zero extent, or all faces degenerate. Degenerate (zero-area or
+    repeated-index) and duplicate faces are removed with one warning that counts them;
+    unreferenced vertices are dropped.
     """
-    path = Path(path)
-    name = path.name
-    loaded = _read_trimesh(path)
+    loaded, name, source_str, files = _open(source)
     v, f, uv = _tile_uvs(_geometry_parts(loaded, name))
     if f.shape[1] != 3:
         raise MeshError(f"{name}: faces have {f.shape[1]} corners after loading; expected triangles")
@@ -209,6 +404,12 @@ def read_mesh(path: str | os.PathLike) -> RawMesh:
     if not np.all(np.isfinite(v[used])):
         bad = int(np.count_nonzero(~np.isfinite(v[used]).all(axis=1)))
         raise MeshError(f"{name}: {bad} vertices have NaN or infinite coordinates")
+    huge = used[:, None] & (np.abs(v) > MAX_COORDINATE)
+    if huge.any():
+        i, k = (int(a[0]) for a in np.nonzero(huge))
+        more = int(huge.any(axis=1).sum()) - 1
+        raise MeshError(f"{name}: vertex {i} has {'xyz'[k]} = {v[i, k]:.6g}, out of range (|coordinate| <= "
+                        f"{MAX_COORDINATE:.0e}){f'; {more} more vertices too' if more else ''}")
     extent = np.ptp(v[used], axis=0)
     if not np.any(extent > 0):
         raise MeshError(f"{name}: all vertices coincide (zero extent); nothing to texture")
@@ -243,7 +444,7 @@ def read_mesh(path: str | os.PathLike) -> RawMesh:
     f = remap[f]
     if uv is not None:
         uv = uv[used]
-    return RawMesh(vertices=v, faces=f, uv=uv, source=str(path.absolute()), removed_faces=removed)
+    return RawMesh(vertices=v, faces=f, uv=uv, source=source_str, removed_faces=removed, source_files=files)
 
 
 def axis_rotation(up: str = "+y", front: str = "+x") -> np.ndarray:
@@ -281,13 +482,14 @@ def normalize_transform(vertices: np.ndarray, up: str = "+y", front: str = "+x")
 
 
 def load_mesh(
-    path: str | os.PathLike,
+    path,
     up: str = "+y",
     front: str = "+x",
     uv: UVMode = "auto",
     max_faces: int | None = None,
 ) -> PreparedMesh:
-    """Load, validate, normalize and give UVs to a mesh file.
+    """Load, validate, normalize and give UVs to a mesh file (a path) or to a ``trimesh.Trimesh`` /
+    ``trimesh.Scene`` already loaded (its scene transforms applied, as for a file).
 
     up, front : which axes of the input are up and front (default: the file already is +y up,
     +x front). uv : "auto" keeps valid UVs from the file and builds an atlas otherwise; "keep"
@@ -297,7 +499,7 @@ def load_mesh(
     from . import uv as uvmod
 
     raw = read_mesh(path)
-    name = Path(path).name
+    name = Path(raw.source).name
     try:
         T = normalize_transform(raw.vertices, up, front)
     except ValueError as exc:
@@ -313,4 +515,5 @@ def load_mesh(
         to_normalized=T,
         source=raw.source,
         removed_faces=raw.removed_faces,
+        source_files=raw.source_files,
     )

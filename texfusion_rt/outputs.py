@@ -77,6 +77,58 @@ def check_destination(path: str | os.PathLike) -> None:
         raise OutputError(f"cannot write {path}: folder {parent} is not writable")
 
 
+def refuse_inputs(destinations, inputs) -> None:
+    """Raise :class:`OutputError` when a destination is one of the ``inputs`` files.
+
+    destinations : paths (or a dict of them) about to be written. inputs : paths of files that
+    must only be read (:func:`texfusion_rt.mesh.input_files`). "Is" means the same file on disk
+    (:func:`os.path.samefile`: through symlinks and hard links, and on a case-insensitive file
+    system whatever the case), so a destination that does not exist yet is never one.
+    """
+    dests = list(destinations.values()) if isinstance(destinations, dict) else list(destinations)
+    inputs = [Path(p) for p in inputs]
+    for dest in map(Path, dests):
+        if not dest.exists():
+            continue
+        for src in inputs:
+            try:
+                same = os.path.samefile(dest, src)
+            except OSError:
+                continue
+            if same:
+                raise OutputError(f"cannot write {dest}: it is an input file ({src}), which is only ever read; "
+                                  "choose another output name")
+
+
+@contextlib.contextmanager
+def made_folder(folder: str | os.PathLike) -> Iterator[Path]:
+    """Create ``folder`` and any missing folders above it for the block; on an exception, remove
+    again (if still empty) the ones this call created. OutputError when one cannot be created."""
+    folder = Path(folder)
+    missing = []
+    cur = folder
+    while not cur.exists() and cur != cur.parent:
+        missing.append(cur)
+        cur = cur.parent
+    if cur.exists() and not cur.is_dir():
+        raise OutputError(f"cannot write into {folder}: {cur} is a file, not a folder")
+    try:
+        for d in reversed(missing):
+            d.mkdir(exist_ok=True)
+    except OSError as exc:
+        for d in missing:
+            with contextlib.suppress(OSError):
+                d.rmdir()
+        raise OutputError(f"cannot create folder {folder}: {exc.strerror or exc}") from None
+    try:
+        yield folder
+    except BaseException:
+        for d in missing:  # deepest first
+            with contextlib.suppress(OSError):
+                d.rmdir()
+        raise
+
+
 def _fsync_file(path: Path) -> None:
     fd = os.open(path, os.O_RDONLY)
     try:

@@ -62,6 +62,11 @@ class TexturedAsset:
         """Write ``OUT.glb``, ``OUT.obj`` (+ ``.mtl`` and texture), ``OUT.views.png``,
         ``OUT.preview.png`` and ``OUT.json`` for ``path`` = ``OUT`` (a ``.glb``/``.obj`` suffix is
         dropped), meshes in the frame ``config.output.frame`` names (default: the input's own).
+        Missing folders above ``OUT`` are created (and removed again if the save fails).
+
+        An ``OUT`` whose files would replace one of the input's (``mesh.source_files``: the mesh
+        file, its MTL, its images, its glTF buffers) raises :class:`OutputError` before anything
+        is written.
 
         One transaction (:func:`~texfusion_rt.outputs.transaction`): every file is written under a
         temporary name and fsynced, then all are renamed into place with ``OUT.json`` last; the JSON
@@ -74,14 +79,13 @@ class TexturedAsset:
 
         cfg = config or TextureConfig()
         stem = outputs.output_stem(path)
-        folder = stem.parent
-        if not folder.exists():
-            raise OutputError(f"cannot write {stem}: folder {folder} does not exist")
-        if not os.access(folder, os.W_OK):
-            raise OutputError(f"cannot write {stem}: folder {folder} is not writable")
+        outputs.refuse_inputs(output_files(stem, cfg), getattr(self.mesh, "source_files", ()))
         t0 = time.perf_counter()
-        with outputs.output_lock(stem), outputs.transaction() as txn:
-            self._write_all(stem, cfg, txn, t0)
+        with outputs.made_folder(stem.parent) as folder:
+            if not os.access(folder, os.W_OK):
+                raise OutputError(f"cannot write {stem}: folder {folder} is not writable")
+            with outputs.output_lock(stem), outputs.transaction() as txn:
+                self._write_all(stem, cfg, txn, t0)
         return [dest for _, dest in txn.staged]
 
     def _write_all(self, stem: Path, cfg: TextureConfig, txn, t0: float) -> None:
@@ -89,29 +93,29 @@ class TexturedAsset:
         from . import outputs
 
         m = self.mesh
-        fmt = cfg.output.texture_format
-        ext, bits = {"png": (".png", 8), "png16": (".png", 16), "exr": (".exr", 32)}[fmt]
+        names = output_files(stem, cfg)
+        bits = {"png": 8, "png16": 16, "exr": 32}[cfg.output.texture_format]
         T = np.asarray(m.to_normalized, np.float64)
         if cfg.output.frame == "input":
             vertices = m.input_frame_vertices()  # normals follow: the writers compute them from these
             faces = m.faces if np.linalg.det(T[:3, :3]) > 0 else m.faces[:, ::-1]
         else:
             vertices, faces = m.vertices, m.faces
-        if "glb" in cfg.output.formats:
-            outputs.write_glb(stem.with_name(stem.name + ".glb"), vertices, faces, m.uv, self.texture)
-        if "obj" in cfg.output.formats:
-            outputs.write_obj(stem.with_name(stem.name + ".obj"), vertices, faces, m.uv, self.texture,
-                              texture_name=stem.name + ext, bits=bits)
+        if "glb" in names:
+            outputs.write_glb(names["glb"], vertices, faces, m.uv, self.texture)
+        if "obj" in names:
+            outputs.write_obj(names["obj"], vertices, faces, m.uv, self.texture,
+                              texture_name=names["texture"].name, bits=bits)
         else:
-            outputs.write_texture(stem.with_name(stem.name + ext), self.texture, bits=bits)
-        if cfg.output.views and len(self.views):
-            outputs.write_views_grid(stem.with_name(stem.name + ".views.png"), list(self.views))
-        if cfg.output.preview:
+            outputs.write_texture(names["texture"], self.texture, bits=bits)
+        if "views" in names and len(self.views):
+            outputs.write_views_grid(names["views"], list(self.views))
+        if "preview" in names:
             from .preview import TexturedPart, render_turntable
 
             part = TexturedPart(m.vertices, m.faces, m.uv, self.texture)
             grid = render_turntable([part], n_views=8, size=cfg.output.preview_size)
-            outputs.write_texture(stem.with_name(stem.name + ".preview.png"), grid, bits=8)
+            outputs.write_texture(names["preview"], grid, bits=8)
         # the frame of the written meshes, and the input -> normalized map (x_norm = T @ (x_in, 1))
         self.report["frame"] = {"written": cfg.output.frame, "to_normalized": T.tolist()}
         # total = texture_mesh's time + this write (a second save replaces the first one's write)
@@ -119,9 +123,34 @@ class TexturedAsset:
         before = timings.pop("total", 0.0) - timings.get("write", 0.0)
         timings["write"] = round(time.perf_counter() - t0, 3)
         timings["total"] = round(before + timings["write"], 3)
-        self.report["outputs"] = [dest.name for _, dest in txn.staged] + [stem.name + ".json"]
+        self.report["outputs"] = [dest.name for _, dest in txn.staged] + [names["json"].name]
         self.report["sha256"] = txn.sha256()
-        outputs.write_json(stem.with_name(stem.name + ".json"), self.report)
+        outputs.write_json(names["json"], self.report)
+
+
+def output_files(stem: str | os.PathLike, config: TextureConfig | None = None) -> dict[str, Path]:
+    """The files :meth:`TexturedAsset.save` writes for ``OUT`` = ``stem`` under ``config``, by
+    role: "glb", "obj", "mtl", "texture" (``OUT.png`` or ``.exr``), "views", "preview", "json",
+    and "lock" (``OUT.lock``, there while writing). Roles the config turns off are absent."""
+    cfg = config or TextureConfig()
+    stem = Path(stem)
+
+    def named(suffix: str) -> Path:
+        return stem.with_name(stem.name + suffix)
+
+    out: dict[str, Path] = {}
+    if "glb" in cfg.output.formats:
+        out["glb"] = named(".glb")
+    if "obj" in cfg.output.formats:
+        out["obj"], out["mtl"] = named(".obj"), named(".mtl")
+    out["texture"] = named(".exr" if cfg.output.texture_format == "exr" else ".png")
+    if cfg.output.views:
+        out["views"] = named(".views.png")
+    if cfg.output.preview:
+        out["preview"] = named(".preview.png")
+    out["json"] = named(".json")
+    out["lock"] = named(".lock")
+    return out
 
 
 class _Timer:
@@ -178,7 +207,8 @@ def texture_mesh(
 ) -> TexturedAsset:
     """Texture ``mesh`` from ``prompt`` with TexFusion.
 
-    mesh : a path to a mesh file or a :class:`~texfusion_rt.mesh.PreparedMesh`.
+    mesh : a path to a mesh file, a ``trimesh.Trimesh`` or ``trimesh.Scene`` (loaded as a file
+    would be, scene transforms applied) or a :class:`~texfusion_rt.mesh.PreparedMesh`.
     model : a model folder path or a loaded :class:`~texfusion_rt.models.Model`.
     config : :class:`~texfusion_rt.config.TextureConfig` (paper defaults). seed : the one seed of
     the run; every random draw comes from ``np.random.default_rng(seed)`` in a fixed order (round
@@ -191,7 +221,7 @@ def texture_mesh(
     """
     from .bake import bake_texture, rasterize_uv, seen_by_samples
     from .colorfield import fit_color_field
-    from .mesh import PreparedMesh, load_mesh
+    from .mesh import PreparedMesh, is_trimesh, load_mesh
     from .models import Model, load_model
     from .raycast import RayCaster
     from .rounds import guidance_for, run_rounds
@@ -211,9 +241,9 @@ def texture_mesh(
     with timer.stage("prepare mesh"):
         if isinstance(mesh, PreparedMesh):
             prepared = mesh
-        elif not isinstance(mesh, (str, os.PathLike)):
-            raise ConfigError(f"mesh is a {type(mesh).__name__}; expected a mesh file path or a PreparedMesh "
-                              "(texfusion_rt.load_mesh)")
+        elif not isinstance(mesh, (str, os.PathLike)) and not is_trimesh(mesh):
+            raise ConfigError(f"mesh is a {type(mesh).__name__}; expected a mesh file path, a trimesh.Trimesh "
+                              "or trimesh.Scene, or a PreparedMesh (texfusion_rt.load_mesh)")
         else:
             mc = cfg.mesh
             prepared = load_mesh(mesh, up=mc.up, front=mc.front, uv=mc.uv, max_faces=mc.max_faces)
@@ -272,7 +302,7 @@ def texture_mesh(
 
     report = {
         "texfusion_rt": __version__,
-        "mesh": {"source": os.path.abspath(prepared.source), "faces": prepared.n_faces, "vertices": prepared.n_vertices,
+        "mesh": {"source": prepared.source, "faces": prepared.n_faces, "vertices": prepared.n_vertices,
                  "uv": prepared.uv_source, "atlas_utilization": round(prepared.atlas_utilization, 4)},
         "prompt": prompt,
         "seed": int(seed),

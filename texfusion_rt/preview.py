@@ -16,6 +16,7 @@ embreex is imported when rendering, trimesh when loading a file.
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
@@ -24,7 +25,10 @@ import numpy as np
 
 from .cameras import Camera, fit_fov, orbit_camera
 from .errors import MeshError
+from .mesh import file_references, trimesh_load
 from .outputs import smooth_normals, tile_images
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True, eq=False)
@@ -241,18 +245,24 @@ def part_from_trimesh(mesh) -> TexturedPart:
 def load_textured(path: str | Path) -> list[TexturedPart]:
     """Load any mesh file trimesh reads (a scene is flattened with its node transforms).
 
+    A file it names that is not there (an OBJ's MTL or an image it names, a glTF image) is
+    logged as a warning: the preview then shows those parts without their texture.
     Raises :class:`~texfusion_rt.errors.MeshError` naming the file when it is missing, unreadable
     or has no triangles.
     """
     p = Path(path)
     if not p.is_file():
         raise MeshError(f"{p}: no such file")
+    for kind, name, found in file_references(p):
+        if found is None:
+            what = {"mtllib": "material library", "map": "texture image"}.get(kind, kind)
+            log.warning("%s: %s %r not found; the preview shows the mesh without it", p.name, what, name)
     try:
         import trimesh
     except ImportError:
         raise MeshError(f"{p}: reading meshes needs trimesh (pip install trimesh)") from None
     try:
-        loaded = trimesh.load(str(p), process=False)
+        loaded = trimesh_load(p)
     except Exception as exc:  # trimesh raises many kinds for a malformed file
         raise MeshError(f"{p}: cannot read it as a mesh ({type(exc).__name__}: {exc})".splitlines()[0]) from None
     if isinstance(loaded, trimesh.Scene):

@@ -167,7 +167,8 @@ def ensure_uvs(
     if len(faces) > limit:
         raise MeshError(
             f"{name}: {len(faces)} faces is more than the {limit} an atlas is built for; decimate it first "
-            "(for example with open3d: pip install 'texfusion-rt[repair]')"
+            "(for example with open3d: pip install 'texfusion-rt[repair]'), or raise the limit with "
+            f"--set mesh.max_faces={len(faces)} (memory and time grow with it)"
         )
     v, f = weld_vertices(vertices, faces)
     v, f, u, util = build_atlas(v, f, options)
