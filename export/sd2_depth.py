@@ -25,6 +25,7 @@ import torch
 from texfusion_rt.errors import ModelError
 from texfusion_rt.models.graphs import sd15_controlnet_graphs, sd2_depth_graphs
 from texfusion_rt.models.manifest import FORMAT_NAME, FORMAT_VERSION, MANIFEST_NAME, sha256_file
+from texfusion_rt.schedule import PREDICTION_TYPES, SCHEDULER_DEFAULTS
 
 from . import configs
 from .graphs import (MIN_OPSET, ControlNetGraph, TextEncoderGraph, UNetGraph, UNetResidualGraph,
@@ -104,10 +105,29 @@ def _read_json(path: Path) -> dict:
         raise ModelError(f"{path}: cannot read JSON ({exc})") from None
 
 
+def _scheduler_settings(path: Path) -> dict:
+    """``scheduler_config.json`` without diffusers' private keys (``_class_name``, ...), with
+    diffusers' default for every key the runtime reads that the file leaves out (older folders
+    have no ``prediction_type``: epsilon); an unknown ``prediction_type`` is refused."""
+    sched = {k: v for k, v in _read_json(path).items() if not k.startswith("_")}
+    return _with_scheduler_defaults(sched, str(path))
+
+
+def _with_scheduler_defaults(sched: dict, where: str) -> dict:
+    out = {**SCHEDULER_DEFAULTS, **sched}
+    if out["prediction_type"] not in PREDICTION_TYPES:
+        raise ModelError(f"{where}: prediction_type {out['prediction_type']!r} is not supported "
+                         f"(known: {', '.join(PREDICTION_TYPES)})")
+    return out
+
+
 def load_diffusers(src: str | Path, controlnet: str | Path | None = None) -> Components:
     """Load a local diffusers-layout SD2-depth folder, or with ``controlnet`` (a local diffusers
-    ControlNet folder) an SD1.5 folder for the ``sd15-controlnet-depth`` backbone. Raises
-    ModelError naming what is missing."""
+    ControlNet folder) an SD1.5 folder for the ``sd15-controlnet-depth`` backbone. Reads
+    ``unet/ vae/ text_encoder/ tokenizer/ scheduler/``; the rest of the hub layout
+    (``model_index.json``, the DPT ``depth_estimator/`` and its ``feature_extractor/``) is
+    ignored: the runtime casts depth from the mesh. Scheduler keys the runtime reads that the
+    folder leaves out take diffusers' defaults. Raises ModelError naming what is missing."""
     from diffusers import AutoencoderKL, UNet2DConditionModel
     from transformers import CLIPTextModel
 
@@ -123,12 +143,11 @@ def load_diffusers(src: str | Path, controlnet: str | Path | None = None) -> Com
     if ucfg.get("in_channels") != want:
         raise ModelError(f"{src / 'unet' / 'config.json'}: in_channels is {ucfg.get('in_channels')}, "
                          "a depth UNet has 5 (4 latent + depth)")
+    sched = _scheduler_settings(src / "scheduler" / "scheduler_config.json")  # before the weights
     kw = {"local_files_only": True}
     unet = UNet2DConditionModel.from_pretrained(src, subfolder="unet", **kw).eval()
     vae = AutoencoderKL.from_pretrained(src, subfolder="vae", **kw).eval()
     te = CLIPTextModel.from_pretrained(src, subfolder="text_encoder", **kw).eval()
-    sched = _read_json(src / "scheduler" / "scheduler_config.json")
-    sched = {k: v for k, v in sched.items() if not k.startswith("_")}
     comp = Components(te.float(), unet.float(), vae.float(), sched,
                       {"kind": "diffusers", "path": src.name}, tokenizer_dir=src / "tokenizer")
     if controlnet is not None:
@@ -171,6 +190,7 @@ def load_single_file(ckpt: str | Path, config_dir: str | Path, allow_pickle: boo
     for sub in ("unet", "vae", "text_encoder", "scheduler"):
         if not (config_dir / sub).is_dir():
             raise ModelError(f"{config_dir}: config folder needs {sub}/ (diffusers layout)")
+    sched = _scheduler_settings(config_dir / "scheduler" / "scheduler_config.json")
     unet = UNet2DConditionModel.from_config(_read_json(config_dir / "unet" / "config.json"))
     unet.load_state_dict(convert_ldm_unet_checkpoint(state, unet.config))
     vae = AutoencoderKL.from_config(_read_json(config_dir / "vae" / "config.json"))
@@ -188,8 +208,6 @@ def load_single_file(ckpt: str | Path, config_dir: str | Path, allow_pickle: boo
     if missing:
         raise ModelError(f"{ckpt}: text encoder weights missing for {len(missing)} tensors "
                          f"(first: {missing[0]}); is this an SD2 checkpoint matching --config?")
-    sched = _read_json(config_dir / "scheduler" / "scheduler_config.json")
-    sched = {k: v for k, v in sched.items() if not k.startswith("_")}
     tok = config_dir / "tokenizer" if (config_dir / "tokenizer").is_dir() else None
     return Components(te.eval(), unet.eval(), vae.eval(), sched,
                       {"kind": "single-file", "path": ckpt.name}, tokenizer_dir=tok)
@@ -278,7 +296,7 @@ def write_folder(comp: Components, out: str | Path, *, fp16: bool = False, opset
 
     files = {p.name: sha256_file(p) for p in sorted(out.iterdir())
              if p.is_file() and p.name != MANIFEST_NAME}
-    sched = dict(comp.scheduler)
+    sched = _with_scheduler_defaults(dict(comp.scheduler), "scheduler settings")
     manifest = {
         "format": FORMAT_NAME,
         "format_version": FORMAT_VERSION,
@@ -288,7 +306,7 @@ def write_folder(comp: Components, out: str | Path, *, fp16: bool = False, opset
         "vae_scale_factor": scale,
         "sample_size": int(unet.config.sample_size),
         "scaling_factor": float(vae.config.scaling_factor),
-        "prediction_type": sched.get("prediction_type", "epsilon"),
+        "prediction_type": sched["prediction_type"],
         "scheduler": sched,
         "text": text,
         "depth": ({"channels": 1, "position": "last", "range": [-1.0, 1.0],

@@ -342,15 +342,18 @@ def test_controlnet_model_facts(cnet_model):
     assert ids[:4].tolist() == [49406, 320, 2368, 49407] and (ids[4:] == 49407).all()
 
 
-def _cnet_eps(model, x, depth, ctx, t, with_control):
+def _cnet_eps(model, x, depth, ctx, t, with_control, guess=False):
+    """ControlNet + UNet graphs by hand; in guess mode residual k of n is scaled by
+    logspace(-1, 0, n)[k] (diffusers' ControlNetModel(guess_mode=True))."""
     v, _, h, w = x.shape
     s = model.vae_scale_factor
     img = np.repeat(np.repeat(np.clip((depth + 1) / 2, 0, 1), s, 2), s, 3)
     img = np.broadcast_to(img, (v, 3, h * s, w * s)).astype(np.float32)
     feeds = {"sample": x, "timestep": np.full(v, t, np.int64), "encoder_hidden_states": ctx}
     res = model.graphs["controlnet"].run(dict(feeds, controlnet_cond=img))
-    for name, r in zip(model.graphs["controlnet"].outputs, res):
-        feeds[name] = r if with_control else np.zeros_like(r)
+    scales = np.logspace(-1, 0, len(res)) if guess else np.ones(len(res))
+    for name, r, k in zip(model.graphs["controlnet"].outputs, res, scales):
+        feeds[name] = r * np.float32(k) if with_control else np.zeros_like(r)
     return model.graphs["unet"].run(feeds)[0]
 
 
@@ -364,7 +367,7 @@ def test_controlnet_modes_match_branchwise_formula(cnet_model, mode):
     assert den.unet_calls == 1 and den.controlnet_calls == 1
     cond = m.encode_text(prompts)
     unc = np.repeat(m.encode_text([""]), 2, axis=0)
-    e_c = _cnet_eps(m, x, depth, cond, 640, True)
+    e_c = _cnet_eps(m, x, depth, cond, 640, True, guess=mode == "guess")
     e_u = _cnet_eps(m, x, depth, unc, 640, mode == "normal")  # guess: no control in uncond
     np.testing.assert_allclose(eps, (1 - 5.0) * e_u + 5.0 * e_c, atol=2e-4, rtol=1e-4)
 

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from texfusion_rt import outputs
+from texfusion_rt.consistency import srgb_to_linear
 from texfusion_rt.errors import OutputError
 
 trimesh = pytest.importorskip("trimesh")
@@ -173,12 +174,52 @@ def test_obj_exr_texture_and_bad_names(tmp_path, quad_grid):
     tex = np.random.default_rng(0).uniform(size=(16, 16, 3)).astype(np.float32)
     _, mtl, exr = outputs.write_obj(tmp_path / "m.obj", v, f, uv, tex, texture_name="m_color.exr")
     assert "map_Kd m_color.exr" in mtl.read_text()
-    np.testing.assert_array_equal(outputs.read_image(exr), tex)
+    np.testing.assert_allclose(outputs.read_image(exr), srgb_to_linear(tex), rtol=1e-6, atol=1e-7)  # EXR is linear
     with pytest.raises(OutputError, match=r"\.obj"):
         outputs.write_obj(tmp_path / "m.ply", v, f, uv, tex)
     with pytest.raises(OutputError, match="plain file name"):
         outputs.write_obj(tmp_path / "n.obj", v, f, uv, tex, texture_name="../n.png")
     assert not (tmp_path / "n.obj").exists()
+
+
+def test_exr_texture_is_the_srgb_decoded_png(tmp_path):
+    """A saved asset's EXR texture holds linear values: the PNG's sRGB values decoded (PNG and the
+    GLB's embedded image stay sRGB); alpha is not a colour and stays as given."""
+    from texfusion_rt.config import load_config
+    from texfusion_rt.mesh import load_mesh
+    from texfusion_rt.pipeline import TexturedAsset
+
+    box = trimesh.creation.box()
+    mesh = load_mesh(box, uv="xatlas")
+    rng = np.random.default_rng(5)
+    tex = rng.random((32, 32, 3)).astype(np.float32)
+    tex[0, :3] = [[0.0, 0.02, 0.04045], [0.5, 0.75, 1.0], [0.2, 0.4, 0.6]]  # both branches of the curve
+    asset = TexturedAsset(mesh=mesh, texture=tex, views=np.zeros((0, 8, 8, 3), np.float32))
+    files = {}
+    for fmt in ("png16", "exr"):
+        cfg = load_config(None, [f"output.texture_format={fmt!r}", "output.formats=['obj']",
+                                 "output.views=false", "output.preview=false"])
+        asset.save(tmp_path / fmt, cfg)
+        files[fmt] = tmp_path / (fmt + (".exr" if fmt == "exr" else ".png"))
+    exr = outputs.read_image(files["exr"])
+    assert exr.dtype == np.float32
+    png16 = outputs.read_image(files["png16"]).astype(np.float64) / 65535.0
+    np.testing.assert_allclose(png16, tex, atol=1e-5)  # PNG is the sRGB values as they are
+    np.testing.assert_allclose(exr, srgb_to_linear(png16), atol=1e-3)
+    np.testing.assert_allclose(exr, srgb_to_linear(tex), rtol=1e-6, atol=1e-7)
+    # on the 8-bit grid the 8-bit PNG decodes to the EXR too
+    grid = np.floor(tex * 255 + 0.5) / 255
+    asset.texture = grid.astype(np.float32)
+    cfg = load_config(None, ["output.texture_format='exr'", "output.formats=['obj']", "output.views=false",
+                             "output.preview=false"])
+    asset.save(tmp_path / "grid", cfg)
+    outputs.write_texture(tmp_path / "grid8.png", asset.texture)
+    np.testing.assert_allclose(outputs.read_image(tmp_path / "grid.exr"),
+                               srgb_to_linear(outputs.read_image(tmp_path / "grid8.png") / 255.0), atol=1e-6)
+    rgba = np.concatenate([tex, np.full((32, 32, 1), 0.25, np.float32)], axis=2)
+    back = outputs.read_image(outputs.write_texture(tmp_path / "rgba.exr", rgba))
+    np.testing.assert_allclose(back[..., :3], srgb_to_linear(tex), rtol=1e-6, atol=1e-7)
+    np.testing.assert_array_equal(back[..., 3], 0.25)
 
 
 def test_png_8_16_and_exr_round_trip(tmp_path):
@@ -197,10 +238,10 @@ def test_png_8_16_and_exr_round_trip(tmp_path):
     back16 = outputs.read_image(p16)
     assert back16.dtype == np.uint16
     np.testing.assert_array_equal(back16, np.floor(img.astype(np.float64) * 65535 + 0.5).astype(np.uint16))
-    pexr = outputs.write_texture(tmp_path / "t.exr", img * 3.0)  # EXR keeps values above 1
-    np.testing.assert_array_equal(outputs.read_image(pexr), img * 3.0)
+    pexr = outputs.write_texture(tmp_path / "t.exr", img * 3.0)  # EXR keeps values above 1, linear
+    np.testing.assert_allclose(outputs.read_image(pexr), srgb_to_linear(img * 3.0), rtol=1e-6, atol=1e-7)
     phalf = outputs.write_texture(tmp_path / "h.exr", img, bits=16)
-    np.testing.assert_allclose(outputs.read_image(phalf), img, atol=1e-3)
+    np.testing.assert_allclose(outputs.read_image(phalf), srgb_to_linear(img), atol=1e-3)
     grey = outputs.write_texture(tmp_path / "g.png", (img[:, :, 0] * 255).astype(np.uint8))
     assert outputs.read_image(grey).shape == (20, 30, 1)
     with pytest.raises(OutputError, match="unknown extension"):

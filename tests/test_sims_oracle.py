@@ -218,3 +218,42 @@ def test_two_rounds_determinism():
     assert [cam.eye for cam in a.round1.cameras] == [cam.eye for cam in b.round1.cameras]
     assert not np.array_equal(a.x0_views, c.x0_views)
     assert [cam.eye for cam in a.round1.cameras] != [cam.eye for cam in c.round1.cameras]
+
+
+@pytest.mark.parametrize("background", ["unit", "sigma"])
+def test_background_noise_against_the_oracle_prior_marginal(background):
+    """Which background keeps the rendered latent image on the marginal of level i: under the
+    oracle's Gaussian prior (unit-variance x0 on the object, N(0, 1) x0 on the background) every
+    pixel of x_{i,n} has std 1 at every level. Object pixels do (s = 0.5, mu scaled to
+    E[x0^2] = 1); the background does with "unit", and with "sigma" it is sqrt(1 - alpha_i),
+    the noise of level i alone (a background x0 of exactly 0): 0.66 at t = 314."""
+    from texfusion_rt.config import load_config
+    from texfusion_rt.errors import ConfigError
+
+    m, lay, rc = _scene("bunny.ply")
+    tex = lay.tex_shape1
+    s = 0.5
+    mu = smooth_field(tex, C, np.random.default_rng(1))
+    mu = mu / mu.std() * np.sqrt(1 - s * s)
+    sched = ddim_schedule(AB, steps=10)
+    stats = {}
+
+    def cb(ev):
+        x = ev.x_in.reshape(C, -1)
+        acc = stats.setdefault(ev.level, [[], []])
+        acc[0].append(x[:, ev.plan.buf.pix].ravel())
+        acc[1].append(x[:, ev.plan.background].ravel())
+
+    z_T = np.random.default_rng(2).standard_normal(tex + (C,)).astype(np.float32)
+    sims(OracleDenoiser(mu, s, AB), z_T, [object_cameras(lay.fov1_deg)] * sched.steps,
+         lambda cam: rc.buffers(cam, tex, 64), sched, np.random.default_rng(3), eta=1.0, tau=1.0,
+         renoise="fresh", callback=cb, background=background)
+    assert len(stats) == 10
+    for level, (obj, bg) in stats.items():
+        obj, bg = np.concatenate(obj), np.concatenate(bg)
+        assert bg.size > 50_000 and abs(obj.std() - 1) < 0.03, (level, obj.std())
+        expected = 1.0 if background == "unit" else np.sqrt(1 - sched.abar[level])
+        assert abs(bg.std() / expected - 1) < 0.01, (level, bg.std(), expected)
+    assert load_config(None, [f"rounds.background={background!r}"]).rounds.background == background
+    with pytest.raises(ConfigError, match="rounds.background"):
+        load_config(None, ["rounds.background='gaussian'"])

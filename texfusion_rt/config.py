@@ -47,12 +47,20 @@ class MeshConfig:
 @dataclass(frozen=True)
 class GuidanceConfig:
     """Classifier-free guidance (paper appendix). mode None: the preset's choice (object: joint,
-    w_joint 5; human: joint+text, w_text 3)."""
+    w_joint 5; human: joint+text, w_text 3). controlnet_scale : ControlNet backbone only,
+    diffusers' ``controlnet_conditioning_scale``: every ControlNet residual is multiplied by it
+    (in guess mode, ``joint``, also by ``logspace(-1, 0, n)`` as in diffusers)."""
 
     mode: Literal["joint", "text", "joint+text"] | None = None
     w_joint: float = 5.0
     w_text: float = 3.0
     negative_prompt: str = ""
+    controlnet_scale: float = 1.0
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.controlnet_scale < float("inf"):
+            raise ConfigError(f"guidance.controlnet_scale = {self.controlnet_scale}; expected a finite "
+                              "number >= 0 (1 = the ControlNet as trained)")
 
 
 @dataclass(frozen=True)

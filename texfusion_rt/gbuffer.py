@@ -62,6 +62,10 @@ class ViewBuffers:
         Flat pixel indices of the hit pixels, ascending.
     pix_texel : (k,) int64
         ``texel.ravel()[pix]``, the texel each hit pixel reads and writes.
+    depth_image : (s h, s w) float32 or None
+        The same depth map cast at s times the resolution (same supersampling and
+        normalization), for a denoiser that reads depth at image resolution (a ControlNet:
+        s = the VAE scale factor); None when not asked for.
     """
 
     camera: Camera
@@ -79,6 +83,7 @@ class ViewBuffers:
     depth: np.ndarray
     pix: np.ndarray
     pix_texel: np.ndarray
+    depth_image: np.ndarray | None = None
 
     @property
     def n_hit(self) -> int:

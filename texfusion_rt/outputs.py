@@ -15,8 +15,10 @@ processes from writing the same outputs at once (an advisory ``fcntl.flock`` on 
 Conventions (see :mod:`texfusion_rt.gbuffer`): UV ``u`` right, ``v`` up, origin at the
 bottom-left of the texture image; images and textures are ``(H, W, C)`` arrays with row 0 at the
 top, either uint8 / uint16 (full range) or float in [0, 1] (values outside are clipped when
-written to an integer format). Colour values are written as given (display-referred sRGB, as the
-decoded views are); nothing is linearized, EXR included.
+written to an integer format). Colour values are display-referred sRGB, as the decoded views
+are: PNG stores them as they are (so does the GLB's embedded PNG, glTF's ``baseColorTexture`` being
+sRGB by the spec), while EXR, a scene-linear format, stores them linear (the sRGB curve decoded,
+:func:`~texfusion_rt.consistency.srgb_to_linear`; alpha, a fourth or second channel, as given).
 
 trimesh, Pillow and OpenImageIO are imported inside the functions that need them.
 """
@@ -38,6 +40,7 @@ from typing import Any, Iterator, Sequence
 
 import numpy as np
 
+from .consistency import srgb_to_linear
 from .errors import OutputError
 
 log = logging.getLogger(__name__)
@@ -537,7 +540,18 @@ def _texture_pixels(path: Path, image: np.ndarray, bits: int | None) -> tuple[np
     bits = 32 if bits is None else bits
     if bits not in (16, 32):
         raise OutputError(f"cannot write {path}: EXR holds 16 (half) or 32 (float) bits per channel, not {bits}")
-    return to_float(a), "half" if bits == 16 else "float", {"compression": "zip"}
+    return to_linear(a), "half" if bits == 16 else "float", {"compression": "zip"}
+
+
+def to_linear(image: np.ndarray) -> np.ndarray:
+    """sRGB-encoded image (as :func:`to_float` takes it) -> linear float32 (H, W, C): the colour
+    channels (the first 3, or the first of grey and grey + alpha) through the sRGB decoding
+    curve, alpha unchanged. Values above 1 follow the curve's formula (EXR keeps them)."""
+    a = to_float(image)
+    colour = 1 if a.shape[2] in (1, 2) else 3
+    out = a.copy()
+    out[..., :colour] = srgb_to_linear(a[..., :colour]).astype(np.float32)
+    return out
 
 
 def write_texture(path: str | os.PathLike, image: np.ndarray, bits: int | None = None) -> Path:
@@ -546,7 +560,8 @@ def write_texture(path: str | os.PathLike, image: np.ndarray, bits: int | None =
     Parameters
     ----------
     path : ``.png`` (8 or 16 bits per channel, integer) or ``.exr`` (16-bit half or 32-bit float).
-    image : (H, W) or (H, W, C) with C in 1..4; uint8, uint16 or float in [0, 1] (module doc).
+    image : (H, W) or (H, W, C) with C in 1..4; uint8, uint16 or float in [0, 1] (module doc),
+        sRGB-encoded: a PNG stores it as is, an EXR linear (:func:`to_linear`).
     bits : 8 | 16 for PNG (default 8, or 16 for uint16 input); 16 | 32 for EXR (default 32).
 
     Returns the destination path.
@@ -679,9 +694,10 @@ def write_glb(
 
     One mesh, one primitive (POSITION, NORMAL, TEXCOORD_0, indices), one PBR material
     (metallic 0, roughness 1, double-sided off) whose base-colour texture is ``texture``,
-    embedded as 8-bit PNG. Written with trimesh's glTF exporter, which stores ``v`` flipped as
-    glTF wants (origin top-left) and flips it back on load, so the file re-opens in trimesh
-    with the same UVs.
+    embedded as 8-bit PNG, sRGB-encoded (glTF's ``baseColorTexture`` is sRGB by the spec, so
+    the values go in as given, whatever ``output.texture_format`` the OBJ's texture has).
+    Written with trimesh's glTF exporter, which stores ``v`` flipped as glTF wants (origin
+    top-left) and flips it back on load, so the file re-opens in trimesh with the same UVs.
 
     Parameters
     ----------

@@ -258,7 +258,10 @@ def texture_mesh(
         preset_g = guidance_for(cfg.rounds.preset)
         mode = g.mode or preset_g["guidance"]
         denoiser = mdl.make_denoiser(guidance=mode, w_joint=g.w_joint, w_text=g.w_text,
-                                     negative_prompt=g.negative_prompt)
+                                     negative_prompt=g.negative_prompt, controlnet_scale=g.controlnet_scale)
+        # SIMS's views carry depth at the resolution the model reads it (image resolution for a
+        # ControlNet), cast by the worker thread that computes buffers ahead
+        sims_caster = caster.with_depth_scale(mdl.depth_scale)
         abar = alphas_cumprod(mdl.scheduler_config, source=f"{mdl.folder}/manifest.json")
 
     def on_event(ev) -> None:  # after every camera-step
@@ -269,8 +272,10 @@ def texture_mesh(
 
     with timer.stage("sims"):
         layout = round_layout(prepared, cfg.rounds.preset, cfg.rounds.resolution, cfg.bake.round2_fov_scale)
-        two = run_rounds(denoiser, prepared, prompt, abar, rng, cfg.rounds, raycaster=caster,
-                         layout=layout, channels=mdl.latent_channels, callback=on_event)
+        bg_latent = mdl.background_latent(1.0) if cfg.rounds.background == "white" else None
+        two = run_rounds(denoiser, prepared, prompt, abar, rng, cfg.rounds, raycaster=sims_caster,
+                         layout=layout, channels=mdl.latent_channels, callback=on_event,
+                         background_latent=bg_latent)
 
     with timer.stage("decode"):
         x0 = np.ascontiguousarray(two.x0_views, np.float32)

@@ -20,11 +20,14 @@ hit point ``(1 - u - v) p0 + u p1 + v p2``.
   linear in screen space on a plane, so a pixel that one plane covers has its exact pixel mean at
   the center; only pixels at silhouettes and depth discontinuities (a 4-neighbour differs in hit,
   or the second difference of inverse depth is large) get 2 (or 4, rotated grid) extra
-  sub-pixel rays, averaged with their center sample.
+  sub-pixel rays, averaged with their center sample. A ray caster with ``depth_scale`` s > 1
+  also casts the depth map at s times the view resolution (``ViewBuffers.depth_image``), by the
+  same rule, for a ControlNet, which reads depth at image resolution (s = the VAE scale factor).
 """
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 from functools import lru_cache
 from typing import Protocol
@@ -169,10 +172,13 @@ class RayCaster:
     vertices (n, 3), faces (m, 3), uv (n, 2): a :class:`~texfusion_rt.mesh.PreparedMesh`'s arrays;
     uv None for surface points only (the UV, texel and Jacobian buffers are then zero).
     backend : "embree" (default) or "numpy" (the reference).
+    depth_scale : s >= 1; s > 1 makes :meth:`buffers` also cast the depth map at s times the
+    view resolution (``ViewBuffers.depth_image``), e.g. the VAE scale factor for a ControlNet.
     """
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray | None = None,
-                 backend: str = "embree"):
+                 backend: str = "embree", depth_scale: int = 1):
+        self.depth_scale = _depth_scale(depth_scale)
         self.vertices = np.asarray(vertices, np.float64)
         self.faces = np.asarray(faces, np.int64)
         self.uv = np.zeros((len(self.vertices), 2)) if uv is None else np.asarray(uv, np.float64)
@@ -201,9 +207,15 @@ class RayCaster:
         )
 
     @classmethod
-    def from_mesh(cls, mesh, backend: str = "embree") -> "RayCaster":
+    def from_mesh(cls, mesh, backend: str = "embree", depth_scale: int = 1) -> "RayCaster":
         """From a :class:`~texfusion_rt.mesh.PreparedMesh`."""
-        return cls(mesh.vertices, mesh.faces, mesh.uv, backend=backend)
+        return cls(mesh.vertices, mesh.faces, mesh.uv, backend=backend, depth_scale=depth_scale)
+
+    def with_depth_scale(self, depth_scale: int) -> "RayCaster":
+        """This ray caster (the same scene, shared) with another ``depth_scale``."""
+        other = copy.copy(self)
+        other.depth_scale = _depth_scale(depth_scale)
+        return other
 
     def intersect(self, origins: np.ndarray, directions: np.ndarray):
         """Backend hits for rays: see :class:`RayBackend`."""
@@ -224,7 +236,9 @@ class RayCaster:
     ) -> ViewBuffers:
         """All geometry buffers of ``camera`` at ``resolution`` for a ``tex_shape`` texture.
 
-        depth None skips the depth map (zeros), e.g. for decoded-view ray casts.
+        depth None skips the depth map (zeros, and no ``depth_image``), e.g. for decoded-view ray
+        casts. With ``depth_scale`` > 1 the depth map is also cast at that many times the
+        resolution (``depth_image``).
         """
         h, w = (resolution, resolution) if np.isscalar(resolution) else tuple(resolution)
         H, W = int(tex_shape[0]), int(tex_shape[1])
@@ -279,6 +293,8 @@ class RayCaster:
         depth_img = (
             self._depth(camera, h, w, hit_flat, t, depth) if depth is not None else np.zeros((h, w), np.float32)
         )
+        s = self.depth_scale
+        depth_hi = self.depth_map(camera, (s * h, s * w), depth) if depth is not None and s > 1 else None
         return ViewBuffers(
             camera=camera,
             height=h,
@@ -295,7 +311,19 @@ class RayCaster:
             depth=depth_img,
             pix=pix.astype(np.int64),
             pix_texel=texel_k.astype(np.int64),
+            depth_image=depth_hi,
         )
+
+    def depth_map(self, camera: Camera, resolution: int | tuple[int, int],
+                  depth: DepthOptions = DepthOptions()) -> np.ndarray:
+        """The depth map alone (h, w) float32 at ``resolution``: pixel-center rays (float32 hits,
+        enough for inverse depth), then :meth:`_depth`'s supersampling and normalization."""
+        h, w = (resolution, resolution) if np.isscalar(resolution) else tuple(resolution)
+        # the broadcast form of the pixel-center rays (a zero offset): at 512 x 512 it is several
+        # times faster than the matrix product pixel_rays uses without offsets
+        eye, dirs = camera.pixel_rays(h, w, offsets=np.zeros((1, 2)))
+        face, t, _, _ = self._intersect_coarse(eye, dirs.reshape(-1, 3))
+        return self._depth(camera, h, w, face >= 0, t, depth)
 
     def _depth(self, camera: Camera, h: int, w: int, hit: np.ndarray, t: np.ndarray, opt: DepthOptions) -> np.ndarray:
         """SD2-depth map (h, w) float32, see the module docstring."""
@@ -393,6 +421,12 @@ class RayCaster:
             face, t, _, _ = self.backend.intersect(eye, d)
             out[i, idx] = (face >= 0) & (np.abs(t - 1.0) * np.linalg.norm(d, axis=1) < 1e-4)
         return out
+
+
+def _depth_scale(value) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        raise ValueError(f"depth_scale {value!r} must be a positive integer")
+    return int(value)
 
 
 _EXTRA_SAMPLES = {

@@ -43,28 +43,45 @@ DEFAULT_STEPS = 50
 DEFAULT_T_MIN = 300
 DEFAULT_T_MAX = 1000
 
+# The scheduler settings the runtime reads, with diffusers' defaults (DDIMScheduler and
+# PNDMScheduler ``__init__`` agree on all of them): a scheduler_config.json that leaves one out
+# means this value to diffusers, so exporter and loader fill it in the same way.
+SCHEDULER_DEFAULTS = {
+    "num_train_timesteps": 1000,
+    "beta_start": 0.0001,
+    "beta_end": 0.02,
+    "beta_schedule": "linear",
+    "trained_betas": None,
+    "prediction_type": "epsilon",
+}
+# What the network predicts: the noise, the velocity v = sqrt(alpha_t) e - sqrt(1 - alpha_t) x0
+# (Salimans & Ho 2022; SD2 768-v and its fine-tunes), or x0 itself.
+PREDICTION_TYPES = ("epsilon", "v_prediction", "sample")
+
 
 def alphas_cumprod(config: Mapping, source: str = "scheduler settings") -> np.ndarray:
     """``alphas_cumprod`` of a diffusers-style scheduler configuration.
 
-    config : mapping with ``num_train_timesteps`` (default 1000), ``beta_start``, ``beta_end``,
-    ``beta_schedule`` in {"scaled_linear", "linear", "squaredcos_cap_v2"} or ``trained_betas``.
+    config : mapping with ``num_train_timesteps``, ``beta_start``, ``beta_end``, ``beta_schedule``
+    in {"scaled_linear", "linear", "squaredcos_cap_v2"} or ``trained_betas``; a missing key has
+    diffusers' default (:data:`SCHEDULER_DEFAULTS`).
     SD2-depth uses scaled_linear 0.00085 .. 0.012 over 1000 steps. ``source`` names where the
     settings came from, for the error message.
 
     Returns (num_train_timesteps,) float64: ``abar[t] = prod_{s <= t} (1 - beta_s)``.
     Betas are computed in float64 (diffusers uses float32; the two agree to ~1e-7).
     """
+    config = {**SCHEDULER_DEFAULTS, **config}
     try:
-        n = int(config.get("num_train_timesteps", 1000))
-        trained = config.get("trained_betas")
+        n = int(config["num_train_timesteps"])
+        trained = config["trained_betas"]
         if trained is not None:
             betas = np.asarray(trained, dtype=np.float64)
             n = betas.size
         else:
-            kind = config.get("beta_schedule", "linear")
-            b0 = float(config.get("beta_start", 0.0001))
-            b1 = float(config.get("beta_end", 0.02))
+            kind = config["beta_schedule"]
+            b0 = float(config["beta_start"])
+            b1 = float(config["beta_end"])
             if kind == "scaled_linear":
                 betas = np.linspace(b0**0.5, b1**0.5, n, dtype=np.float64) ** 2
             elif kind == "linear":
@@ -233,3 +250,32 @@ def forward_diffuse(x0: np.ndarray, abar: float, noise: np.ndarray) -> np.ndarra
     """Stochastic encoding q(x_t | x_0) (paper Section 3): ``sqrt(alpha_t) x0 + sqrt(1 - alpha_t) noise``.
     x0, noise : same shape; returns that shape in x0's dtype."""
     return (float(np.sqrt(abar)) * x0 + float(np.sqrt(1.0 - abar)) * noise).astype(x0.dtype, copy=False)
+
+
+def epsilon_from_prediction(pred: np.ndarray, x: np.ndarray, abar_t: float, prediction_type: str) -> np.ndarray:
+    """The noise epsilon implied by a network output, for a DDIM step written in epsilon.
+
+    pred, x : arrays of one shape (model output and x_t, e.g. (V, C, h, w) float32); abar_t :
+    alpha_t of x's timestep; prediction_type : one of :data:`PREDICTION_TYPES`. With
+    x_t = sqrt(alpha_t) x0 + sqrt(1 - alpha_t) e:
+
+    - ``epsilon``: e = pred;
+    - ``v_prediction`` (v = sqrt(alpha_t) e - sqrt(1 - alpha_t) x0): e = sqrt(alpha_t) v + sqrt(1 - alpha_t) x_t,
+      so that x0 = sqrt(alpha_t) x_t - sqrt(1 - alpha_t) v (diffusers' DDIMScheduler.step);
+    - ``sample`` (pred = x0): e = (x_t - sqrt(alpha_t) x0) / sqrt(1 - alpha_t).
+
+    Each is affine in ``pred`` with weights summing to 1 across guidance branches, so guiding
+    the raw outputs and converting, or converting and guiding, give the same result.
+    Returns float32 of ``pred``'s shape.
+    """
+    a, b = np.float32(np.sqrt(abar_t)), np.float32(np.sqrt(1.0 - abar_t))
+    pred = np.asarray(pred, np.float32)
+    if prediction_type == "epsilon":
+        return pred
+    x = np.asarray(x, np.float32)
+    if prediction_type == "v_prediction":
+        return a * pred + b * x
+    if prediction_type == "sample":
+        return (x - a * pred) / b
+    raise ConfigError(f"prediction_type {prediction_type!r} is not supported; expected one of "
+                      f"{', '.join(PREDICTION_TYPES)}")

@@ -6,6 +6,10 @@ manifest, an unknown ``format_version``, a missing key, a file name that leaves 
 missing file, a sha256 mismatch, and an optional key of the wrong kind. Graph signatures are
 checked later against the ONNX sessions (:mod:`texfusion_rt.models.session`).
 
+Scheduler keys the runtime reads (``num_train_timesteps``, ``beta_start``, ``beta_end``,
+``beta_schedule``, ``trained_betas``, ``prediction_type``) take diffusers' defaults when absent
+(:data:`texfusion_rt.schedule.SCHEDULER_DEFAULTS`), as diffusers itself reads such a folder.
+
 Optional top-level keys: ``sample_size`` (int, the UNet's latent side h = w it was trained at, a
 positive multiple of 8: 64 for SD2, 16 for a toy model; folders written before the key existed
 get :data:`DEFAULT_SAMPLE_SIZE`).
@@ -20,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import ModelError
+from ..schedule import PREDICTION_TYPES, SCHEDULER_DEFAULTS
 from .graphs import CONTROLNET_ROLES, GRAPH_ROLES, GraphSpec, TensorSpec
 
 FORMAT_NAME = "texfusion-rt-model"
@@ -51,8 +56,9 @@ _REQUIRED = {
 _REQUIRED_TEXT = {"tokenizer": str, "max_length": int, "hidden_size": int, "bos_id": int,
                   "eos_id": int, "pad_id": int}
 _REQUIRED_DEPTH = {"channels": int, "position": str, "range": list, "unconditional_value": (int, float)}
-_REQUIRED_SCHEDULER = {"num_train_timesteps": int, "beta_start": (int, float), "beta_end": (int, float),
-                       "beta_schedule": str, "prediction_type": str}
+# scheduler keys the runtime reads; a missing one takes diffusers' default (SCHEDULER_DEFAULTS)
+_SCHEDULER_TYPES = {"num_train_timesteps": int, "beta_start": (int, float), "beta_end": (int, float),
+                    "beta_schedule": str, "prediction_type": str}
 
 
 @dataclass(frozen=True)
@@ -126,6 +132,18 @@ def _sample_size(raw: dict, mpath: Path) -> int:
     return val
 
 
+def _scheduler(sched: dict, prediction: str, mpath: Path) -> dict:
+    """The manifest's scheduler settings with diffusers' default for every key the runtime reads
+    and the folder leaves out (``prediction_type``: the manifest's top-level one), type-checked;
+    a ``scheduler.prediction_type`` that contradicts the top-level one is refused."""
+    out = {**SCHEDULER_DEFAULTS, "prediction_type": prediction, **sched}
+    _check_keys(out, _SCHEDULER_TYPES, "scheduler.", mpath)
+    if out["prediction_type"] != prediction:
+        raise ModelError(f"{mpath}: scheduler.prediction_type {out['prediction_type']!r} contradicts "
+                         f"prediction_type {prediction!r}")
+    return out
+
+
 def _inside(folder: Path, name: str, mpath: Path) -> Path:
     """Resolve ``name`` relative to ``folder``; refuse absolute paths and paths leaving it."""
     if not isinstance(name, str) or not name:
@@ -182,14 +200,15 @@ def read_manifest(folder: str | Path, verify_checksums: bool = True) -> Manifest
     _check_keys(raw, _REQUIRED, "", mpath)
     _check_keys(raw["text"], _REQUIRED_TEXT, "text.", mpath)
     _check_keys(raw["depth"], _REQUIRED_DEPTH, "depth.", mpath)
-    _check_keys(raw["scheduler"], _REQUIRED_SCHEDULER, "scheduler.", mpath)
     backbone = raw["backbone"]
     if backbone not in BACKBONE_GRAPHS:
         raise ModelError(f"{mpath}: backbone {backbone!r} is not supported "
                          f"(known: {', '.join(sorted(BACKBONE_GRAPHS))})")
-    if raw["prediction_type"] != "epsilon":
-        raise ModelError(f"{mpath}: prediction_type {raw['prediction_type']!r} is not supported "
-                         "(SD2-depth predicts 'epsilon')")
+    prediction = raw["prediction_type"]
+    if prediction not in PREDICTION_TYPES:
+        raise ModelError(f"{mpath}: prediction_type {prediction!r} is not supported "
+                         f"(known: {', '.join(PREDICTION_TYPES)})")
+    scheduler = _scheduler(raw["scheduler"], prediction, mpath)
     if raw["depth"]["position"] != DEPTH_POSITION[backbone]:
         raise ModelError(f"{mpath}: depth.position {raw['depth']['position']!r}; a {backbone} model "
                          f"takes {DEPTH_POSITION[backbone]!r}")
@@ -238,8 +257,8 @@ def read_manifest(folder: str | Path, verify_checksums: bool = True) -> Manifest
         latent_channels=raw["latent_channels"],
         vae_scale_factor=raw["vae_scale_factor"],
         scaling_factor=float(raw["scaling_factor"]),
-        prediction_type=raw["prediction_type"],
-        scheduler=dict(raw["scheduler"]),
+        prediction_type=prediction,
+        scheduler=scheduler,
         text=dict(raw["text"]),
         depth=dict(raw["depth"]),
         graphs=graphs,

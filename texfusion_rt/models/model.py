@@ -16,6 +16,7 @@ import numpy as np
 
 from .. import guidance as cfg
 from ..errors import ConfigError
+from ..schedule import alphas_cumprod, epsilon_from_prediction
 from .manifest import Manifest, read_manifest
 from .session import Graph, resolve_provider
 from .text import PromptTokenizer
@@ -25,7 +26,7 @@ log = logging.getLogger(__name__)
 # The model used when none is named (``texfusion-rt texture`` without -m): the folder the
 # environment variable MODEL_ENV names, else the repository's models/DEFAULT_MODEL_NAME, which
 # pyproject.toml ships inside the package as texfusion_rt/default_model (keep the two in step).
-DEFAULT_MODEL_NAME = "tiny-sd2-depth"
+DEFAULT_MODEL_NAME = "toy-sd2-depth"
 MODEL_ENV = "TEXFUSION_MODEL"
 _PACKAGE = Path(__file__).resolve().parents[1]
 
@@ -49,9 +50,12 @@ class Model:
 
     Attributes: ``manifest`` (:class:`Manifest`), ``scheduler_config`` (diffusers-style dict:
     ``num_train_timesteps``, ``beta_start``, ``beta_end``, ``beta_schedule``, ``prediction_type``,
-    ...), ``latent_channels`` (4), ``vae_scale_factor`` (8), ``scaling_factor`` (e.g. 0.18215,
+    ...; diffusers' defaults where the folder leaves a key out), ``prediction_type``
+    (``"epsilon"``, ``"v_prediction"`` or ``"sample"``: what the UNet outputs; the denoiser always
+    returns epsilon), ``latent_channels`` (4), ``vae_scale_factor`` (8), ``scaling_factor`` (e.g. 0.18215,
     from the manifest), ``sample_size`` (the UNet's latent side h = w it was trained at, from the
-    manifest; 64 for folders without the key), ``manifest_sha256``, ``provider`` (``"cpu"``/``"cuda"``), ``graphs``
+    manifest; 64 for folders without the key), ``depth_scale`` (image pixels per latent pixel of
+    the depth map the denoiser reads), ``manifest_sha256``, ``provider`` (``"cpu"``/``"cuda"``), ``graphs``
     (role -> :class:`Graph`).
     """
 
@@ -61,7 +65,7 @@ class Model:
         self.provider = provider
         self.threads = threads
         self.scheduler_config = dict(manifest.scheduler)
-        self.scheduler_config.setdefault("prediction_type", manifest.prediction_type)
+        self.prediction_type = manifest.prediction_type
         self.latent_channels = manifest.latent_channels
         self.vae_scale_factor = manifest.vae_scale_factor
         self.scaling_factor = manifest.scaling_factor
@@ -77,6 +81,14 @@ class Model:
         if self.active_provider != provider:
             log.warning("%s: asked for the %s provider, onnxruntime runs the UNet on %s",
                         self.folder.name, provider, self.active_provider)
+
+    @property
+    def depth_scale(self) -> int:
+        """Image pixels per latent pixel of the depth map the denoiser reads: the VAE scale factor
+        for the ControlNet backbone (its ``controlnet_cond`` is an image-resolution picture, so
+        depth is best cast at that resolution: ``RayCaster(depth_scale=...)``), 1 for sd2-depth
+        (a depth channel beside the latents)."""
+        return self.vae_scale_factor if self.manifest.backbone == "sd15-controlnet-depth" else 1
 
     @property
     def active_provider(self) -> str:
@@ -135,6 +147,15 @@ class Model:
         noise = rng.standard_normal(mean.shape, dtype=np.float32)
         return (mean + np.exp(0.5 * logvar) * noise) * np.float32(self.scaling_factor)
 
+    def background_latent(self, value: float = 1.0) -> np.ndarray:
+        """(C,) float32: the scaled latent of a flat grey-level ``value`` picture (1 = white, the
+        posterior mean at the latent side ``sample_size``, averaged over its pixels): the x0 of a
+        studio background, for SIMS's ``background="latent"``."""
+        s = self.vae_scale_factor * int(self.sample_size)
+        img = np.full((1, 3, s, s), 2.0 * float(value) - 1.0, np.float32)
+        mean, _ = self.graphs["vae_encoder"].run({"image": img})
+        return (mean.astype(np.float32).mean(axis=(0, 2, 3)) * np.float32(self.scaling_factor)).astype(np.float32)
+
     def _check_latents(self, latents: np.ndarray, where: str) -> np.ndarray:
         latents = np.asarray(latents, dtype=np.float32)
         if latents.ndim != 4 or latents.shape[1] != self.latent_channels:
@@ -145,11 +166,15 @@ class Model:
     # ---- UNet -------------------------------------------------------------------------------
     def make_denoiser(self, guidance: cfg.GuidanceMode = "joint", w_joint: float = 5.0,
                       w_text: float = 3.0, negative_prompt: str = "",
-                      unconditional_depth: float | None = None) -> "Denoiser":
+                      unconditional_depth: float | None = None,
+                      controlnet_scale: float = 1.0) -> "Denoiser":
         """A guided epsilon predictor (see :mod:`texfusion_rt.guidance`).
-        ``unconditional_depth`` overrides the manifest's "no depth" value."""
+        ``unconditional_depth`` overrides the manifest's "no depth" value; ``controlnet_scale``
+        (ControlNet backbone only) is diffusers' ``controlnet_conditioning_scale``, times the
+        manifest's ``depth.conditioning_scale``."""
         return Denoiser(self, guidance, w_joint, w_text, negative_prompt,
-                        self.unconditional_depth if unconditional_depth is None else unconditional_depth)
+                        self.unconditional_depth if unconditional_depth is None else unconditional_depth,
+                        controlnet_scale)
 
 
 class Denoiser:
@@ -160,11 +185,13 @@ class Denoiser:
     0..V-1, ...]``; each sample is ``concat(x_v, depth channel)`` along channels, depth LAST.
     With the ``sd15-controlnet-depth`` backbone the depth goes through one ControlNet call (the
     branches that see depth) and the UNet adds its residuals instead.
+    A UNet that predicts v (or x0) has its guided output converted to epsilon with the schedule's
+    alphas (:func:`~texfusion_rt.schedule.epsilon_from_prediction`), so samplers only see epsilon.
     ``unet_calls`` counts UNet session runs, ``controlnet_calls`` ControlNet runs.
     """
 
     def __init__(self, model: Model, mode: str, w_joint: float, w_text: float,
-                 negative_prompt: str, unconditional_depth: float):
+                 negative_prompt: str, unconditional_depth: float, controlnet_scale: float = 1.0):
         self.model = model
         self.mode = mode
         self.branches = cfg.branches(mode)
@@ -172,6 +199,11 @@ class Denoiser:
         self.w_joint, self.w_text = float(w_joint), float(w_text)
         self.negative_prompt = negative_prompt
         self.unconditional_depth = float(unconditional_depth)
+        self.controlnet_scale = float(controlnet_scale)
+        self.prediction_type = model.prediction_type
+        # alpha_t by training timestep, for turning a v (or x0) prediction into epsilon
+        self._abar = (None if self.prediction_type == "epsilon" else
+                      alphas_cumprod(model.scheduler_config, source=f"{model.folder}/manifest.json"))
         self.unet_calls = 0
         self.controlnet_calls = 0
 
@@ -179,8 +211,10 @@ class Denoiser:
         """Guided epsilon.
 
         ``x``: ``(V, 4, h, w)`` float32 noisy latents x_{i,n}; ``t``: the integer training
-        timestep t_i; ``depth``: ``(V, 1, h, w)`` float32 in [-1, 1] (near high); ``prompts``: V
-        prompts (one per view; repeats are encoded once). Returns ``(V, 4, h, w)`` float32.
+        timestep t_i; ``depth``: ``(V, 1, h, w)`` float32 in [-1, 1] (near high), or with the
+        ControlNet backbone also ``(V, 1, s h, s w)`` at image resolution (s = vae_scale_factor);
+        ``prompts``: V prompts (one per view; repeats are encoded once). Returns ``(V, 4, h, w)``
+        float32 epsilon.
         """
         x = np.asarray(x, dtype=np.float32)
         depth = np.asarray(depth, dtype=np.float32)
@@ -188,8 +222,10 @@ class Denoiser:
         if x.ndim != 4 or x.shape[1] != c:
             raise ConfigError(f"denoiser: x has shape {x.shape}, expected (V, {c}, h, w)")
         v, _, h, w = x.shape
-        if depth.shape != (v, 1, h, w):
-            raise ConfigError(f"denoiser: depth has shape {depth.shape}, expected {(v, 1, h, w)}")
+        s = self.model.depth_scale
+        if depth.shape != (v, 1, h, w) and depth.shape != (v, 1, s * h, s * w):
+            allowed = f"{(v, 1, h, w)}" + (f" or {(v, 1, s * h, s * w)}" if s > 1 else "")
+            raise ConfigError(f"denoiser: depth has shape {depth.shape}, expected {allowed}")
         if isinstance(prompts, str) or len(prompts) != v:
             raise ConfigError(f"denoiser: {v} views need {v} prompts, got "
                               f"{1 if isinstance(prompts, str) else len(prompts)}")
@@ -210,21 +246,32 @@ class Denoiser:
                 sample[rows, :c] = x
                 sample[rows, c:] = depth if br.depth else no_depth
             feeds = {"sample": sample, "timestep": timestep, "encoder_hidden_states": context}
-        (eps,) = self.model.graphs["unet"].run(feeds)
+        (out,) = self.model.graphs["unet"].run(feeds)
         self.unet_calls += 1
-        return cfg.combine(eps.astype(np.float32).reshape(k, v, c, h, w), self.coeffs)
+        guided = cfg.combine(out.astype(np.float32).reshape(k, v, c, h, w), self.coeffs)
+        if self._abar is None:
+            return guided
+        return epsilon_from_prediction(guided, x, float(self._abar[int(t)]), self.prediction_type)
 
     def _controlnet_feeds(self, x: np.ndarray, depth: np.ndarray, context: np.ndarray,
                           timestep: np.ndarray) -> dict[str, np.ndarray]:
         """UNet feeds for the ControlNet backbone: one ControlNet call on the branches that see
-        depth (its cond image: depth [-1, 1] -> [0, 1], nearest-upsampled to image resolution,
-        3 channels), zero residuals for the others (diffusers' guess mode), times
-        ``depth.conditioning_scale``."""
+        depth, zero residuals for the others.
+
+        The cond image is depth [-1, 1] -> [0, 1], 3 equal channels, at image resolution: the
+        depth as given when it is cast there (``Model.depth_scale``), else nearest-upsampled
+        from latent resolution. Residual scales as diffusers' ``ControlNetModel``: every
+        residual times ``controlnet_scale * depth.conditioning_scale``, and in guess mode (a
+        branch without depth, i.e. ``joint``/``guess`` and ``joint+text``) residual k of the n
+        (down residuals, then mid) additionally times ``logspace(-1, 0, n)[k]`` (0.1 at conv_in
+        up to 1 at the mid block), as the original ControlNet's guess mode does.
+        """
         v, c, h, w = x.shape
         k = len(self.branches)
         s = self.model.vae_scale_factor
+        if depth.shape[2:] == (h, w) and s > 1:
+            depth = np.repeat(np.repeat(depth, s, axis=2), s, axis=3)
         img = np.clip((depth + 1.0) * 0.5, 0.0, 1.0)
-        img = np.repeat(np.repeat(img, s, axis=2), s, axis=3)
         img = np.ascontiguousarray(np.broadcast_to(img, (v, 3, h * s, w * s)), dtype=np.float32)
         with_depth = [b for b, br in enumerate(self.branches) if br.depth]
         n = len(with_depth)
@@ -233,14 +280,27 @@ class Denoiser:
         res = cnet.run({"sample": np.tile(x, (n, 1, 1, 1)), "timestep": timestep[: n * v],
                         "encoder_hidden_states": ctx_rows, "controlnet_cond": np.tile(img, (n, 1, 1, 1))})
         self.controlnet_calls += 1
-        scale = np.float32(self.model.manifest.depth.get("conditioning_scale", 1.0))
+        scales = self.residual_scales(len(res))
         feeds = {"sample": np.tile(x, (k, 1, 1, 1)), "timestep": timestep, "encoder_hidden_states": context}
-        for name, r in zip(cnet.outputs, res):
+        for name, r, scale in zip(cnet.outputs, res, scales):
             full = np.zeros((k * v,) + r.shape[1:], np.float32)
             for j, b in enumerate(with_depth):
                 full[b * v:(b + 1) * v] = r[j * v:(j + 1) * v] * scale
             feeds[name] = full
         return feeds
+
+    @property
+    def guess_mode(self) -> bool:
+        """ControlNet's guess mode: some guidance branch runs without control (depth)."""
+        return any(not br.depth for br in self.branches)
+
+    def residual_scales(self, n: int) -> np.ndarray:
+        """(n,) float32 factors of the n ControlNet residuals (down residuals in order, then
+        mid): ``controlnet_scale * depth.conditioning_scale``, times ``logspace(-1, 0, n)`` in
+        guess mode (see :meth:`_controlnet_feeds`)."""
+        scale = self.controlnet_scale * float(self.model.manifest.depth.get("conditioning_scale", 1.0))
+        ramp = np.logspace(-1.0, 0.0, n, dtype=np.float32) if self.guess_mode else np.ones(n, np.float32)
+        return ramp * np.float32(scale)
 
 
 def load_model(path: str | Path, provider: str | None = None, threads: int | None = None,
