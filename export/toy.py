@@ -102,6 +102,7 @@ class ToyRecipe:
     warmup: int = 200
     ema: float = 0.999
     min_snr: float = 5.0
+    x0_weight_cap: float = 10.0
     drop_both: float = 0.10
     drop_text: float = 0.05
     drop_depth: float = 0.05
@@ -446,6 +447,7 @@ def train_unet(unet, text_encoder, token_ids: torch.Tensor, caption_ids: torch.T
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: min(1.0, (s + 1) / recipe.warmup))
     counts = {k: kinds.count(k) for k in set(kinds)}
     weights = torch.tensor([recipe.unet_caption_mix.get(k, 0.0) / counts[k] for k in kinds], dtype=torch.float64)
+    is_free = torch.tensor([k == "free" for k in kinds])
     B = recipe.unet_batch
     t0 = time.perf_counter()
     losses, step = [], 0
@@ -458,16 +460,24 @@ def train_unet(unet, text_encoder, token_ids: torch.Tensor, caption_ids: torch.T
         zt = a.sqrt() * z0 + (1 - a).sqrt() * eps
         d = depth[idx].unsqueeze(1).clone()
         ids = token_ids[caption_ids[idx]].clone()
-        u = torch.rand(B, generator=gen)
-        no_text = u < recipe.drop_both + recipe.drop_text
-        no_depth = (u < recipe.drop_both) | ((u >= recipe.drop_both + recipe.drop_text)
-                                            & (u < recipe.drop_both + recipe.drop_text + recipe.drop_depth))
+        # The unconditional branches (no text) learn the colour-free distribution: text is dropped
+        # on colour-free pictures only, at rates that make drop_both and drop_text shares of all
+        # rows; else guidance would push every prompt away from the named palette's mean colour.
+        u, v = torch.rand(B, generator=gen), torch.rand(B, generator=gen)
+        free, f = is_free[idx], max(recipe.unet_caption_mix.get("free", 0.0), recipe.drop_both + recipe.drop_text)
+        no_both = free & (u < recipe.drop_both / f)
+        no_text = free & (u < (recipe.drop_both + recipe.drop_text) / f)
+        no_depth = no_both | (~no_text & (v < recipe.drop_depth))
         ids[no_text] = empty_ids
         d[no_depth] = 0.0  # the manifest's depth.unconditional_value
         ctx = text_encoder(input_ids=ids)[0]
         pred = unet(torch.cat([zt, d], 1), t, encoder_hidden_states=ctx).sample
         snr = a.view(B) / (1 - a.view(B))
-        w = torch.clamp(snr, max=recipe.min_snr) / snr
+        # min-SNR weights, raised at high noise towards the x0 loss (1 / SNR, capped): there the
+        # colour of a colour-free picture is read from a faint global signal, which an epsilon loss
+        # barely rewards (its x0 error is scaled by SNR)
+        w = torch.maximum(torch.clamp(snr, max=recipe.min_snr) / snr,
+                          torch.clamp(1.0 / snr, max=recipe.x0_weight_cap))
         loss = (w * ((pred - eps) ** 2).mean(dim=(1, 2, 3))).mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()

@@ -49,14 +49,14 @@ def test_pictures_follow_the_runtime_conventions():
     caster = RayCaster(v, f)
     cam = orbit_camera(0.0, 30.0, 50.0)
     upper, lower = np.array(NAMED_COLOURS["red"]), np.array(NAMED_COLOURS["blue"])
-    img, depth = render_view(caster, cam, 64, 8, upper, lower)
-    assert img.shape == (64, 64, 3) and img.dtype == np.uint8 and depth.shape == (8, 8)
+    img, depth = render_view(caster, cam, 128, 16, upper, lower)
+    assert img.shape == (128, 128, 3) and img.dtype == np.uint8 and depth.shape == (16, 16)
     # background white, depth -1 there; the object's depth in (-1, 1], near high
     assert tuple(img[0, 0]) == (round(255 * BACKGROUND),) * 3
     assert depth[0, 0] == -1.0 and depth.max() <= 1.0 and depth.max() > 0.9
     # two-tone split at world mid-height: red pixels above blue pixels in the picture
     px = img.reshape(-1, 3).astype(float) / 255
-    rows = np.repeat(np.arange(64), 64)
+    rows = np.repeat(np.arange(128), 128)
     red = np.linalg.norm(px - upper, axis=1) < 0.05
     blue = np.linalg.norm(px - lower, axis=1) < 0.05
     assert red.sum() > 50 and blue.sum() > 50

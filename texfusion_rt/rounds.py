@@ -69,6 +69,25 @@ class RoundsConfig:
         :data:`DEFAULT_RESOLUTION` when it is still None.
     sampler : "sims" (both rounds of SIMS, :func:`texfusion_rounds`) or "independent" (every view
         on its own, :func:`independent_rounds`: the ablation baseline).
+    background : what the pixels that miss the mesh show the denoiser. "carry" (default): each
+        view's background takes its own DDIM step and view n of the next step (the same base
+        camera, re-jittered in round 1) renders it; round 2 starts it from round 1's background
+        x0. "unit": fresh N(0, 1) every camera-step; "sigma": fresh N(0, 1 - alpha_i) (the
+        paper's "Gaussian noise of standard deviation sigma_i"); "white": fresh samples of the
+        level-i marginal of a white picture's latent. Beyond the paper, measured with the toy
+        model on bunny (20 steps, bench/bench_toy.py): any fresh background, even the exact
+        marginal of the white training background, drags the object's colour (one full-frame
+        view: "a red object" comes out pink or purple where plain DDIM on the same view gives
+        red; two rounds: named colours 2/8 with "unit", 8/8 with "carry").
+    round2_from : "last" (the paper's z_{0,lr}: the last step's aggregated x0) or "latest"
+        (each texel's most recent x0 prediction over round 1, so texels the last step's views
+        missed do not start round 2 from 0).
+    advance_unvisited : carry texels no view of a step visited to the next level with a DDIM step
+        on their latest x0 (Algorithm 1 leaves them a level behind).
+    sync_steps : the first steps of round 1 as synchronized-x0 texture DDIM
+        (:func:`~texfusion_rt.sims.synchronized_steps`) over the 9 fixed cameras
+        (``sync_fixed``) or the step's jittered ones, before the sequential SIMS steps.
+    view_prompts : append ", <front|side|rear|top> view" to the prompt per view.
     """
 
     preset: Preset = "object"
@@ -86,6 +105,12 @@ class RoundsConfig:
     renoise: Renoise = "shared"
     resolution: int | None = None
     sampler: Sampler = "sims"
+    round2_from: Literal["last", "latest"] = "last"
+    advance_unvisited: bool = False
+    sync_steps: int = 0
+    sync_fixed: bool = True
+    view_prompts: bool = True
+    background: Literal["carry", "unit", "sigma", "white"] = "carry"
 
     def with_default_resolution(self, sample_size: int) -> "RoundsConfig":
         """This config with ``resolution`` set to ``sample_size`` (the model's latent side) when
@@ -146,6 +171,7 @@ class TwoRounds:
     layout: object
     schedules: tuple[Schedule, Schedule]
     round2_start: np.ndarray
+    round2_from_zero: float = 0.0
 
     @property
     def x0_views(self) -> np.ndarray:
@@ -169,6 +195,7 @@ def texfusion_rounds(
     channels: int = 4,
     callback: Callable[[SimsEvent], None] | None = None,
     prefetch: int = 24,
+    background_latent: np.ndarray | None = None,
 ) -> TwoRounds:
     """Run both rounds of SIMS on a prepared mesh (paper 4.2.3; module doc for the choices).
     This is ``rounds.sampler = "sims"``; :func:`run_rounds` dispatches on the sampler.
@@ -201,23 +228,59 @@ def texfusion_rounds(
     else:
         plan1 = [base1] * s1.steps
     z_T = rng.standard_normal(tex1 + (channels,), dtype=np.float32)  # z_T ~ N(0, I)
+    buffers1 = lambda cam: raycaster.buffers(cam, tex1, res)  # noqa: E731
+    if cfg.background == "white":
+        if background_latent is None:
+            raise ConfigError("rounds.background = 'white' needs the model's white latent (background_latent)")
+        bg = {"background": "latent", "background_latent": background_latent}
+    else:
+        bg = {"background": cfg.background}
+    k = min(int(cfg.sync_steps), s1.steps - 1)
+    sync = None
+    if k > 0:
+        from .schedule import Schedule
+        from .sims import synchronized_steps
+
+        head = Schedule(timesteps=s1.timesteps[s1.steps - k:], abar=s1.abar[s1.steps - k:])
+        cams = [base1] * k if cfg.sync_fixed else plan1[:k]
+        z_T, x0_sync, any_sync, _ = synchronized_steps(
+            denoiser, z_T, cams, buffers1, head, rng, prompt, eta=cfg.eta, tau=cfg.tau1,
+            view_prompts=cfg.view_prompts, background_latent=bg.get("background_latent"))
+        sync = (x0_sync, any_sync)
+        s1 = Schedule(timesteps=s1.timesteps[: s1.steps - k + 1], abar=s1.abar[: s1.steps - k + 1])
+        plan1 = plan1[k:]
     r1 = sims(
-        denoiser, z_T, plan1, lambda cam: raycaster.buffers(cam, tex1, res), s1, rng, prompt,
+        denoiser, z_T, plan1, buffers1, s1, rng, prompt,
         eta=cfg.eta, tau=cfg.tau1, renoise=cfg.renoise, callback=callback, round_label=1, prefetch=prefetch,
+        advance_unvisited=cfg.advance_unvisited, view_prompts=cfg.view_prompts, **bg,
     )
 
     # Round 2: carry the aggregated x0 texture, upsample (nearest), encode to t = round2_t.
     tex2 = tuple(layout.tex_shape2)
-    z0_lr = np.where(r1.x0_seen[..., None], r1.x0_texture, np.float32(0.0))
+    if cfg.round2_from == "latest":
+        seen1, x01 = r1.x0_any, r1.x0_latest
+        if sync is not None:
+            x01 = np.where(seen1[..., None], x01, sync[0])
+            seen1 = seen1 | sync[1]
+    else:
+        seen1, x01 = r1.x0_seen, r1.x0_texture
+    z0_lr = np.where(seen1[..., None], x01, np.float32(0.0))
     z0_hr = upsample_nearest(z0_lr, tex2)
+    from_zero = upsample_nearest(~seen1[..., None], tex2)[..., 0]
     noise = rng.standard_normal(tex2 + (channels,), dtype=np.float32)
     z_start = forward_diffuse(z0_hr, float(s2.abar[-1]), noise)
     base2 = preset_cameras(cfg.preset, layout.fov2_deg)
+    if cfg.background == "carry" and r1.background_x0 is not None:
+        bg = {"background": "carry", "background_latent": r1.background_x0}  # round 1's background
     r2 = sims(
         denoiser, z_start, [base2] * s2.steps, lambda cam: raycaster.buffers(cam, tex2, res), s2, rng, prompt,
         eta=cfg.eta, tau=cfg.tau2, renoise=cfg.renoise, callback=callback, round_label=2, prefetch=prefetch,
+        advance_unvisited=cfg.advance_unvisited, view_prompts=cfg.view_prompts, **bg,
     )
-    return TwoRounds(round1=r1, round2=r2, layout=layout, schedules=(s1, s2), round2_start=z_start)
+    used = r2.x0_seen
+    round2_from_zero = float(from_zero[used].mean()) if used.any() else 0.0
+    return TwoRounds(round1=r1, round2=r2, layout=layout, schedules=(s1, s2), round2_start=z_start,
+                     round2_from_zero=round2_from_zero)
 
 
 @dataclass(frozen=True, eq=False)
@@ -324,6 +387,7 @@ def independent_rounds(
     layout=None,
     channels: int = 4,
     callback: Callable[[IndependentEvent], None] | None = None,
+    background_latent: np.ndarray | None = None,
 ) -> IndependentViews:
     """Independent per-view sampling: each camera runs its own DDIM trajectory on its own latent
     image, with no shared latent texture, no interlacing and no aggregation.
@@ -364,7 +428,8 @@ def independent_rounds(
     tex2 = tuple(layout.tex_shape2)
     cams = preset_cameras(cfg.preset, layout.fov2_deg)
     bufs = [raycaster.buffers(cam, tex2, res) for cam in cams]
-    depth = np.stack([np.asarray(b.depth, np.float32)[None] for b in bufs])  # (N, 1, h, w)
+    depth = np.stack([np.asarray(b.depth if b.depth_image is None else b.depth_image, np.float32)[None]
+                      for b in bufs])  # (N, 1, h, w), image resolution for a ControlNet
     prompts = [view_prompt(prompt, cam) for cam in cams]
     N = len(cams)
 

@@ -29,6 +29,7 @@ from .gbuffer import ViewBuffers
 from .schedule import Schedule, ddim_coefficients, ddim_step, renoise_coefficients
 
 Renoise = Literal["shared", "fresh"]
+Background = Literal["carry", "unit", "sigma", "latent"]
 BufferSource = Callable[[Camera], ViewBuffers]
 
 
@@ -61,7 +62,8 @@ class ViewPlan:
     count : (m, 1) float32 pixels per texel, the paper's M_{i,n} > 0.
     quality : (m,) float32, Q_{i,n} = per-texel max of -J (negative Jacobian magnitude).
     background : (b,) int64 flat indices of pixels that miss the mesh, ascending.
-    depth : (1, 1, h, w) float32 conditioning.
+    depth : (1, 1, h, w) float32 conditioning, or (1, 1, s h, s w) when the buffers carry an
+        image-resolution ``depth_image`` (ControlNet backbone).
     """
 
     buf: ViewBuffers
@@ -96,7 +98,7 @@ def plan_view(buf: ViewBuffers) -> ViewPlan:
         count=count.astype(np.float32)[:, None],
         quality=quality.astype(np.float32),
         background=np.flatnonzero(miss),
-        depth=np.asarray(buf.depth, np.float32).reshape(1, 1, buf.height, buf.width),
+        depth=np.asarray(buf.depth if buf.depth_image is None else buf.depth_image, np.float32)[None, None],
     )
 
 
@@ -244,6 +246,11 @@ class SimsResult:
     x0_seen : (H, W) bool, texels some view of the last step saw.
     x0_views : (N, C, h, w) float32, x0 prediction of every view of the last step (the output
         for decoding), background pixels included (mask them with ``views[n].hit``).
+    x0_latest : (H, W, C) float32, per texel its most recent x0 prediction: that of the last step
+        in which some view saw it (aggregated within the step by the same rule); 0 where no view
+        of any step saw it. x0_any : (H, W) bool, texels some view of some step saw.
+    background_x0 : (C,) float32, the mean x0 prediction of the last step's background pixels (the
+        background the views settled on), None when no pixel missed the mesh.
     views : the last step's N ViewBuffers; cameras : their cameras.
     stats : :class:`SimsStats`.
     """
@@ -255,6 +262,24 @@ class SimsResult:
     views: list[ViewBuffers]
     cameras: list[Camera]
     stats: SimsStats = field(default_factory=SimsStats)
+    x0_latest: np.ndarray | None = None
+    x0_any: np.ndarray | None = None
+    background_x0: np.ndarray | None = None
+
+
+def _advance_unvisited(z: np.ndarray, z_lvl: np.ndarray, visited: np.ndarray, x0_any: np.ndarray,
+                       x0_latest: np.ndarray, abar_i: float, abar_prev: float) -> None:
+    """Carry the texels no view of step i visited from level i to level i-1 (in place in ``z``),
+    by a deterministic DDIM step with their most recent x0 prediction: z_{i-1} = sqrt(alpha_{i-1})
+    x0 + sqrt(1 - alpha_{i-1}) (z_i - sqrt(alpha_i) x0) / sqrt(1 - alpha_i). Algorithm 1 leaves
+    them at level i while the texture moves on; texels no view has ever seen keep their value
+    (pure noise, whose marginal is the same at both levels)."""
+    m = ~visited & x0_any
+    if not m.any():
+        return
+    x0 = x0_latest[m]
+    eps = (z_lvl[m] - np.float32(np.sqrt(abar_i)) * x0) / np.float32(np.sqrt(1.0 - abar_i))
+    z[m] = np.float32(np.sqrt(abar_prev)) * x0 + np.float32(np.sqrt(1.0 - abar_prev)) * eps
 
 
 def view_prompt(prompt: str, camera: Camera) -> str:
@@ -278,6 +303,9 @@ def sims(
     callback: Callable[[SimsEvent], None] | None = None,
     round_label: int = 1,
     prefetch: int = 24,
+    advance_unvisited: bool = False,
+    background: Background = "unit",
+    background_latent: np.ndarray | None = None,
 ) -> SimsResult:
     """Sequential Interlaced Multiview Sampler: TexFusion Algorithm 1 (appendix), Eq. 3 and 4.
 
@@ -308,6 +336,16 @@ def sims(
         re-noising, which keeps every marginal exact (instrument 2).
     callback : called with a :class:`SimsEvent` after every camera-step (progress, instruments).
     round_label : copied into events.
+    background : the noise of the pixels that miss the mesh: "unit" N(0, 1), or "sigma"
+        N(0, 1 - alpha_i) (the paper's "Gaussian noise of standard deviation sigma_i", read as
+        the noise of level i alone: the marginal of a background whose x0 is exactly 0).
+        Measured with the oracle's Gaussian prior (unit-variance latents, background x0 ~
+        N(0, 1); ``tests/test_sims_oracle.py``): "unit" keeps the rendered image on the level-i
+        marginal at every level (background std 1.00, as the object pixels'), "sigma" falls to
+        sqrt(1 - alpha_i), 0.66 at t = 314. A model whose training background is a flat colour
+        sees N(sqrt(alpha_i) c, 1 - alpha_i) there, c its latent: neither has that mean;
+        "latent" is exactly that marginal, with c = ``background_latent`` ((C,) float32, e.g. the
+        VAE latent of a white picture, :meth:`~texfusion_rt.models.Model.background_latent`).
 
     Returns a :class:`SimsResult`.
 
@@ -340,6 +378,20 @@ def sims(
     ]
     seed = int(rng.integers(0, 2**63))
     plans = _PlanCache(buffers, flat_cams)
+    # background pixels: N(0, 1) ("unit"); N(0, 1 - alpha_i) ("sigma"); N(sqrt(alpha_i) c, 1 - alpha_i)
+    # ("latent", and the first step of "carry" when c is given); "carry": the view's own DDIM
+    if background == "latent" and background_latent is None:
+        raise ValueError("sims: background='latent' needs background_latent")
+    with_mean = background_latent is not None and background in ("latent", "carry")
+    bg_scale = None if background == "unit" or (background == "carry" and not with_mean) else [
+        np.float32(np.sqrt(1.0 - float(schedule.abar[i]))) for i in range(schedule.steps, 0, -1)]
+    carry: dict[int, np.ndarray] = {}  # view slot n -> its x_{i-1} (C, h*w) for the next step
+    bg_mean = None
+    if with_mean:
+        c = np.asarray(background_latent, np.float32).reshape(C, 1)
+        bg_mean = [np.float32(np.sqrt(float(schedule.abar[i]))) * c for i in range(schedule.steps, 0, -1)]
+    bg_x0 = np.zeros(C, np.float64)
+    bg_x0_n = 0
 
     def work(pos: int) -> ViewWork:
         """Texture-independent part of camera-step ``pos`` (worker thread)."""
@@ -361,6 +413,8 @@ def sims(
     z = np.array(z_T, dtype=np.float32).reshape(HW, C)  # z_T ~ N(0, I) (or encoded round-1 texture)
     x0_tex = np.zeros((HW, C), np.float32)
     x0_seen = np.zeros(HW, bool)
+    x0_latest = np.zeros((HW, C), np.float32)
+    x0_any = np.zeros(HW, bool)
     x0_views: list[np.ndarray] = []
     last_bufs: list[ViewBuffers] = []
     try:
@@ -404,8 +458,13 @@ def sims(
                 # Render R(z_{i,n}; C_n) by nearest texel; background ~ N(0, 1), the variance-preserving
                 # marginal of unit-variance latents at any t (the oracle's background prior).
                 x = np.empty((C, h * w), np.float32)
-                if job.background is not None:
-                    x[:, plan.background] = job.background.T
+                carried = carry.get(n) if background == "carry" else None
+                if carried is not None and carried.shape == x.shape:
+                    x[:, plan.background] = carried[:, plan.background]
+                elif job.background is not None:
+                    x[:, plan.background] = job.background.T if bg_scale is None else bg_scale[step] * job.background.T
+                    if bg_mean is not None:
+                        x[:, plan.background] += bg_mean[step]
                 x[:, buf.pix] = np.take(z_in, plan.inverse, axis=0).T
 
                 # Denoise with guidance, the view's prompt and depth.
@@ -428,19 +487,32 @@ def sims(
                 noise_hit = job.ddim.T if job.ddim is not None else None  # in pix_sorted order
                 x_prev, x0_hit = ddim_step(x_hit, e_hit, coef, noise_hit)
                 z_new = np.add.reduceat(x_prev, plan.starts, axis=1).T / plan.count
+                x0_mean = np.add.reduceat(x0_hit, plan.starts, axis=1).T / plan.count
 
                 # Aggregate (Eq. 4): update where M_{i,n} > 0 and Q_{i,n} > Q_i; then M_i, Q_i.
                 q_old = Q[tx]
                 upd = plan.quality > q_old
                 z[tx[upd]] = z_new[upd]
+                x0_latest[tx[upd]] = x0_mean[upd]
+                x0_any[tx] = True
                 visited[tx] = True
                 Q[tx] = np.maximum(q_old, plan.quality)
 
+                if background == "carry" and not last:
+                    # the view's background takes its own DDIM step; view n of the next step
+                    # (the same base camera, re-jittered) renders it (the step's background draw,
+                    # unused for rendering now, is the background's DDIM noise)
+                    x_next = coef.prev_x0 * (coef.x0_x * x + coef.x0_eps * eps) + coef.prev_eps * eps
+                    if coef.prev_noise > 0 and job.background is not None:
+                        x_next[:, plan.background] += coef.prev_noise * job.background.T
+                    carry[n] = x_next
                 if last:  # x0 predictions are the outputs; aggregate them by the same rule.
                     x0_img = coef.x0_x * x + coef.x0_eps * eps
                     x0_views.append(x0_img.reshape(C, h, w))
+                    if plan.background.size:
+                        bg_x0 += x0_img[:, plan.background].sum(axis=1)
+                        bg_x0_n += plan.background.size
                     last_bufs.append(buf)
-                    x0_mean = np.add.reduceat(x0_hit, plan.starts, axis=1).T / plan.count
                     x0_tex[tx[upd]] = x0_mean[upd]
                     x0_seen[tx] = True
                 stats.camera_steps += 1
@@ -454,6 +526,9 @@ def sims(
                         )
                     )
             # z_{i-1} = z_{i-1,N}
+            if advance_unvisited:
+                _advance_unvisited(z, z_lvl, visited, x0_any, x0_latest, float(schedule.abar[i]),
+                                   float(schedule.abar[i - 1]))
     finally:
         stats.wait_s = fetch.wait_s
         fetch.close()
@@ -466,4 +541,84 @@ def sims(
         views=last_bufs,
         cameras=list(cameras[-1]),
         stats=stats,
+        x0_latest=x0_latest.reshape(H, W, C),
+        x0_any=x0_any.reshape(H, W),
+        background_x0=(bg_x0 / bg_x0_n).astype(np.float32) if bg_x0_n else None,
     )
+
+
+def synchronized_steps(
+    denoiser: Denoiser,
+    z_T: np.ndarray,
+    cameras: Sequence[Sequence[Camera]],
+    buffers: BufferSource,
+    schedule: Schedule,
+    rng: np.random.Generator,
+    prompt: str = "",
+    *,
+    eta: float = 1.0,
+    tau: float = 0.5,
+    view_prompts: bool = True,
+    weight_power: float = 2.0,
+    background_latent: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """Texture-space DDIM with x0 predictions synchronized across views (after SyncMVD): at each
+    step every view renders the texture at level i (background N(0, 1)), all views are denoised
+    in one call, their x0 predictions are averaged per texel (pixel weight cos^p of the viewing
+    angle) and the texture takes one DDIM step with that shared x0:
+    z_{i-1} = sqrt(alpha_{i-1}) x0 + sqrt(1 - alpha_{i-1} - sigma_i^2) eps + tau sigma_i n, with
+    eps = (z_i - sqrt(alpha_i) x0) / sqrt(1 - alpha_i) implied by the texel and its x0. Texels no
+    view sees keep their value.
+
+    Returns (z at level 0 of ``schedule`` (H, W, C), x0_latest (H, W, C), x0_any (H, W), calls).
+    Draws from ``rng`` per step: the background (b, C) of each view in order, then, when
+    tau * sigma_i > 0, the texture noise (H*W, C) float32.
+    """
+    H, W, C = z_T.shape
+    HW = H * W
+    z = np.array(z_T, np.float32).reshape(HW, C)
+    x0_latest = np.zeros((HW, C), np.float32)
+    x0_any = np.zeros(HW, bool)
+    calls = 0
+    for step in range(schedule.steps):
+        i = schedule.steps - step
+        t = int(schedule.timesteps[i])
+        abar_i, abar_p = float(schedule.abar[i]), float(schedule.abar[i - 1])
+        coef = ddim_coefficients(abar_i, abar_p, eta=eta, tau=tau)
+        bufs = [buffers(cam) for cam in cameras[step]]
+        h, w = bufs[0].height, bufs[0].width
+        xs = np.empty((len(bufs), C, h * w), np.float32)
+        for n, buf in enumerate(bufs):
+            miss = np.ones(h * w, bool)
+            miss[buf.pix] = False
+            xs[n][:, miss] = rng.standard_normal((int(miss.sum()), C), dtype=np.float32).T
+            if background_latent is not None:
+                xs[n][:, miss] = (np.float32(np.sqrt(1.0 - abar_i)) * xs[n][:, miss]
+                                  + np.float32(np.sqrt(abar_i)) * np.asarray(background_latent, np.float32)[:, None])
+            xs[n][:, buf.pix] = np.take(z, buf.pix_texel, axis=0).T
+        depth = np.stack([np.asarray(b.depth if b.depth_image is None else b.depth_image, np.float32)[None]
+                          for b in bufs])
+        prompts = [view_prompt(prompt, b.camera) if view_prompts else prompt for b in bufs]
+        eps = np.asarray(denoiser(xs.reshape(len(bufs), C, h, w), t, depth, prompts), np.float32)
+        calls += 1
+        x0 = coef.x0_x * xs + coef.x0_eps * eps.reshape(len(bufs), C, h * w)
+        num = np.zeros((HW, C), np.float64)
+        den = np.zeros(HW, np.float64)
+        for n, buf in enumerate(bufs):
+            right, up, fwd = buf.camera.basis()
+            nrm = buf.normal.reshape(-1, 3)[buf.pix]
+            cos = np.abs(nrm @ fwd)  # about the viewing angle (exact at the image center)
+            wgt = cos ** weight_power
+            den += np.bincount(buf.pix_texel, weights=wgt, minlength=HW)
+            for c in range(C):
+                num[:, c] += np.bincount(buf.pix_texel, weights=wgt * x0[n, c, buf.pix], minlength=HW)
+        seen = den > 0
+        x0_tex = (num[seen] / den[seen, None]).astype(np.float32)
+        e = (z[seen] - np.float32(np.sqrt(abar_i)) * x0_tex) / np.float32(np.sqrt(1.0 - abar_i))
+        z_new = coef.prev_x0 * x0_tex + coef.prev_eps * e
+        if coef.prev_noise > 0:
+            z_new += coef.prev_noise * rng.standard_normal((HW, C), dtype=np.float32)[seen]
+        z[seen] = z_new
+        x0_latest[seen] = x0_tex
+        x0_any |= seen
+    return z.reshape(H, W, C), x0_latest.reshape(H, W, C), x0_any.reshape(H, W), calls

@@ -1,0 +1,194 @@
+"""What the toy model paints, and how 3D-consistent each sampler is, on meshes it never saw.
+
+    OMP_WAIT_POLICY=PASSIVE python bench/bench_toy.py [--model models/toy-sd2-depth]
+        [--steps 10,20,50] [--seeds 4] [--meshes bunny.ply,suzanne.ply] [--grid docs/toy-grid.png]
+        [--only named,two-tone,free] [--set KEY=VALUE ...]
+
+Prints, from the model's manifest, the training's wall time per phase and final losses; the model
+gate (16 single-view plain-DDIM samples of "an object": how many are one saturated colour, how
+many colour classes); then per step count and sampler (``sims``, ``independent``) on each mesh:
+
+* named colours: how many of the 8 prompts "a <colour> object" bake to a median colour nearest
+  (Lab) to the named one, with the mean single-colour fraction and chroma;
+* two-tone: for "a red and blue object" and "a yellow and purple object", the share of seen
+  texels above mid-height nearer the first colour and below nearer the second;
+* colour-free: "an object" over ``--seeds`` seeds: single-colour fraction, chroma, the median
+  colour's name, and the cross-view disagreement of the decoded views (Delta E), with the ratio
+  SIMS / independent.
+
+``--grid`` writes a picture grid (prompt x mesh turntable previews) for the README.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+MESHES = REPO.parent / "shared" / "meshes"
+MODEL = REPO / "models" / "toy-sd2-depth"
+TWO_TONE = ("a red and blue object", "a yellow and purple object")
+# Candidate remedies for views that disagree on a colour-free prompt, each a row of the ablation
+# table (``--ablation``): the settings it changes from the defaults.
+ABLATION = {
+    "defaults": [],
+    "paper (round 2 from the last step's x0)": ["rounds.round2_from=last"],
+    "round 2 from each texel's latest x0": ["rounds.round2_from=latest"],
+    "advance texels no view visited": ["rounds.advance_unvisited=true"],
+    "jitter off": ["rounds.jitter=false"],
+    "renoise fresh": ["rounds.renoise=fresh"],
+    "tau1 0": ["rounds.tau1=0"],
+    "one prompt for all views": ["rounds.view_prompts=false"],
+    "synchronized x0, first 10 steps": ["rounds.sync_steps=10"],
+    "synchronized x0, first 20 steps": ["rounds.sync_steps=20"],
+}
+GRID_PROMPTS = ("a red object", "a green object", "a blue object", "a red and blue object", "an object")
+
+
+def training_figures(model_dir: Path) -> None:
+    manifest = json.loads((model_dir / "manifest.json").read_text())
+    tr = manifest.get("training")
+    if not tr:
+        print(f"{model_dir.name}: no training section")
+        return
+    print(f"training of {model_dir.name} (seed {tr['recipe']['seed']}): total {tr.get('wall_s', 0):.0f} s")
+    print(f"  data   {tr['data']['pictures']} pictures of {tr['data']['meshes']} meshes, "
+          f"{tr['data']['captions']} captions: {tr['data']['wall_s']:.0f} s")
+    v, u = tr["vae"], tr["unet"]
+    print(f"  vae    {v['steps']} steps: {v['wall_s']:.0f} s, final L2 {v['final_mse']:.4f}, PSNR {v['psnr_db']:.2f} dB, "
+          f"scaling factor {v['scaling_factor']:.4f}")
+    print(f"  unet   {u['steps']} steps: {u['wall_s']:.0f} s, final eps MSE {u['final_eps_mse']:.4f}")
+    print(f"  export {tr.get('export_s', 0):.0f} s")
+
+
+def gate(model, mesh, seeds: int = 16) -> None:
+    from texfusion_rt.evaluation import single_view_samples
+
+    t0 = time.perf_counter()
+    samples = single_view_samples(model, mesh, "an object", range(seeds))
+    clean = [s for s in samples if s.clean]
+    classes = sorted({s.colour.name for s in clean})
+    print(f"model gate ({seeds} single views of 'an object', plain DDIM 50 steps, joint guidance 5): "
+          f"clean {len(clean)}/{seeds}, {len(classes)} classes {classes} ({time.perf_counter() - t0:.0f} s)")
+    print("  " + " ".join(f"{s.colour.name}:{s.colour.fraction:.2f}/{s.colour.chroma:.0f}" for s in samples))
+
+
+def measure(mesh, model, steps: int, sampler: str, seeds: int, only: set, extra: list) -> dict:
+    from texfusion_rt.consistency import NAMED_COLOURS
+    from texfusion_rt.evaluation import texture_figures
+
+    over = [f"rounds.steps={steps}", f"rounds.sampler={sampler}"] + extra
+    row: dict = {}
+    if "named" in only:
+        hits, frac, chroma = 0, [], []
+        for name in NAMED_COLOURS:
+            f = texture_figures(mesh, f"a {name} object", model, seed=0, overrides=over)
+            hits += f.colour.name == name
+            frac.append(f.colour.fraction)
+            chroma.append(f.colour.chroma)
+        row["named"] = f"{hits}/8 (fraction {np.mean(frac):.2f}, chroma {np.mean(chroma):.0f})"
+    if "two-tone" in only:
+        parts = []
+        for prompt in TWO_TONE:
+            f = texture_figures(mesh, prompt, model, seed=0, overrides=over)
+            parts.append(f"{f.two_tone.upper:.2f}/{f.two_tone.lower:.2f}")
+        row["two-tone"] = " ".join(parts)
+    if "free" in only:
+        fr, ch, dis, names = [], [], [], []
+        for seed in range(seeds):
+            f = texture_figures(mesh, "an object", model, seed=seed, overrides=over)
+            fr.append(f.colour.fraction)
+            ch.append(f.colour.chroma)
+            dis.append(f.disagreement.mean)
+            names.append(f.colour.name)
+        row["free"] = (f"fraction {np.mean(fr):.2f} [{min(fr):.2f}-{max(fr):.2f}], chroma {np.mean(ch):.0f} "
+                       f"[{min(ch):.0f}-{max(ch):.0f}], {' '.join(names)}")
+        row["disagreement"] = float(np.mean(dis))
+    return row
+
+
+def picture_grid(model, meshes: list, path: Path, extra: list) -> None:
+    from PIL import Image
+
+    from texfusion_rt.evaluation import texture_figures
+    from texfusion_rt.outputs import tile_images
+    from texfusion_rt.preview import TexturedPart, normalize_parts, render_views, turntable_cameras
+
+    tiles = []
+    for prompt in GRID_PROMPTS:
+        for mesh in meshes:
+            a = texture_figures(mesh, prompt, model, seed=0, overrides=extra).asset
+            norm = normalize_parts([TexturedPart(a.mesh.vertices, a.mesh.faces, a.mesh.uv, a.texture)])
+            cams = turntable_cameras(np.concatenate([p.vertices for p in norm]), 2, 20.0)
+            tiles.extend(render_views(norm, cams, 112, ssaa=2, background=1.0))
+    grid = tile_images(tiles, cols=2 * len(meshes), gap=4, background=1.0)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(np.round(np.clip(grid, 0, 1) * 255).astype(np.uint8)).quantize(colors=128).save(path, optimize=True)
+    print(f"wrote {path} ({path.stat().st_size // 1024} KB): rows {', '.join(GRID_PROMPTS)}; "
+          f"columns {' | '.join(m.source.split('/')[-1] for m in meshes)}, two azimuths each")
+
+
+def ablation(model, meshes, args) -> None:
+    """One line per candidate: "an object" over ``--seeds`` seeds on each mesh, SIMS only."""
+    rows = list(ABLATION) if args.ablation == "all" else args.ablation.split(";")
+    for steps in [int(s) for s in args.steps.split(",")]:
+        for row in rows:
+            over = ABLATION[row] if row in ABLATION else row.split(",")
+            for mesh in meshes:
+                t0 = time.perf_counter()
+                r = measure(mesh, model, steps, "sims", args.seeds, {"free"}, args.overrides + over)
+                print(f"steps {steps:2d} {row:42s} {Path(mesh.source).name:12s} disagreement {r['disagreement']:5.1f} "
+                      f"| {r['free']} ({time.perf_counter() - t0:.0f} s)", flush=True)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--model", type=Path, default=MODEL)
+    ap.add_argument("--steps", default="10,20,50")
+    ap.add_argument("--seeds", type=int, default=4)
+    ap.add_argument("--meshes", default="bunny.ply,suzanne.ply")
+    ap.add_argument("--samplers", default="sims,independent")
+    ap.add_argument("--only", default="named,two-tone,free")
+    ap.add_argument("--grid", type=Path, default=None)
+    ap.add_argument("--no-gate", action="store_true")
+    ap.add_argument("--set", dest="overrides", action="append", default=[])
+    ap.add_argument("--ablation", default=None,
+                    help="comma-separated rows of ABLATION to run (or 'all') on the colour-free prompt")
+    args = ap.parse_args()
+
+    from texfusion_rt.mesh import load_mesh
+    from texfusion_rt.models import load_model
+
+    model = load_model(args.model)
+    meshes = [load_mesh(MESHES / name) for name in args.meshes.split(",")]
+    if args.ablation:
+        ablation(model, meshes, args)
+        return
+    training_figures(args.model)
+    if not args.no_gate:
+        for mesh in meshes:
+            print(f"{Path(mesh.source).name}: ", end="")
+            gate(model, mesh)
+    only = set(args.only.split(","))
+    for steps in [int(s) for s in args.steps.split(",")]:
+        for mesh in meshes:
+            rows = {}
+            for sampler in args.samplers.split(","):
+                t0 = time.perf_counter()
+                rows[sampler] = measure(mesh, model, steps, sampler, args.seeds, only, args.overrides)
+                print(f"steps {steps:2d} {Path(mesh.source).name:12s} {sampler:11s} "
+                      + " | ".join(f"{k} {v:.1f}" if isinstance(v, float) else f"{k} {v}" for k, v in rows[sampler].items())
+                      + f" ({time.perf_counter() - t0:.0f} s)", flush=True)
+            if "free" in only and {"sims", "independent"} <= set(rows):
+                ratio = rows["sims"]["disagreement"] / max(rows["independent"]["disagreement"], 1e-9)
+                print(f"steps {steps:2d} {Path(mesh.source).name:12s} disagreement SIMS / independent = {ratio:.2f}")
+    if args.grid:
+        picture_grid(model, meshes, args.grid, args.overrides)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,129 @@
+"""Judging a model and a sampler on real meshes: the figures the toy-model tests and
+``bench/bench_toy.py`` report (the instruments themselves are :mod:`texfusion_rt.consistency`).
+
+* :func:`single_view_samples` — the model gate: plain DDIM on one view of a mesh, with the
+  runtime's guided denoiser and the view's depth and prompt, decoded; is each sample one
+  saturated colour, and which named colour is it? A model whose single views of a colour-free
+  prompt are mud cannot judge a sampler's 3D consistency.
+* :func:`texture_figures` — one ``texture_mesh`` run measured: the baked texture's single-colour
+  fraction and median colour, the decoded views' cross-view disagreement, and (for a two-tone
+  prompt) which colour lies above and below mid-height.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+from .consistency import (COLOURFUL_CHROMA, NAMED_COLOURS, Disagreement, SingleColour, TwoTone,
+                          cross_view_disagreement, single_colour_fraction, two_tone_split)
+
+# A single view is "one saturated colour" when this share of its object pixels lies within
+# Delta E 25 of their median and the median has chroma >= 30 (the baked-texture criterion of
+# consistency.single_colour_fraction applied to pixels).
+CLEAN_VIEW_FRACTION = 0.8
+# Settings of a measuring run: everything as the product runs it, except a smaller output texture
+# and no preview (neither changes what the views show).
+MEASURE_OVERRIDES = ("bake.texture_size=256", "output.preview=false")
+
+
+@dataclass(frozen=True, eq=False)
+class ViewSample:
+    """One single-view sample: ``seed``, ``colour`` (:class:`~texfusion_rt.consistency.SingleColour`
+    of its object pixels), ``clean`` (one saturated colour), ``image`` (H, W, 3) sRGB and ``hit``
+    (H, W) bool."""
+
+    seed: int
+    colour: SingleColour
+    clean: bool
+    image: np.ndarray
+    hit: np.ndarray
+
+
+def front_camera(mesh, fov_deg: float | None = None):
+    """The object preset's front camera (azimuth 0, elevation 30) at round 2's tight FOV."""
+    from .cameras import orbit_camera
+    from .texsize import round_fovs
+
+    fov = round_fovs(mesh.vertices, "object")[1] if fov_deg is None else fov_deg
+    return orbit_camera(0.0, 30.0, fov)
+
+
+def single_view_samples(model, mesh, prompt: str, seeds: Sequence[int], *, steps: int = 50, camera=None,
+                        guidance: str = "joint", w_joint: float = 5.0, view_prompts: bool = True,
+                        batch: int = 8) -> list[ViewSample]:
+    """Plain DDIM (eta 0, ``steps`` uniform levels over the whole schedule 999 -> 0) of one view
+    per seed, each from ``default_rng(seed)``'s N(0, I), with the runtime's guided denoiser
+    (``model.make_denoiser(guidance, w_joint)``), the camera's SD2 depth and the view prompt;
+    the last x0 prediction is decoded. ``batch`` seeds share a denoiser call."""
+    from .raycast import RayCaster
+    from .schedule import alphas_cumprod, ddim_coefficients, ddim_schedule, ddim_step
+    from .sims import view_prompt
+
+    res = int(model.sample_size)
+    cam = front_camera(mesh) if camera is None else camera
+    caster = RayCaster.from_mesh(mesh)
+    depth = np.asarray(caster.buffers(cam, (8, 8), res).depth, np.float32)[None, None]
+    scale = model.vae_scale_factor
+    _, hit = caster.surface_points(cam, res * scale)
+    text = view_prompt(prompt, cam) if view_prompts else prompt
+    abar = alphas_cumprod(model.scheduler_config)
+    sched = ddim_schedule(abar, steps, 0, len(abar))
+    denoiser = model.make_denoiser(guidance=guidance, w_joint=w_joint)
+    out: list[ViewSample] = []
+    seeds = [int(s) for s in seeds]
+    for start in range(0, len(seeds), batch):
+        group = seeds[start:start + batch]
+        v = len(group)
+        x = np.concatenate([np.random.default_rng(s).standard_normal((1, model.latent_channels, res, res),
+                                                                     dtype=np.float32) for s in group])
+        x0 = x
+        for step in range(sched.steps):
+            i = sched.steps - step
+            coef = ddim_coefficients(float(sched.abar[i]), float(sched.abar[i - 1]), eta=0.0)
+            eps = denoiser(x, int(sched.timesteps[i]), np.repeat(depth, v, axis=0), [text] * v)
+            x, x0 = ddim_step(x, np.asarray(eps, np.float32), coef)
+        images = np.clip((model.vae_decode(np.ascontiguousarray(x0)).transpose(0, 2, 3, 1) + 1) / 2, 0, 1)
+        for s, img in zip(group, images):
+            col = single_colour_fraction(img, hit)
+            clean = col.fraction >= CLEAN_VIEW_FRACTION and col.chroma >= COLOURFUL_CHROMA
+            out.append(ViewSample(seed=s, colour=col, clean=clean, image=img, hit=hit))
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class TextureFigures:
+    """One measured texture run: ``colour`` (baked texture), ``disagreement`` (decoded views),
+    ``two_tone`` (None unless the prompt names two colours "<a> and <b>"), ``asset``."""
+
+    colour: SingleColour
+    disagreement: Disagreement
+    two_tone: TwoTone | None
+    asset: object
+
+
+def two_tone_colours(prompt: str) -> tuple[str, str] | None:
+    """("red", "blue") for "a red and blue object", else None."""
+    words = prompt.replace(",", " ").split()
+    for k in range(1, len(words) - 1):
+        if words[k] == "and" and words[k - 1] in NAMED_COLOURS and words[k + 1] in NAMED_COLOURS:
+            return words[k - 1], words[k + 1]
+    return None
+
+
+def texture_figures(mesh, prompt: str, model, seed: int = 0, overrides: Sequence[str] = ()) -> TextureFigures:
+    """Run ``texture_mesh`` with :data:`MEASURE_OVERRIDES` + ``overrides`` and measure it."""
+    from .config import load_config
+    from .pipeline import texture_mesh
+    from .raycast import RayCaster
+
+    cfg = load_config(None, list(MEASURE_OVERRIDES) + list(overrides))
+    asset = texture_mesh(mesh, prompt, model, config=cfg, seed=seed)
+    colour = single_colour_fraction(asset.texture, asset.seen)
+    dis = cross_view_disagreement(asset.views, asset.cameras, RayCaster.from_mesh(asset.mesh),
+                                  rng=np.random.default_rng(0))
+    pair = two_tone_colours(prompt)
+    tt = two_tone_split(asset.texel_xyz, asset.texture, pair[0], pair[1], mask=asset.seen) if pair else None
+    return TextureFigures(colour=colour, disagreement=dis, two_tone=tt, asset=asset)
