@@ -1,4 +1,4 @@
-"""Geometry benchmarks (issue 2): geometry buffers per view, and the UV atlas on a ~65k-face mesh.
+"""Geometry benchmarks: geometry buffers per view, and the UV atlas on a ~65k-face mesh.
 
     python bench/bench_geometry.py [--repeats N] [--skip-atlas]
 

@@ -1,4 +1,4 @@
-"""End-to-end benchmarks (issue 5) with the bundled tiny model.
+"""End-to-end benchmarks with the bundled tiny model.
 
     python bench/bench_pipeline.py [--mesh PATH] [--texture-size N] [--readme]
 

@@ -12,7 +12,7 @@ Sections (all by default):
   with a counting null denoiser on bunny (object preset) and from the schedules (both presets).
 - ``tiny``: full two-round SIMS wall time with the bundled tiny model at 32x32 and 64x64 latent
   views (needs ``texfusion_rt.models.load_model`` and models/tiny-sd2-depth).
-- ``table``: instrument 2's standardized spread of the t = 300 texture by writes per texel in the
+- ``table``: the re-noising marginals check's standardized spread of the t = 300 texture by writes per texel in the
   last step, renoise shared vs fresh, on bunny and suzanne, nine fixed cameras and 18 jittered.
 """
 

@@ -89,7 +89,7 @@ def test_oracle_point_mass_recovers_mu_and_views_agree():
 
 @pytest.mark.parametrize("renoise", ["fresh", "shared"])
 def test_oracle_gaussian_prior_marginal(renoise):
-    """Instrument 2 in miniature: standardized texture at the last level over single-pixel texels."""
+    """Re-noising marginals in miniature: standardized texture at the last level over single-pixel texels."""
     cams, bufs = _views(n=6, coverage=0.5)
     s = 0.5
     mu = smooth_field(TEX, C, np.random.default_rng(4))
@@ -129,7 +129,7 @@ def _marginal_ratios(renoise, monkeypatch=None, steps=None):
 
 
 def test_marginals_visited_equal_unvisited():
-    """Instrument 3: with the null distribution, re-noised texels have the variance of unvisited
+    """Re-noised marginals: with the null distribution, re-noised texels have the variance of unvisited
     ones at the same step, within 2 % (both equal 1 - alpha_i)."""
     re, un = _marginal_ratios("fresh")
     assert abs(re / un - 1) < 0.02 and abs(re - 1) < 0.02 and abs(un - 1) < 0.02

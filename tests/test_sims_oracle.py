@@ -1,7 +1,7 @@
 """Instruments 2 and 3 on real meshes (bunny, suzanne) with the Foundation's ray caster, and the
 two-round driver end to end with a field oracle.
 
-Camera choice: instrument 2's statistics use the object preset's nine cameras without jitter (at
+Camera choice: the re-noising statistics use the object preset's nine cameras without jitter (at
 round 1's FOV and texture size) so that every seen texel is visited at every step. With round 1's
 jitter most texels are missed by every view of some step (a J > 1 view reads only part of the
 texels it covers) and, as Algorithm 1 prescribes, keep z_i there: they stay one level behind and
@@ -122,7 +122,7 @@ def test_gaussian_oracle_shared_renoise_table(name):
 
 
 def test_marginals_on_bunny():
-    """Instrument 3 on a real mesh: null data distribution, nine cameras, renoise = fresh:
+    """Re-noised marginals on a real mesh: null data distribution, nine cameras, renoise = fresh:
     re-noised texels have the variance of unvisited ones at the same step, within 2 %."""
     m, lay, rc = _scene("bunny.ply")
     tex = lay.tex_shape1
@@ -200,7 +200,7 @@ def test_human_preset_rounds():
 
 
 def test_two_rounds_determinism():
-    """Instrument 4 at the driver level: same seed, same bytes (jitter, z_T, encode, both rounds);
+    """Determinism at the driver level: same seed, same bytes (jitter, z_T, encode, both rounds);
     another seed differs."""
     from texfusion_rt.rounds import RoundsConfig, texfusion_rounds
 

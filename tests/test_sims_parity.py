@@ -1,4 +1,4 @@
-"""Instrument 1: DDIM parity. One full-frame camera on a quad whose texels map 1:1 onto latent
+"""DDIM parity. One full-frame camera on a quad whose texels map 1:1 onto latent
 pixels makes SIMS plain DDIM; its final latents must equal a loop over diffusers' DDIMScheduler
 driving the same denoiser, to <= 1e-5, with eta = 0 and with eta > 0 and the same noise.
 

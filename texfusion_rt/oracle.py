@@ -72,7 +72,7 @@ class OracleDenoiser:
 class NullDenoiser:
     """MMSE epsilon of the null data distribution x0 = 0 (a point mass at zero, everywhere):
     ``eps_hat = x_t / sqrt(1 - alpha_t)``, so every x0 prediction is 0 and a DDIM step only
-    rescales noise. Cheapest possible denoiser: used for marginals (instrument 3) and to measure
+    rescales noise. Cheapest possible denoiser: used for the re-noising marginals and to measure
     the sampler's own overhead. abar_train : (N,) float64 alphas_cumprod."""
 
     def __init__(self, abar_train: np.ndarray):
@@ -157,7 +157,7 @@ def _dummy_camera(index: int = 0):
 def quad_buffers(size: tuple[int, int], camera=None) -> ViewBuffers:
     """A full-frame camera on a quad whose texels map 1:1 onto pixels: every pixel hits,
     pixel (row, col) shows texel (row, col), Jacobian 1, depth 0. size : (h, w) = tex_shape.
-    With this single view SIMS is plain DDIM (instrument 1)."""
+    With this single view SIMS is plain DDIM (DDIM parity)."""
     h, w = size
     n = h * w
     idx = np.arange(n, dtype=np.int64)
@@ -216,7 +216,7 @@ def random_view_buffers(
 
 
 class WriteTracker:
-    """A SIMS callback that records, per texel (flat index), for instrument 2:
+    """A SIMS callback that records, per texel (flat index), for the re-noising marginals:
 
     clean : (H*W,) bool, visited at every step and only ever written from a single pixel;
     single : (H*W,) bool, only ever written from a single pixel (visited or not);

@@ -39,7 +39,7 @@ class Denoiser(Protocol):
 
     ``eps = denoiser(x, t, depth, prompts)`` with x (V, C, h, w) float32 at training timestep
     ``t`` (int), depth (V, 1, h, w) float32 in [-1, 1], prompts a sequence of V strings; returns
-    (V, C, h, w) float32. The Models issue's guided UNet, :class:`texfusion_rt.oracle.OracleDenoiser`
+    (V, C, h, w) float32. The model's guided UNet, :class:`texfusion_rt.oracle.OracleDenoiser`
     and :class:`texfusion_rt.oracle.NullDenoiser` are implementations.
 
     Optional: a method ``observe_view(buf: ViewBuffers)``; when present, :func:`sims` calls it
@@ -333,7 +333,7 @@ def sims(
     eta, tau : DDIM noise scale and temperature (appendix: eta 1; tau 0.5 round 1, 0 round 2).
     renoise : "shared" draws eps_i once per step as Algorithm 1 does (a texel re-noised twice in
         one step receives the same noise twice); "fresh" draws new texture-space noise for every
-        re-noising, which keeps every marginal exact (instrument 2).
+        re-noising, which keeps every marginal exact (re-noising marginals).
     callback : called with a :class:`SimsEvent` after every camera-step (progress, instruments).
     round_label : copied into events.
     background : the noise of the pixels that miss the mesh: "unit" N(0, 1), or "sigma"
