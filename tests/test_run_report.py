@@ -258,7 +258,7 @@ def test_a_built_wheel_contains_the_default_model_and_finds_it(tmp_path):
     for name in ("pyproject.toml", "README.md"):
         shutil.copy(REPO / name, src / name)
     ignore = shutil.ignore_patterns("__pycache__", "*.pyc")
-    for name in ("texfusion_rt", "cli", "export"):
+    for name in ("texfusion_rt", "cli", "export", "examples"):
         shutil.copytree(REPO / name, src / name, ignore=ignore)
     shutil.copytree(REPO / "models" / DEFAULT_MODEL_NAME, src / "models" / DEFAULT_MODEL_NAME)
     r = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w",
