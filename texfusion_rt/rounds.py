@@ -253,6 +253,7 @@ def texfusion_rounds(
         denoiser, z_T, plan1, buffers1, s1, rng, prompt,
         eta=cfg.eta, tau=cfg.tau1, renoise=cfg.renoise, callback=callback, round_label=1, prefetch=prefetch,
         advance_unvisited=cfg.advance_unvisited, view_prompts=cfg.view_prompts, **bg,
+        keep_latest=cfg.round2_from == "latest",
     )
 
     # Round 2: carry the aggregated x0 texture, upsample (nearest), encode to t = round2_t.

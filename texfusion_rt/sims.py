@@ -248,7 +248,8 @@ class SimsResult:
         for decoding), background pixels included (mask them with ``views[n].hit``).
     x0_latest : (H, W, C) float32, per texel its most recent x0 prediction: that of the last step
         in which some view saw it (aggregated within the step by the same rule); 0 where no view
-        of any step saw it. x0_any : (H, W) bool, texels some view of some step saw.
+        of any step saw it. x0_any : (H, W) bool, texels some view of some step saw. Both only
+        with ``keep_latest`` (or ``advance_unvisited``), else None.
     background_x0 : (C,) float32, the mean x0 prediction of the last step's background pixels (the
         background the views settled on), None when no pixel missed the mesh.
     views : the last step's N ViewBuffers; cameras : their cameras.
@@ -306,6 +307,7 @@ def sims(
     advance_unvisited: bool = False,
     background: Background = "unit",
     background_latent: np.ndarray | None = None,
+    keep_latest: bool = False,
 ) -> SimsResult:
     """Sequential Interlaced Multiview Sampler: TexFusion Algorithm 1 (appendix), Eq. 3 and 4.
 
@@ -487,14 +489,17 @@ def sims(
                 noise_hit = job.ddim.T if job.ddim is not None else None  # in pix_sorted order
                 x_prev, x0_hit = ddim_step(x_hit, e_hit, coef, noise_hit)
                 z_new = np.add.reduceat(x_prev, plan.starts, axis=1).T / plan.count
-                x0_mean = np.add.reduceat(x0_hit, plan.starts, axis=1).T / plan.count
+                track = keep_latest or advance_unvisited
+                if track or last:
+                    x0_mean = np.add.reduceat(x0_hit, plan.starts, axis=1).T / plan.count
 
                 # Aggregate (Eq. 4): update where M_{i,n} > 0 and Q_{i,n} > Q_i; then M_i, Q_i.
                 q_old = Q[tx]
                 upd = plan.quality > q_old
                 z[tx[upd]] = z_new[upd]
-                x0_latest[tx[upd]] = x0_mean[upd]
-                x0_any[tx] = True
+                if track:  # per-texel latest x0 (off the default path: it costs a reduceat per view)
+                    x0_latest[tx[upd]] = x0_mean[upd]
+                    x0_any[tx] = True
                 visited[tx] = True
                 Q[tx] = np.maximum(q_old, plan.quality)
 
@@ -541,8 +546,8 @@ def sims(
         views=last_bufs,
         cameras=list(cameras[-1]),
         stats=stats,
-        x0_latest=x0_latest.reshape(H, W, C),
-        x0_any=x0_any.reshape(H, W),
+        x0_latest=x0_latest.reshape(H, W, C) if keep_latest or advance_unvisited else None,
+        x0_any=x0_any.reshape(H, W) if keep_latest or advance_unvisited else None,
         background_x0=(bg_x0 / bg_x0_n).astype(np.float32) if bg_x0_n else None,
     )
 
