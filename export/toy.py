@@ -553,6 +553,18 @@ def save_diffusers(folder: Path, text_encoder, tokenizer, unet, vae, scaling_fac
     return folder
 
 
+# How the toy model is to be sampled (manifest "sampling", read by the runtime where the user's
+# configuration leaves guidance.mode open). Its unconditional branch has no depth and a white
+# training background, so it cannot tell object from background; joint guidance then drives every
+# colour-free sample the same way (measured: 2 colour classes of 16 seeds on bunny and suzanne,
+# against 5 with text guidance; named colours right under both).
+TOY_SAMPLING = {
+    "guidance": "text",
+    "reason": "joint guidance (no depth in the unconditional branch) collapses the colour-free "
+              "prompt to blue/cyan on this model; text guidance keeps its colours diverse",
+}
+
+
 def vae_cache_key(recipe: ToyRecipe) -> str:
     """What the trained VAE depends on: the data recipe, the VAE recipe and architecture, the seed."""
     import hashlib
@@ -641,6 +653,7 @@ def train_toy(out: str | Path, recipe: ToyRecipe = ToyRecipe(), clip_vocab: Path
     training["export_s"] = round(time.perf_counter() - t0, 1)
     training["wall_s"] = round(time.perf_counter() - t_all, 1)
     manifest = json.loads(mpath.read_text(encoding="utf-8"))
+    manifest["sampling"] = dict(TOY_SAMPLING)
     manifest["training"] = training
     mpath.write_text(json.dumps(manifest, indent=2) + "\n", encoding="utf-8")
     progress(f"wrote {out} in {training['wall_s']:.0f} s")

@@ -136,6 +136,31 @@ def test_latent_resolution_comes_from_the_model(model, prepared, tmp_path):
     assert c.report["config"]["rounds"]["resolution"] == 32 and c.views.shape[1:] == (256, 256, 3)
 
 
+def test_guidance_mode_comes_from_the_model(model, prepared, tmp_path):
+    """guidance.mode unset: the model's own mode (manifest sampling.guidance) before the preset's
+    joint; the report shows the effective mode; an explicit guidance.mode still wins."""
+    import shutil
+
+    from texfusion_rt.models import load_model
+    from texfusion_rt.pipeline import texture_mesh
+
+    folder = tmp_path / "mtext"
+    shutil.copytree(MODEL, folder)
+    manifest = json.loads((folder / "manifest.json").read_text())
+    manifest["sampling"] = {"guidance": "text"}
+    (folder / "manifest.json").write_text(json.dumps(manifest))
+    mtext = load_model(folder)
+    mesh = prepared("suzanne.ply")
+    a = texture_mesh(mesh, "a toy", model, config=_fast_config_from(FAST), seed=4)
+    b = texture_mesh(mesh, "a toy", mtext, config=_fast_config_from(FAST), seed=4)
+    c = texture_mesh(mesh, "a toy", mtext, config=_fast_config_from(FAST + ["guidance.mode=joint"]), seed=4)
+    d = texture_mesh(mesh, "a toy", model, config=_fast_config_from(FAST + ["guidance.mode=text"]), seed=4)
+    assert a.report["config"]["guidance"]["mode"] == "joint" and b.report["config"]["guidance"]["mode"] == "text"
+    assert c.report["config"]["guidance"]["mode"] == "joint"
+    assert a.texture.tobytes() == c.texture.tobytes() and b.texture.tobytes() == d.texture.tobytes()
+    assert a.texture.tobytes() != b.texture.tobytes()
+
+
 def _fast_config_from(items):
     from texfusion_rt.config import load_config
 

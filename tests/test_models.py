@@ -389,6 +389,22 @@ def test_sample_size_comes_from_manifest(folder_copy, model):
     assert load_model(folder_copy, provider="cpu").sample_size == 16
 
 
+def test_sampling_guidance_comes_from_manifest(folder_copy, model):
+    assert model.guidance is None  # no "sampling" section: the preset's (paper's) guidance
+    _edit_manifest(folder_copy, lambda d: d.__setitem__("sampling", {"guidance": "text", "reason": "measured"}))
+    assert load_model(folder_copy, provider="cpu").guidance == "text"
+
+
+@pytest.mark.parametrize("bad, message", [
+    ({"guidance": "both"}, r"'sampling.guidance' is 'both'; expected one of joint, text, joint\+text"),
+    ("text", r"'sampling' should be an object, got str"),
+])
+def test_bad_sampling_guidance(folder_copy, bad, message):
+    _edit_manifest(folder_copy, lambda d: d.__setitem__("sampling", bad))
+    with pytest.raises(ModelError, match=r"manifest.json: " + message):
+        read_manifest(folder_copy, verify_checksums=False)
+
+
 @pytest.mark.parametrize("bad", [12, 0, -8, "64", True, 64.0])
 def test_bad_sample_size(folder_copy, bad):
     _edit_manifest(folder_copy, lambda d: d.__setitem__("sample_size", bad))

@@ -103,8 +103,10 @@ def test_export_toy_writes_a_model_the_runtime_runs(tmp_path):
     tr = manifest["training"]
     assert tr["data"]["pictures"] == 12 and tr["vae"]["steps"] == 2 and tr["unet"]["steps"] == 2
     assert manifest["exporter"]["source"]["kind"] == "toy"
+    assert manifest["sampling"]["guidance"] == "text"
     assert 0.0 < manifest["scaling_factor"] == pytest.approx(tr["vae"]["scaling_factor"], rel=1e-4)
     model = load_model(out)
+    assert model.guidance == "text"
     rng = np.random.default_rng(0)
     x = rng.standard_normal((1, 4, 16, 16)).astype(np.float32)
     depth = np.zeros((1, 1, 16, 16), np.float32)

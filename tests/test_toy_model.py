@@ -53,14 +53,12 @@ def test_named_colours_land_on_their_colour(model, mesh):
 
 
 # Known shortfall of the bundled model, kept as a strict expected failure so that the suite says
-# when a better model fixes it (then drop the marker). Measured at 20 steps, SIMS, share of seen
-# texels above mid-height nearer the first colour / below nearer the second: bunny red/blue
-# 0.68/0.92, yellow/purple 0.60/0.90; suzanne 0.48/0.97, 0.77/0.61. The lower colour is right;
-# the upper half takes it too.
-TWO_TONE_SHORTFALL = pytest.mark.xfail(strict=True, reason="toy model: the second colour spreads above mid-height")
-# Measured: 16/16 single views of "an object" are one saturated colour, but only blue/cyan/purple
-# (bunny) and blue/cyan (suzanne): the colour-free mode collapses onto a few hues.
-GATE_SHORTFALL = pytest.mark.xfail(strict=True, reason="toy model: colour-free views cover 2-3 colour classes")
+# when a better model fixes it (then drop the marker). Measured at 20 steps, SIMS, the model's
+# text guidance, share of seen texels above mid-height nearer the first colour / below nearer the
+# second: bunny red/blue 0.84/0.92, yellow/purple 0.97/0.71; suzanne 0.56/0.95, 0.71/0.72 (under
+# joint guidance 0.68/0.92, 0.60/0.90; 0.48/0.97, 0.77/0.61). The split is right way up, but one
+# colour spreads across mid-height.
+TWO_TONE_SHORTFALL = pytest.mark.xfail(strict=True, reason="toy model: one colour spreads across mid-height")
 
 
 @TWO_TONE_SHORTFALL
@@ -87,7 +85,6 @@ def test_model_gate_single_views_are_one_saturated_colour(model, mesh):
     assert sum(s.clean for s in samples) >= 15, f"single views of 'an object': {summary}"
 
 
-@GATE_SHORTFALL
 def test_model_gate_single_views_cover_four_colour_classes(model, mesh):
     samples, summary = _gate_samples(model, mesh)
     classes = {s.colour.name for s in samples if s.clean}

@@ -52,11 +52,13 @@ def front_camera(mesh, fov_deg: float | None = None):
 
 
 def single_view_samples(model, mesh, prompt: str, seeds: Sequence[int], *, steps: int = 50, camera=None,
-                        guidance: str = "joint", w_joint: float = 5.0, view_prompts: bool = True,
+                        guidance: str | None = None, w_joint: float = 5.0, view_prompts: bool = True,
                         batch: int = 8) -> list[ViewSample]:
     """Plain DDIM (eta 0, ``steps`` uniform levels over the whole schedule 999 -> 0) of one view
     per seed, each from ``default_rng(seed)``'s N(0, I), with the runtime's guided denoiser
-    (``model.make_denoiser(guidance, w_joint)``), the camera's SD2 depth and the view prompt;
+    (``model.make_denoiser(guidance, w_joint)``; guidance None: the model's own mode, else
+    ``joint``, as ``texture_mesh`` chooses for the object preset), the camera's SD2 depth and the
+    view prompt;
     the last x0 prediction is decoded. ``batch`` seeds share a denoiser call."""
     from .raycast import RayCaster
     from .schedule import alphas_cumprod, ddim_coefficients, ddim_schedule, ddim_step
@@ -71,7 +73,8 @@ def single_view_samples(model, mesh, prompt: str, seeds: Sequence[int], *, steps
     text = view_prompt(prompt, cam) if view_prompts else prompt
     abar = alphas_cumprod(model.scheduler_config)
     sched = ddim_schedule(abar, steps, 0, len(abar))
-    denoiser = model.make_denoiser(guidance=guidance, w_joint=w_joint)
+    mode = guidance or getattr(model, "guidance", None) or "joint"
+    denoiser = model.make_denoiser(guidance=mode, w_joint=w_joint)
     out: list[ViewSample] = []
     seeds = [int(s) for s in seeds]
     for start in range(0, len(seeds), batch):

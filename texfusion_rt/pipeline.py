@@ -256,7 +256,8 @@ def texture_mesh(
         cfg = dataclasses.replace(cfg, rounds=cfg.rounds.with_default_resolution(mdl.sample_size))
         g = cfg.guidance
         preset_g = guidance_for(cfg.rounds.preset)
-        mode = g.mode or preset_g["guidance"]
+        # guidance.mode None: the model's own mode (manifest sampling.guidance), else the preset's
+        mode = g.mode or mdl.guidance or preset_g["guidance"]
         denoiser = mdl.make_denoiser(guidance=mode, w_joint=g.w_joint, w_text=g.w_text,
                                      negative_prompt=g.negative_prompt, controlnet_scale=g.controlnet_scale)
         # SIMS's views carry depth at the resolution the model reads it (image resolution for a

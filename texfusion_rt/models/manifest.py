@@ -12,7 +12,10 @@ Scheduler keys the runtime reads (``num_train_timesteps``, ``beta_start``, ``bet
 
 Optional top-level keys: ``sample_size`` (int, the UNet's latent side h = w it was trained at, a
 positive multiple of 8: 64 for SD2, 16 for a toy model; folders written before the key existed
-get :data:`DEFAULT_SAMPLE_SIZE`).
+get :data:`DEFAULT_SAMPLE_SIZE`); ``sampling`` (object, the settings the model was made to be
+sampled with, used where the user's configuration leaves them open): ``sampling.guidance``, one
+of :data:`GUIDANCE_MODES`, replaces the preset's guidance mode (the paper's ``joint`` for objects)
+unless ``guidance.mode`` is set; other keys of ``sampling`` (a ``reason``, say) are kept as text.
 """
 
 from __future__ import annotations
@@ -32,6 +35,8 @@ FORMAT_VERSION = 1
 MANIFEST_NAME = "manifest.json"
 # latent side of a folder whose manifest has no "sample_size" (SD2's 64 x 64 latents)
 DEFAULT_SAMPLE_SIZE = 64
+# what ``sampling.guidance`` may name (texfusion_rt.guidance's modes without ControlNet's aliases)
+GUIDANCE_MODES = ("joint", "text", "joint+text")
 
 # backbone kind -> graph roles it must name, and where its depth goes
 BACKBONE_GRAPHS = {"sd2-depth": GRAPH_ROLES, "sd15-controlnet-depth": CONTROLNET_ROLES}
@@ -87,6 +92,7 @@ class Manifest:
     sha256: str
     raw: dict = field(repr=False)
     sample_size: int = DEFAULT_SAMPLE_SIZE
+    guidance: str | None = None
 
     def __getitem__(self, key: str) -> Any:  # dict-like access to the raw JSON
         return self.raw[key]
@@ -130,6 +136,19 @@ def _sample_size(raw: dict, mpath: Path) -> int:
         raise ModelError(f"{mpath}: 'sample_size' is {val!r}; expected a positive multiple of 8 "
                          "(the UNet's latent side, e.g. 64 for SD2)")
     return val
+
+
+def _sampling_guidance(raw: dict, mpath: Path) -> str | None:
+    """The optional ``sampling.guidance`` (None when absent)."""
+    if "sampling" not in raw:
+        return None
+    sampling = raw["sampling"]
+    if not isinstance(sampling, dict):
+        raise ModelError(f"{mpath}: 'sampling' should be an object, got {type(sampling).__name__}")
+    mode = sampling.get("guidance")
+    if mode is not None and mode not in GUIDANCE_MODES:
+        raise ModelError(f"{mpath}: 'sampling.guidance' is {mode!r}; expected one of {', '.join(GUIDANCE_MODES)}")
+    return mode
 
 
 def _scheduler(sched: dict, prediction: str, mpath: Path) -> dict:
@@ -213,6 +232,7 @@ def read_manifest(folder: str | Path, verify_checksums: bool = True) -> Manifest
         raise ModelError(f"{mpath}: depth.position {raw['depth']['position']!r}; a {backbone} model "
                          f"takes {DEPTH_POSITION[backbone]!r}")
     sample_size = _sample_size(raw, mpath)
+    guidance = _sampling_guidance(raw, mpath)
 
     files: dict[str, str] = {}
     for name, digest in raw["files"].items():
@@ -267,4 +287,5 @@ def read_manifest(folder: str | Path, verify_checksums: bool = True) -> Manifest
         sha256=hashlib.sha256(data_bytes).hexdigest(),
         raw=raw,
         sample_size=sample_size,
+        guidance=guidance,
     )

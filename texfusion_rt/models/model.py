@@ -54,7 +54,8 @@ class Model:
     (``"epsilon"``, ``"v_prediction"`` or ``"sample"``: what the UNet outputs; the denoiser always
     returns epsilon), ``latent_channels`` (4), ``vae_scale_factor`` (8), ``scaling_factor`` (e.g. 0.18215,
     from the manifest), ``sample_size`` (the UNet's latent side h = w it was trained at, from the
-    manifest; 64 for folders without the key), ``depth_scale`` (image pixels per latent pixel of
+    manifest; 64 for folders without the key), ``guidance`` (the guidance mode the manifest's
+    ``sampling.guidance`` asks for, None when it says nothing), ``depth_scale`` (image pixels per latent pixel of
     the depth map the denoiser reads), ``manifest_sha256``, ``provider`` (``"cpu"``/``"cuda"``), ``graphs``
     (role -> :class:`Graph`).
     """
@@ -70,6 +71,7 @@ class Model:
         self.vae_scale_factor = manifest.vae_scale_factor
         self.scaling_factor = manifest.scaling_factor
         self.sample_size = manifest.sample_size
+        self.guidance = manifest.guidance
         self.manifest_sha256 = manifest.sha256
         self.text_length = int(manifest.text["max_length"])
         self.hidden_size = int(manifest.text["hidden_size"])
