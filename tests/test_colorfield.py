@@ -10,8 +10,10 @@ import numpy as np
 import pytest
 
 from texfusion_rt import colorfield as cf
+from texfusion_rt import hashgrid, optim
 from texfusion_rt.cameras import fit_fov, object_cameras
-from texfusion_rt.colorfield import ColorFieldConfig, fit_color_field, hash_corners
+from texfusion_rt.colorfield import ColorFieldConfig, fit_color_field
+from texfusion_rt.hashgrid import hash_corners
 from texfusion_rt.errors import ConfigError, TexFusionError
 
 MESHES = Path(__file__).resolve().parents[1].parent / "shared" / "meshes"
@@ -130,7 +132,7 @@ def test_dense_levels_reproduce_a_linear_function_exactly():
         table[l * T + row.ravel(), 0] = (0.3 * x - 0.7 * y + 1.1 * z).ravel() / res
     pts = np.random.default_rng(4).uniform(-0.5, 0.5, (1000, 3))
     rows, w = hash_corners(pts, config)
-    feat = cf._encode(table, rows, w.astype(np.float64))
+    feat = hashgrid.encode(table, rows, w.astype(np.float64))
     u = np.clip(pts.astype(np.float32) + 0.5, 0, 1)
     expect = 0.3 * u[:, 0] - 0.7 * u[:, 1] + 1.1 * u[:, 2]
     assert np.allclose(feat[:, 0], expect, atol=1e-5) and np.allclose(feat[:, 1], expect, atol=1e-5)
@@ -288,6 +290,56 @@ def test_query_is_chunk_independent_and_bounded(bunny_views):
     assert field.query(np.zeros((0, 3))).shape == (0, 3)
 
 
+# ------------------------------------------------------------------ optimizers
+
+
+def _adam_reference(theta, grads, lr, betas, eps):
+    """Textbook Adam (Kingma and Ba 2015, Algorithm 1) in float64, one step per gradient."""
+    theta = np.asarray(theta, np.float64).copy()
+    m = np.zeros_like(theta)
+    v = np.zeros_like(theta)
+    for t, g in enumerate(grads, start=1):
+        m = betas[0] * m + (1 - betas[0]) * g
+        v = betas[1] * v + (1 - betas[1]) * g * g
+        theta -= lr * (m / (1 - betas[0] ** t)) / (np.sqrt(v / (1 - betas[1] ** t)) + eps)
+    return theta
+
+
+def test_adam_and_sparse_row_adam_take_textbook_adam_steps():
+    rng = np.random.default_rng(8)
+    start = rng.uniform(-1, 1, (6, 2)).astype(np.float32)
+    grads = [rng.standard_normal((6, 2)).astype(np.float32) for _ in range(5)]
+    kw = dict(lr=0.01, betas=(0.9, 0.99), eps=1e-15)
+    expect = _adam_reference(start, grads, **kw)
+    dense = start.copy()
+    opt = optim.Adam([dense], **kw)
+    for g in grads:
+        opt.step([g])
+    np.testing.assert_allclose(dense, expect, rtol=0, atol=1e-6)
+    # sparse: rows 0..3 get every step, rows 4 and 5 none, and keep value and moments
+    table = start.copy()
+    sparse = optim.SparseRowAdam(table, max_steps=len(grads), **kw)
+    for g in grads:
+        sparse.step(np.arange(4), g[:4])
+    np.testing.assert_allclose(table[:4], expect[:4], rtol=0, atol=1e-6)
+    assert table[4:].tobytes() == start[4:].tobytes()
+    assert not sparse.m[4:].any() and not sparse.v[4:].any()
+    assert sparse.steps.tolist() == [5, 5, 5, 5, 0, 0]
+
+
+def test_sparse_row_adam_corrects_each_row_by_its_own_step_count():
+    # a row's first step moves it by about lr whatever other rows did before (bias correction
+    # with t = 1 for that row, not the iteration count)
+    kw = dict(lr=0.01, betas=(0.9, 0.99), eps=1e-15)
+    table = np.zeros((2, 2), np.float32)
+    opt = optim.SparseRowAdam(table, max_steps=4, **kw)
+    for _ in range(3):
+        opt.step(np.array([0]), np.ones((1, 2), np.float32))
+    opt.step(np.array([1]), np.ones((1, 2), np.float32))
+    np.testing.assert_allclose(table[1], [-0.01, -0.01], rtol=1e-5)
+    assert opt.steps.tolist() == [3, 1]
+
+
 # ------------------------------------------------------------------ bad input
 
 
@@ -329,10 +381,11 @@ def test_bad_views_raise_project_errors():
         field.query(np.full((4, 3), np.inf))
 
 
-def test_module_imports_numpy_and_stdlib_only():
+@pytest.mark.parametrize("module", [cf, hashgrid, optim], ids=lambda m: m.__name__)
+def test_module_imports_numpy_and_stdlib_only(module):
     import sys
 
-    tree = ast.parse(Path(cf.__file__).read_text())
+    tree = ast.parse(Path(module.__file__).read_text())
     names = set()
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
@@ -340,5 +393,6 @@ def test_module_imports_numpy_and_stdlib_only():
         elif isinstance(node, ast.ImportFrom) and node.level == 0:
             names.add(node.module.split(".")[0])
         elif isinstance(node, ast.ImportFrom):
-            assert node.module == "errors", "only the project's errors module may be imported"
+            assert node.module in ("errors", "hashgrid", "optim"), \
+                "only the project's errors, hashgrid and optim modules may be imported"
     assert names - {"numpy"} <= set(sys.stdlib_module_names), names

@@ -3,7 +3,7 @@
 TexFusion decodes the per-view latents of its second SIMS round into RGB images
 ``{x_0,n}_{n=1..N}``, casts a ray per pixel to get its surface point ``xyz_n``, and fits a
 field ``rgb = f_phi(hash(xyz))``: a multiresolution hash encoding (instant-NGP, Mueller et al.
-2022) followed by a shallow MLP, with no view dependence, trained by Adam (lr 0.01, about 100
+2022, :mod:`texfusion_rt.hashgrid`) followed by a shallow MLP, with no view dependence, trained by Adam (lr 0.01, about 100
 iterations) on an L2 loss plus a perceptual term. The texture is then baked by querying the field
 at the surface point of every texel center. This module is that field, numpy only, float32, with a
 hand-written backward pass.
@@ -97,21 +97,23 @@ from typing import Callable, Literal, Sequence
 import numpy as np
 
 from .errors import ConfigError, TexFusionError
+from .hashgrid import encode, encode_backward, hash_corners, init_table
+from .optim import Adam, SparseRowAdam
 
 __all__ = ["ColorFieldConfig", "ColorField", "fit_color_field", "hash_corners"]
 
-_PRIMES = (np.uint32(1), np.uint32(2654435761), np.uint32(805459861))
 _SSIM_C1 = 0.01**2  # (K1 L)^2 with K1 = 0.01 and data range L = 1 (Wang et al. 2004)
 _SSIM_C2 = 0.03**2  # (K2 L)^2 with K2 = 0.03
 _ADAM_BETAS = (0.9, 0.99)  # instant-NGP's Adam settings
 _ADAM_EPS = 1e-15
-_TABLE_INIT = 1e-4  # table entries start uniform in [-1e-4, 1e-4] (instant-NGP)
-_ENCODE_BLOCK = 32768  # points per block in hash_corners
 
 
 @dataclass(frozen=True)
 class ColorFieldConfig:
     """Hash grid, MLP and optimizer settings of the colour field (see the module doc for defaults).
+
+    It is the :class:`~texfusion_rt.hashgrid.GridLevels` its encoding runs on (``levels``,
+    ``table_size``, ``resolutions()``).
 
     levels : L, number of resolution levels.
     features : F, feature entries per table row.
@@ -200,102 +202,6 @@ class ColorFieldConfig:
 
 
 # --------------------------------------------------------------------------------------------
-# Encoding: corner rows and trilinear weights (corner-major layout)
-# --------------------------------------------------------------------------------------------
-
-
-def hash_corners(points: np.ndarray, config: ColorFieldConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Table rows and trilinear weights of the 8 cell corners at every level (instant-NGP eq. 4).
-
-    points : (n, 3) float, normalized mesh frame; coordinates outside [-0.5, 0.5] are clamped.
-    Returns, corner-major and point-contiguous,
-
-    - ``rows`` (8, L, n) int32: global row ``l * T + local`` into the stacked (L * T, F) table;
-      corner ``c`` sits at offset ``(c & 1, (c >> 1) & 1, (c >> 2) & 1)`` in (x, y, z) from the
-      cell's lowest vertex;
-    - ``weights`` (8, L, n) float32: the trilinear weight ``prod_axis (f if bit else 1 - f)`` of
-      each corner, ``f`` the point's position inside its cell; they sum to 1 over the corners.
-
-    Level ``l`` scales ``xyz + 0.5`` by ``N_l``. A dense level indexes vertex ``(x, y, z)`` as
-    ``x + y (N_l + 1) + z (N_l + 1)^2``; a hashed one as ``(x * 1 XOR y * 2654435761 XOR
-    z * 805459861) mod T`` with uint32 products wrapping modulo 2^32, as in instant-NGP.
-    """
-    pts = np.asarray(points)
-    n, L = pts.shape[0], config.levels
-    rows = np.empty((8, L, n), np.uint32)
-    weights = np.empty((8, L, n), np.float32)
-    # blocks of points keep every temporary in cache (one pass over all points at once runs
-    # about 4x slower, mostly page faults on fresh temporaries)
-    for s in range(0, n, _ENCODE_BLOCK):
-        e = min(n, s + _ENCODE_BLOCK)
-        _hash_block(pts[s:e], config, rows[:, :, s:e], weights[:, :, s:e])
-    return rows.view(np.int32), weights
-
-
-def _hash_block(pts: np.ndarray, config: ColorFieldConfig, rows: np.ndarray, weights: np.ndarray) -> None:
-    """:func:`hash_corners` of pts (b, 3) into rows (8, L, b) uint32 and weights (8, L, b) views."""
-    T = config.table_size
-    u = np.clip(pts.astype(np.float32).T + np.float32(0.5), 0.0, 1.0)  # (3, b), rows contiguous
-    u = np.ascontiguousarray(u)
-    tmask = np.uint32(T - 1)
-    for l, res in enumerate(config.resolutions().tolist()):
-        pos = u * np.float32(res)
-        cell = np.minimum(np.floor(pos), np.float32(res - 1))
-        f = pos - cell
-        g = 1.0 - f
-        c0 = cell.astype(np.uint32)  # (3, b)
-        c1 = c0 + np.uint32(1)
-        if (res + 1) ** 3 <= T:  # dense level: one row per grid vertex
-            mult = (np.uint32(1), np.uint32(res + 1), np.uint32((res + 1) ** 2))
-            op = np.add
-        else:
-            mult = _PRIMES
-            op = np.bitwise_xor
-        # per axis, the two corner coordinates times their multiplier, reduced mod T (T is a
-        # power of 2, so masking each term before XOR equals masking the result; dense terms
-        # never reach T); the row offset l * T lies above the mask bits and is added once
-        base = np.uint32(l * T)
-        ax = [(c[0] * mult[0]) & tmask for c in (c0, c1)]
-        ay = [(c[1] * mult[1]) & tmask for c in (c0, c1)]
-        az = [((c[2] * mult[2]) & tmask) + base for c in (c0, c1)]
-        axy = [op(ax[k & 1], ay[k >> 1]) for k in range(4)]
-        wxy = [(f if k & 1 else g)[0] * (f if k & 2 else g)[1] for k in range(4)]
-        wz = (g[2], f[2])
-        for k in range(8):
-            op(axy[k & 3], az[k >> 2], out=rows[k, l])
-            np.multiply(wxy[k & 3], wz[k >> 2], out=weights[k, l])
-
-
-def _row_view(a: np.ndarray) -> np.ndarray | None:
-    """(M, F) contiguous -> (M,) view with one item per row of 4, 8 or 16 bytes; None otherwise."""
-    item = {4: np.int32, 8: np.int64, 16: np.complex128}.get(a.shape[1] * a.itemsize)
-    if item is None or not a.flags.c_contiguous:
-        return None
-    return a.view(item).reshape(-1)
-
-
-def _gather(table: np.ndarray, rows: np.ndarray) -> np.ndarray:
-    """``table[rows]``: (M, F) float, rows (...) integer -> (..., F).
-
-    Rows of 4, 8 or 16 bytes move as one int32 / int64 / complex128 item, which numpy gathers
-    several times faster than ``table[rows]`` or ``take(axis=0)``.
-    """
-    flat = _row_view(table)
-    if flat is None:
-        return np.take(table, rows, axis=0)
-    return np.take(flat, rows).view(table.dtype).reshape(*rows.shape, table.shape[1])
-
-
-def _scatter(table: np.ndarray, rows: np.ndarray, values: np.ndarray) -> None:
-    """``table[rows] = values`` for unique rows (u,), values (u, F), as :func:`_gather` moves them."""
-    flat = _row_view(table)
-    if flat is None:
-        table[rows] = values
-    else:
-        flat[rows] = np.ascontiguousarray(values, table.dtype).view(flat.dtype).reshape(-1)
-
-
-# --------------------------------------------------------------------------------------------
 # Parameters, forward and backward
 # --------------------------------------------------------------------------------------------
 
@@ -311,10 +217,7 @@ class _Params:
 
 def _init_params(config: ColorFieldConfig, rng: np.random.Generator) -> _Params:
     L, F = config.levels, config.features
-    # uniform in [-1e-4, 1e-4), drawn in float32 (half the time of float64 for 4 M values)
-    table = rng.random((L * config.table_size, F), dtype=np.float32)
-    table *= np.float32(2 * _TABLE_INIT)
-    table -= np.float32(_TABLE_INIT)
+    table = init_table(L * config.table_size, F, rng)
     dims = [L * F] + [config.hidden] * config.layers + [3]
     weights, biases = [], []
     for i in range(len(dims) - 1):
@@ -327,25 +230,6 @@ def _init_params(config: ColorFieldConfig, rng: np.random.Generator) -> _Params:
         biases.append(np.zeros(dims[i + 1], np.float32))
     return _Params(table, weights, biases)
 
-
-def _encode(table: np.ndarray, rows: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """y = concat_l sum_c w_c theta[row_c]: rows, w (8, L, n) -> (n, L * F), level-major features."""
-    _, L, n = rows.shape
-    F = table.shape[1]
-    vals = _gather(table, rows)  # (8, L, n, F)
-    if F == 2 and vals.dtype in (np.float32, np.float64):
-        # the two features as one complex number: real * complex scales both in one pass,
-        # about twice as fast as broadcasting over a trailing axis of 2 (and bit-identical)
-        vals = vals.view(np.complex64 if vals.dtype == np.float32 else np.complex128)[..., 0]
-        acc = w[0] * vals[0]
-        for c in range(1, 8):
-            acc += w[c] * vals[c]
-        acc = acc.view(table.dtype).reshape(L, n, F)
-    else:
-        acc = w[0][..., None] * vals[0]
-        for c in range(1, 8):
-            acc += w[c][..., None] * vals[c]
-    return acc.transpose(1, 0, 2).reshape(n, L * F)
 
 
 # OpenBLAS runs a GEMM on the calling thread when m * n * k <= 65536 * 4, and on all cores
@@ -515,9 +399,8 @@ def _loss_and_grads(params: _Params, batch: _Batch, config: ColorFieldConfig):
     rows ``touched`` (u,) int64, ascending, where it is ``g_rows`` (u, F).
     """
     dt = params.table.dtype
-    k = batch.rows.shape[2]
     w = batch.w.astype(dt, copy=False)
-    feat = _encode(params.table, batch.rows, w)
+    feat = encode(params.table, batch.rows, w)
     rgb, acts = _mlp_forward(params, feat)
     diff = rgb - batch.target.astype(dt, copy=False)
     l2 = float(np.mean(diff * diff))
@@ -536,24 +419,8 @@ def _loss_and_grads(params: _Params, batch: _Batch, config: ColorFieldConfig):
         d_rgb += dt.type(config.perceptual_weight) * g_img.reshape(-1, 3)[batch.slot]
     loss = l2 + config.perceptual_weight * struct
     d_feat, dWs, dbs = _mlp_backward(params, acts, rgb, d_rgb)
-    # encoding backward: d theta[row_c] += w_c * dy_l, scatter-added with bincount. The rows
-    # this batch reaches (a scan of L*T booleans) are numbered 0..u-1 first, so bincount adds
-    # into a small, cache-resident output (1.7x faster than into all L*T rows, same sums);
-    # it works in intp / float64, so both are converted once here
-    L, F = config.levels, params.table.shape[1]
-    d_feat = d_feat.reshape(k, L, F).transpose(1, 0, 2)[None]  # (1, L, k, F)
-    flat_rows = batch.rows.reshape(-1).astype(np.intp)
-    reached = np.zeros(params.table.shape[0], np.bool_)
-    reached[flat_rows] = True
-    cand = np.flatnonzero(reached)
-    local = np.empty(params.table.shape[0], np.intp)
-    local[cand] = np.arange(cand.size)
-    inv = local[flat_rows]
-    g_rows = np.stack([np.bincount(inv, weights=np.multiply(w, d_feat[..., f], dtype=np.float64).reshape(-1),
-                                   minlength=cand.size) for f in range(F)], axis=1)
-    # rows with an exactly zero gradient take no Adam step
-    keep = np.any(g_rows != 0, axis=1)
-    touched, g_rows = cand[keep], g_rows[keep].astype(dt)
+    # encoding backward; rows with an exactly zero gradient are left out (they take no Adam step)
+    touched, g_rows = encode_backward(params.table, batch.rows, w, d_feat)
     return loss, l2, struct, (touched, g_rows), dWs, dbs
 
 
@@ -599,7 +466,7 @@ class ColorField:
             if not np.isfinite(p).all():
                 raise TexFusionError(f"colour field query: points {start}..{start + len(p) - 1} contain NaN or inf")
             rows, w = hash_corners(p, self.config)
-            feat = _encode(self.table, rows, w)
+            feat = encode(self.table, rows, w)
             out[start:start + step] = _mlp_forward(params, feat)[0]
         return out
 
@@ -702,7 +569,7 @@ def fit_color_field(
     rng: np.random.Generator,
     callback: Callable[[int, float], None] | None = None,
 ) -> ColorField:
-    """Distil per-view images into a colour field (paper 4.2.2; Adam, L2 + D-SSIM, module doc).
+    """Distil per-view images into a colour field (paper 4.2.2; Adam, L2 + structure term, module doc).
 
     xyz : per view (h, w, 3) float32, surface point of each pixel in the normalized mesh frame.
     rgb : per view (h, w, 3) float32 in [0, 1], the decoded view ``x_0,n``.
@@ -712,59 +579,25 @@ def fit_color_field(
 
     Views may differ in size. Same inputs, config and rng state -> identical parameters.
 
-    Adam (Kingma and Ba 2015; notation: code name -> symbol): ``g`` -> g_t, ``m_t``, ``v_t`` ->
-    first and second moments m, v, ``b1, b2`` -> beta_1, beta_2 = 0.9, 0.99, ``corr1[t]`` ->
-    alpha / (1 - beta_1^t), ``corr2[t]`` -> 1 / sqrt(1 - beta_2^t), ``_ADAM_EPS`` -> epsilon;
-    the step is ``alpha m_hat / (sqrt(v_hat) + epsilon)``. For the table, ``t`` counts the steps
-    of each row, and rows with a zero gradient take none (sparse Adam, instant-NGP section 4).
+    Each iteration samples a batch, computes the loss and its gradients, and takes one Adam
+    step (:mod:`texfusion_rt.optim`; beta_1, beta_2 = 0.9, 0.99, epsilon = 1e-15 as in
+    instant-NGP): sparse on the table rows with a non-zero gradient, each row counting its own
+    steps (instant-NGP section 4), dense on the MLP.
     """
     _check_views(xyz, rgb, mask)
     views = _Views(xyz, rgb, mask, config)
     params = _init_params(config, rng)
-    b1, b2 = _ADAM_BETAS
-    F = config.features
-    # Adam moments of the table rows, and a per-row step count for the bias corrections,
-    # looked up per step count t: lr / (1 - b1^t) and 1 / sqrt(1 - b2^t)
-    m_t = np.zeros_like(params.table)
-    v_t = np.zeros_like(params.table)
-    steps = np.zeros(params.table.shape[0], np.int32)
-    t_all = np.arange(config.iterations + 1, dtype=np.float64)
-    with np.errstate(divide="ignore"):
-        corr1 = (config.lr / (1 - b1 ** t_all)).astype(np.float32)
-        corr2 = (1 / np.sqrt(1 - b2 ** t_all)).astype(np.float32)
-    dense = params.weights + params.biases
-    m_d = [np.zeros_like(p) for p in dense]
-    v_d = [np.zeros_like(p) for p in dense]
+    # sparse Adam on the table rows with a non-zero gradient (instant-NGP section 4), dense on the MLP
+    table_opt = SparseRowAdam(params.table, lr=config.lr, betas=_ADAM_BETAS, eps=_ADAM_EPS,
+                              max_steps=config.iterations)
+    mlp_opt = Adam(params.weights + params.biases, lr=config.lr, betas=_ADAM_BETAS, eps=_ADAM_EPS)
     hist = np.zeros((config.iterations, 3))
     for it in range(config.iterations):
         batch = views.sample(config, rng)
         loss, l2, struct, (touched, g), dWs, dbs = _loss_and_grads(params, batch, config)
         hist[it] = loss, l2, struct
-        # sparse Adam on the table rows with a non-zero gradient (instant-NGP section 4)
-        t = steps[touched] + 1
-        steps[touched] = t
-        # rows flattened to (u * F,): every operation below runs on contiguous vectors
-        gf = g.reshape(-1)
-        m = _gather(m_t, touched).reshape(-1)
-        v = _gather(v_t, touched).reshape(-1)
-        m *= np.float32(b1)
-        m += np.float32(1 - b1) * gf
-        v *= np.float32(b2)
-        v += np.float32(1 - b2) * (gf * gf)
-        _scatter(m_t, touched, m.reshape(-1, F))
-        _scatter(v_t, touched, v.reshape(-1, F))
-        step = np.repeat(corr1[t], F) * m / (np.sqrt(v) * np.repeat(corr2[t], F) + np.float32(_ADAM_EPS))
-        _scatter(params.table, touched, (_gather(params.table, touched).reshape(-1) - step).reshape(-1, F))
-        # dense Adam on the MLP
-        bc1 = 1 - b1 ** (it + 1)
-        bc2 = 1 - b2 ** (it + 1)
-        for p, gp, mp, vp in zip(dense, dWs + dbs, m_d, v_d):
-            gp = gp.astype(np.float32, copy=False)
-            mp *= np.float32(b1)
-            mp += np.float32(1 - b1) * gp
-            vp *= np.float32(b2)
-            vp += np.float32(1 - b2) * gp * gp
-            p -= np.float32(config.lr / bc1) * mp / (np.sqrt(vp / np.float32(bc2)) + np.float32(_ADAM_EPS))
+        table_opt.step(touched, g)
+        mlp_opt.step(dWs + dbs)
         if callback is not None:
             callback(it, loss)
     return ColorField(
