@@ -15,12 +15,22 @@ field against the known colour at held-out surface points (rays through the pixe
 same cameras, so every held-out point is seen by a camera). Wall-clock and CPU times are both
 printed: on a machine shared with other work, CPU time is the steadier figure.
 
-Usage: ``python bench/bench_colorfield.py [--repeats 3] [--size 512] [--set key=value ...]``.
+With ``--ablations`` it then re-measures the figures behind the defaults of
+:mod:`texfusion_rt.colorfield` (its module doc gives the reasons, this script the numbers): the
+held-out PSNR of one fit (seed 0) of each alternative configuration on the same views, the cost
+per element of the table gathers and ``bincount`` scatter-adds, the thin MLP products as one
+(possibly threaded) BLAS call against the single-threaded row blocks the field uses, and 1 - SSIM
+of a smooth 8x8 patch under pixel noise. Each line shows the figure as last quoted (9 views at
+512x512, 100 iterations, a 2-core machine) beside the one measured now.
+
+Usage: ``python bench/bench_colorfield.py [--repeats 3] [--size 512] [--query 1024] [--ablations]
+[--set key=value ...]``.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import statistics
 import sys
@@ -34,11 +44,32 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from texfusion_rt.cameras import fit_fov, object_cameras  # noqa: E402
+from texfusion_rt import colorfield  # noqa: E402  (private helpers, measured as the field runs them)
 from texfusion_rt.colorfield import ColorFieldConfig, fit_color_field  # noqa: E402
+from texfusion_rt.hashgrid import gather_rows  # noqa: E402
 from texfusion_rt.raycast import RayCaster  # noqa: E402
 
 MESH = ROOT.parent / "shared" / "meshes" / "bunny.ply"
 TARGET_S = 10.0
+
+# alternative configurations against the default, with the known-colour PSNR (dB) last quoted for
+# each at 9 views of 512x512 and 100 iterations
+ABLATIONS = (
+    ("default: gradient term, weight 1", {}, 41.7),
+    ("structure=ssim, 8x8 windows, weight 0.2", dict(structure="ssim", patch=8, ssim_window=8,
+                                                     perceptual_weight=0.2), 34.2),
+    ("L2 only (perceptual_weight=0, uniform pixels)", dict(perceptual_weight=0.0), 44.7),
+    ("log2_table=19 (twice the rows)", dict(log2_table=19), 40.7),
+    ("layers=2", dict(layers=2), 39.7),
+    ("hidden=32", dict(hidden=32), 38.9),
+    ("batch=16384, 4x4 patches", dict(batch=16384), 43.9),
+    ("batch=16384, 8x8 patches", dict(batch=16384, patch=8), 39.0),
+    ("batch=16384, 32x32 patches", dict(batch=16384, patch=32), 29.0),
+    ("batch=16384, uniform pixels (L2 only)", dict(batch=16384, perceptual_weight=0.0), 45.0),
+)
+QUOTED_NS_PER_ELEMENT = (10, 20)  # numpy gathers and bincount, one core
+QUOTED_BLAS_SLOWDOWN = (5, 20)  # one threaded OpenBLAS call against single-threaded row blocks
+QUOTED_SSIM_NOISE = 0.02  # 1 - SSIM of a smooth 8x8 patch at noise sigma 0.005
 
 
 def known_colour(p: np.ndarray) -> np.ndarray:
@@ -79,11 +110,66 @@ def parse_set(items):
     return out
 
 
+def psnr_of(field, held: np.ndarray) -> float:
+    err = field.query(held) - known_colour(held)
+    return 10 * np.log10(1.0 / float(np.mean(err.astype(np.float64) ** 2)))
+
+
+def _best_of(fn, repeats: int = 5) -> float:
+    best = math.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def ablations(xyz, rgb, mask, held, base: ColorFieldConfig) -> None:
+    """Print the figures behind the colour field's defaults, re-measured (module doc)."""
+    print("ablations: held-out PSNR of one fit (seed 0) per configuration; quoted -> measured")
+    for name, over, quoted in ABLATIONS:
+        config = replace(base, **over)
+        t0 = time.perf_counter()
+        field = fit_color_field(xyz, rgb, mask, config, np.random.default_rng(0))
+        dt = time.perf_counter() - t0
+        print(f"  {name:48s} {quoted:5.1f} -> {psnr_of(field, held):5.1f} dB  (fit {dt:.1f} s)")
+
+    rng = np.random.default_rng(0)
+    table = rng.random((base.levels * base.table_size, base.features), dtype=np.float32)
+    n = 8 * base.levels * base.batch  # the corner rows of one batch
+    rows = rng.integers(0, table.shape[0], n).astype(np.int32)
+    weights = rng.random(n)
+    t_gather = _best_of(lambda: gather_rows(table, rows))
+    t_bincount = _best_of(lambda: np.bincount(rows, weights=weights, minlength=table.shape[0]))
+    lo, hi = QUOTED_NS_PER_ELEMENT
+    print(f"  ns per element, {n} elements: gather {1e9 * t_gather / n:.1f}, bincount "
+          f"{1e9 * t_bincount / n:.1f} (quoted {lo}-{hi})")
+
+    m, k, h = base.batch, base.levels * base.features, base.hidden
+    x = rng.random((m, k), dtype=np.float32)
+    w = rng.random((k, h), dtype=np.float32)
+    dz = rng.random((m, h), dtype=np.float32)
+    one = _best_of(lambda: (x @ w, x.T @ dz))
+    blocked = _best_of(lambda: (colorfield._matmul(x, w), colorfield._matmul_tn(x, dz)))
+    lo, hi = QUOTED_BLAS_SLOWDOWN
+    print(f"  MLP products ({m}x{k} @ {k}x{h} and its weight gradient): one BLAS call {1e3 * one:.2f} ms, "
+          f"row blocks {1e3 * blocked:.2f} ms, ratio {one / blocked:.1f}x (quoted {lo}-{hi}x on a loaded "
+          f"2-core machine; about 1x where BLAS has the cores to itself)")
+
+    ramp = np.linspace(0.0, 0.02, 8)
+    patch = (0.5 + ramp[:, None] + ramp[None, :])[None, :, :, None].repeat(3, axis=3)
+    noisy = patch + 0.005 * rng.standard_normal(patch.shape)
+    d_ssim, _ = colorfield._ssim_loss(noisy, patch, np.ones(patch.shape[:3], bool), 8)
+    print(f"  1 - SSIM of a smooth 8x8 patch (0.04 contrast) at noise sigma 0.005: {d_ssim:.3f} "
+          f"(quoted {QUOTED_SSIM_NOISE})")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--size", type=int, default=512, help="view side in pixels")
     ap.add_argument("--query", type=int, default=1024, help="bake side: query N^2 points")
+    ap.add_argument("--ablations", action="store_true", help="re-measure the figures behind the defaults")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="ColorFieldConfig overrides")
     args = ap.parse_args()
     config = replace(ColorFieldConfig(), **parse_set(args.set))
@@ -120,8 +206,7 @@ def main() -> None:
         w1, c1 = time.perf_counter(), time.process_time()
         field.query(qpts)
         w2, c2 = time.perf_counter(), time.process_time()
-        err = field.query(held) - known_colour(held)
-        psnr = 10 * np.log10(1.0 / float(np.mean(err.astype(np.float64) ** 2)))
+        psnr = psnr_of(field, held)
         fit_w.append(w1 - w0)
         fit_c.append(c1 - c0)
         q_w.append(w2 - w1)
@@ -135,6 +220,8 @@ def main() -> None:
           f"(cpu {med(q_c):.2f}); total {total:.2f} s (cpu {med(fit_c) + med(q_c):.2f}) vs target "
           f"{TARGET_S:.0f} s: ratio {total / TARGET_S:.2f}")
     print(f"median held-out PSNR {med(psnrs):.2f} dB (min {min(psnrs):.2f}; target >= 30)")
+    if args.ablations:
+        ablations(xyz, rgb, mask, held, config)
     print(f"machine load average {os.getloadavg()[0]:.2f} at end")
 
 

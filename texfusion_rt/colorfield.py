@@ -3,24 +3,23 @@
 TexFusion decodes the per-view latents of its second SIMS round into RGB images
 ``{x_0,n}_{n=1..N}``, casts a ray per pixel to get its surface point ``xyz_n``, and fits a
 field ``rgb = f_phi(hash(xyz))``: a multiresolution hash encoding (instant-NGP, Mueller et al.
-2022, :mod:`texfusion_rt.hashgrid`) followed by a shallow MLP, with no view dependence, trained by Adam (lr 0.01, about 100
-iterations) on an L2 loss plus a perceptual term. The texture is then baked by querying the field
-at the surface point of every texel center. This module is that field, numpy only, float32, with a
-hand-written backward pass.
+2022, :mod:`texfusion_rt.hashgrid`) followed by a shallow MLP, with no view dependence, trained
+by Adam (lr 0.01, about 100 iterations, :mod:`texfusion_rt.optim`) on an L2 loss plus a
+perceptual term. The texture is then baked by querying the field at the surface point of every
+texel center. This module is that field, numpy only, float32, with a hand-written backward pass.
+:func:`fit_color_field` reads as its loop: sample a batch -> loss and gradients -> Adam step.
+
+Figures behind the choices below are re-measured by ``python bench/bench_colorfield.py
+--ablations`` (known-colour PSNR of each alternative, gather / bincount cost per element,
+threaded against single-threaded BLAS, SSIM's sensitivity to noise).
 
 Model (notation: code name -> paper / instant-NGP symbol)
 ---------------------------------------------------------
 ``xyz``      -> xyz, a surface point in the normalized mesh frame (inside [-0.5, 0.5]^3)
-``res[l]``   -> N_l = floor(N_min * b^l), ``b = exp((ln N_max - ln N_min) / (L - 1))``
 ``table``    -> theta, the L hash tables of T feature vectors of F entries each
-``feat``     -> y = concat_l trilinear_l(theta_l, xyz), the encoding, (L * F) values
+``feat``     -> y = hash(xyz), the encoding, (L * F) values (:func:`~texfusion_rt.hashgrid.encode`)
 ``W, b``     -> the MLP weights of f_phi; ReLU hidden layers, sigmoid output
 ``rgb``      -> f_phi(hash(xyz)) in [0, 1]
-
-Level ``l`` scales ``u = xyz + 0.5`` (clipped to [0, 1]^3) by ``N_l``; the 8 corners of the
-containing cell index the table densely (``x + y (N_l+1) + z (N_l+1)^2``) when ``(N_l + 1)^3 <= T``,
-else through the spatial hash ``(x * 1 XOR y * 2654435761 XOR z * 805459861) mod T`` of
-instant-NGP (eq. 4 there); the cell's feature is the trilinear blend of the corners' vectors.
 
 Loss (the paper: L2 + VGG perceptual, between f_phi and the views)
 -------------------------------------------------------------------
@@ -41,21 +40,19 @@ themselves (each training pixel keeps its place in its view, so neighbours are k
 
 Why not VGG: no pretrained VGG weights can be fetched on our machines, a feature network and
 its backward through onnxruntime would cost more than the whole 10 s budget on 2 CPU cores, and
-this module stays numpy-only. Why the gradient term by default: measured on the known-colour
-benchmark (9 views of the bunny at 512x512, 100 iterations), SSIM on 8x8 windows costs PSNR --
-it is very sensitive to pixel-level noise in low-contrast windows (1 - SSIM = 0.02 at noise
-sigma 0.005 on a smooth patch), and the few Adam steps that each fine hash row receives leave
-exactly such noise -- while the gradient term does not: at the default batch, 34.2 dB with
-SSIM (8x8 windows, weight 0.2) against 41.7 dB with the gradient term (weight 1) and 44.7 dB
-with L2 alone on a colour that no view contradicts (where a structure term can only cost).
+this module stays numpy-only. Why the gradient term by default: on the known-colour benchmark
+(9 views of the bunny at 512x512, 100 iterations), SSIM on 8x8 windows costs PSNR -- it is very
+sensitive to pixel-level noise in low-contrast windows, and the few Adam steps that each fine
+hash row receives leave exactly such noise -- while the gradient term does not, and costs little
+against L2 alone on a colour that no view contradicts (where a structure term can only cost).
 
 Training batches
 ----------------
 Each iteration draws ``batch // patch^2`` patches of ``patch x patch`` pixels around random
 foreground pixels (about ``batch`` pixel slots, of which only foreground ones reach the field)
 and takes one Adam step. Patches must be small: with few large patches a batch covers a few
-spots of the object and the fit chases them (measured at batch 16384: 32x32 patches, 29 dB;
-8x8, 39 dB; 4x4, 44 dB; uniformly drawn pixels, 45 dB). Scatter-adds into the tables use ``np.bincount``.
+spots of the object and the fit chases them (PSNR falls as the patch grows; uniformly drawn
+pixels are best for L2 alone). Scatter-adds into the tables use ``np.bincount``.
 Hash-table rows whose gradient is exactly zero skip their Adam step (instant-NGP, section 4),
 and each row's bias correction counts its own steps.
 
@@ -65,26 +62,26 @@ default fit of ~1 M pixels draws 0.8 M) storing them would cost more than hashin
 
 Default configuration and why (fit of 9 views at 512x512, ~1 M foreground pixels, 2 CPU cores)
 ------------------------------------------------------------------------------------------------
-numpy's gathers and ``bincount`` run on one core at about 10-20 ns per element, and one
-iteration touches about ``12 * batch * levels * 8`` elements; the defaults keep 100 iterations
-plus a 1024^2 bake inside the 10 s budget of ``bench/bench_colorfield.py``:
+numpy's gathers and ``bincount`` run on one core, and one iteration touches about
+``12 * batch * levels * 8`` elements; the defaults keep 100 iterations plus a 1024^2 bake inside
+the 10 s budget of ``bench/bench_colorfield.py``:
 
 - ``levels=8, features=2``: instant-NGP's per-level width with half its 16 levels (each level is
   a linear cost); the levels are spaced by b = 1.64 between N_min and N_max.
 - ``base_resolution=16, finest_resolution=512``: 512 cells across the unit cube is about the
   pixel footprint of a 512x512 view of the whole object; a finer level would memorize pixels.
 - ``log2_table=18``: levels up to N_l = 63 are dense, finer ones hash; every iteration scans the
-  L * T rows once, and doubling T gave no PSNR gain at 100 iterations (40.7 against 41.7 dB).
+  L * T rows once, and doubling T gives no PSNR gain at 100 iterations.
 - ``batch=8192`` pixel slots per iteration: 100 iterations draw about 0.8 M pixels, close to one
-  pass over the views; 16384 gains about 2 dB on the known colour (43.9 against 41.7 dB) for
-  twice the iteration time, which the 10 s budget does not leave.
+  pass over the views; doubling it gains a little PSNR on the known colour for twice the
+  iteration time, which the 10 s budget does not leave.
 - ``patch=4`` (``ssim_window=8`` applies to ``structure="ssim"`` only, which needs ``patch`` to
   be a multiple of it), ``perceptual_weight=1.0`` for the gradient term.
 - ``hidden=64, layers=1``: one hidden layer of 64 ReLU units as in instant-NGP's small MLPs
-  (known colour after 100 steps: 41.7 dB; two layers 39.7 dB, 32 units 38.9 dB).
+  (two layers, or 32 units, fit the known colour worse after 100 steps).
 
 BLAS: the MLP products are thin; they run in row blocks small enough for OpenBLAS to keep them on
-the calling thread (see ``_GEMM_BLOCK``), because its threaded path was 5-20x slower on a
+the calling thread (see ``_GEMM_BLOCK``), because its threaded path is several times slower on a
 2-core machine shared with other work.
 """
 
@@ -233,9 +230,10 @@ def _init_params(config: ColorFieldConfig, rng: np.random.Generator) -> _Params:
 
 
 # OpenBLAS runs a GEMM on the calling thread when m * n * k <= 65536 * 4, and on all cores
-# above that; on a 2-core machine shared with other work its threaded path was measured 5-20x
-# slower than one thread for these thin products. Splitting them into blocks under that size
-# keeps every BLAS call single-threaded (and costs nothing measurable elsewhere).
+# above that; on a 2-core machine shared with other work its threaded path is several times
+# slower than one thread for these thin products (``bench/bench_colorfield.py --ablations``
+# measures both). Splitting them into blocks under that size keeps every BLAS call
+# single-threaded (and costs nothing measurable elsewhere).
 _GEMM_BLOCK = 65536 * 4
 
 
