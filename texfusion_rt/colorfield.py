@@ -71,14 +71,14 @@ the 10 s budget of ``bench/bench_colorfield.py``:
 - ``base_resolution=16, finest_resolution=512``: 512 cells across the unit cube is about the
   pixel footprint of a 512x512 view of the whole object; a finer level would memorize pixels.
 - ``log2_table=18``: levels up to N_l = 63 are dense, finer ones hash; every iteration scans the
-  L * T rows once, and doubling T gives no PSNR gain at 100 iterations.
+  L * T rows once, so doubling T doubles that scan (the bench measures what it gains).
 - ``batch=8192`` pixel slots per iteration: 100 iterations draw about 0.8 M pixels, close to one
   pass over the views; doubling it gains a little PSNR on the known colour for twice the
   iteration time, which the 10 s budget does not leave.
 - ``patch=4`` (``ssim_window=8`` applies to ``structure="ssim"`` only, which needs ``patch`` to
   be a multiple of it), ``perceptual_weight=1.0`` for the gradient term.
 - ``hidden=64, layers=1``: one hidden layer of 64 ReLU units as in instant-NGP's small MLPs
-  (two layers, or 32 units, fit the known colour worse after 100 steps).
+  (the bench compares 32 units and a second layer on the known colour).
 
 BLAS: the MLP products are thin; they run in row blocks small enough for OpenBLAS to keep them on
 the calling thread (see ``_GEMM_BLOCK``), because its threaded path is several times slower on a
