@@ -1,5 +1,5 @@
-"""Cameras, geometry buffers (Embree vs the numpy reference), Jacobian, depth, texture size,
-render / inverse-render properties."""
+"""Cameras, geometry buffers (Embree vs the numpy reference), Jacobian, depth, texture size.
+Render / inverse-render properties are in test_projection.py."""
 
 from __future__ import annotations
 
@@ -14,13 +14,6 @@ from texfusion_rt.cameras import (
     orbit_camera,
     sphere_fov,
     view_label,
-)
-from texfusion_rt.projection import (
-    inverse_render_max,
-    inverse_render_sum_count,
-    render,
-    scatter_max,
-    scatter_mean,
 )
 from texfusion_rt.raycast import RayCaster
 from texfusion_rt.texsize import round_layout
@@ -210,7 +203,7 @@ def test_depth_of_a_plane_is_exact_without_supersampling():
     assert np.allclose(buf.depth, 1.0)
 
 
-# ---------------------------------------------------------------- render / inverse render
+# ---------------------------------------------------------------- buffers of the object preset
 
 
 @pytest.fixture(scope="module")
@@ -219,43 +212,6 @@ def bunny_buffers(prepared):
     layout = round_layout(m)
     rc = RayCaster.from_mesh(m)
     return [rc.buffers(c, layout.tex_shape1, 64) for c in object_cameras(layout.fov1_deg)]
-
-
-def test_gather_after_scatter_keeps_constant_texture(bunny_buffers):
-    buf = bunny_buffers[1]
-    H, W = buf.tex_shape
-    tex = np.full((H, W, 4), 0.37, np.float32)
-    img = render(tex, buf)
-    texels, mean, count = scatter_mean(buf, img)
-    out = tex.reshape(-1, 4).copy()
-    out[texels] = mean
-    assert np.array_equal(out.reshape(H, W, 4), tex)
-    assert count.sum() == buf.n_hit
-    s, c = inverse_render_sum_count(buf, img)
-    assert c.sum() == buf.n_hit == int(buf.hit.sum())
-    assert np.allclose(s[c > 0] / c[c > 0, None], 0.37)
-
-
-def test_scatter_of_a_render_returns_the_texels(bunny_buffers):
-    rng = np.random.default_rng(0)
-    for buf in bunny_buffers:
-        H, W = buf.tex_shape
-        tex = rng.standard_normal((H, W, 4)).astype(np.float32)
-        bg = rng.standard_normal((buf.height, buf.width, 4)).astype(np.float32)
-        img = render(tex, buf, background=bg)
-        assert np.array_equal(img[~buf.hit], bg[~buf.hit])
-        texels, mean, count = scatter_mean(buf, img)
-        assert np.allclose(mean, tex.reshape(-1, 4)[texels], atol=1e-6)
-        assert texels.size == np.unique(buf.pix_texel).size
-
-
-def test_scatter_max_matches_full_texture_version(bunny_buffers):
-    buf = bunny_buffers[0]
-    vals = -buf.jacobian
-    texels, mx = scatter_max(buf, vals)
-    full = inverse_render_max(buf, vals)
-    assert np.allclose(full.reshape(-1)[texels], mx)
-    assert np.all(np.isneginf(np.delete(full.reshape(-1), texels)))
 
 
 def test_buffer_fields_are_consistent(bunny_buffers, prepared):

@@ -1,5 +1,6 @@
-"""SIMS on synthetic views (no mesh): aggregation rule, instruments 2-4 in miniature, determinism,
-marginals, errors. The real-mesh versions of instruments 2 and 3 are in test_sims_oracle.py."""
+"""SIMS on synthetic views (no mesh): aggregation rule, oracle recovery, re-noising marginals in
+miniature, determinism, events and stats, contract errors. The real-mesh versions of oracle
+recovery and the re-noising marginals are in test_sims_oracle.py."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ import pytest
 import texfusion_rt.sims as sims_mod
 from texfusion_rt.cameras import orbit_camera
 from texfusion_rt.errors import ConfigError
+from texfusion_rt.gbuffer import ViewBuffers
 from texfusion_rt.oracle import (
     NullDenoiser,
     OracleDenoiser,
@@ -45,7 +47,7 @@ def test_quality_decides_not_order():
     texel = np.arange(16)
 
     def mk(cam, jac):
-        return sims_mod.ViewBuffers(**{**base.__dict__, "camera": cam, "jacobian": np.full((4, 4), jac, np.float32),
+        return ViewBuffers(**{**base.__dict__, "camera": cam, "jacobian": np.full((4, 4), jac, np.float32),
                                        "pix_texel": texel, "pix": texel})
 
     bufs = {cam_a: mk(cam_a, 1.0), cam_b: mk(cam_b, 2.0)}  # A has Q = -1 > Q_B = -2
@@ -136,7 +138,7 @@ def test_marginals_visited_equal_unvisited():
 
 
 def test_marginals_catch_the_papers_ratio(monkeypatch):
-    """The instrument is sharp: the paper's printed sqrt(alpha_{i-1}/alpha_i) fails it."""
+    """The check is sharp: the paper's printed sqrt(alpha_{i-1}/alpha_i) fails it."""
 
     def paper(abar_i, abar_prev):
         return float(np.sqrt(abar_prev / abar_i)), float(np.sqrt(1 - abar_i / abar_prev))
@@ -190,20 +192,33 @@ def test_events_prompts_and_jittered_plans():
     assert len(calls) == 12 and set(calls) == {c for cams in plan for c in cams}
     assert seen_prompts[0] == f"a cat, {plan[0][0].label} view"
     assert res.x0_views.shape == (3, C, 32, 32) and res.cameras == plan[-1]
-    assert res.stats.camera_steps == 12 and res.stats.denoiser_calls == 12
+    st = res.stats
+    assert st.camera_steps == 12 and st.denoiser_calls == 12 and len(st.camera_step_s) == 12
+    assert all(s >= 0 for s in st.camera_step_s) and st.denoise_s > 0 and st.wait_s >= 0
+    assert st.total_s >= st.denoise_s + st.wait_s and st.critical_s >= sum(st.camera_step_s) * 0.999
 
 
-def test_bad_inputs():
+def test_contract_errors():
+    """Inconsistent arguments from the calling code are bugs (ValueError with a traceback); a
+    project error raised by the buffer source passes through unchanged."""
     cams, bufs = _views(n=2)
     sched = ddim_schedule(AB, steps=3)
     den = NullDenoiser(AB)
     rng = np.random.default_rng(0)
-    with pytest.raises(ConfigError, match="renoise"):
+    with pytest.raises(ValueError, match="renoise"):
         sims(den, _z_T(), [cams] * 3, bufs.__getitem__, sched, rng, renoise="twice")
-    with pytest.raises(ConfigError, match="camera sets"):
+    with pytest.raises(ValueError, match="camera sets"):
         sims(den, _z_T(), [cams] * 2, bufs.__getitem__, sched, rng)
-    with pytest.raises(ConfigError, match="tex_shape"):
+    with pytest.raises(ValueError, match="tex_shape"):
         sims(den, np.zeros((32, 32, C), np.float32), [cams] * 3, bufs.__getitem__, sched, rng)
+    with pytest.raises(ValueError, match="background"):
+        sims(den, _z_T(), [cams] * 3, bufs.__getitem__, sched, rng, background="white")
+    with pytest.raises(ValueError, match="background_latent"):
+        sims(den, _z_T(), [cams] * 3, bufs.__getitem__, sched, rng, background="latent")
+    for bad in (dict(renoise="twice"), dict(background="latent")):
+        with pytest.raises(ValueError) as info:
+            sims(den, _z_T(), [cams] * 3, bufs.__getitem__, sched, rng, **bad)
+        assert not isinstance(info.value, ConfigError)
 
     def broken(cam):
         raise ConfigError("mesh.ply: broken buffers")

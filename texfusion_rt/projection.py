@@ -1,78 +1,100 @@
-"""Render and inverse-render on geometry buffers (the paper's R and R^-1), numpy only.
+"""Render and inverse-render one view (the paper's R and R^-1), numpy only.
 
 A rendered image is a selection of texels (nearest-texel lookup, no filtering: paper 4.2.1), so
-rendering is a gather and inverse rendering is a scatter. The compact functions touch only the
-texels one view sees (at most h*w of them); the full-texture versions exist for tests and tools.
+rendering is a gather and inverse rendering is a per-texel mean of the pixels that show a texel.
+Both work on a :class:`ViewPlan`, the texture-independent arrays of one view, and touch only the
+m texels the view sees (at most h*w of them), never the whole texture. :func:`render` and
+:func:`inverse_render_mean` are what :func:`texfusion_rt.sims.sims` runs on its critical path.
 
-Shapes: textures (H, W, C) or flat (H*W, C); images (h, w, C).
+Layouts: the texture values of a view are (m, C) float32, row j holding texel ``plan.texels[j]``
+(``texture.reshape(-1, C)[plan.texels]``); a rendered latent image is (C, h*w) float32, channel
+first, flat pixel index ``row * w + col`` (pixel and texel conventions: :mod:`texfusion_rt.gbuffer`).
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 
 from .gbuffer import ViewBuffers
 
 
-def render(texture: np.ndarray, buf: ViewBuffers, background: np.ndarray | None = None) -> np.ndarray:
-    """Gather texels into the view.
+@dataclass(frozen=True, eq=False)
+class ViewPlan:
+    """Texture-independent arrays of one view, computed off the critical path.
 
-    texture : (H, W, C) or (H*W, C). background : optional (h, w, C) values for the pixels that miss
-    the mesh (zeros otherwise; it is not modified). Returns (h, w, C) of texture's dtype.
+    buf : the view's :class:`ViewBuffers` (k hit pixels, m distinct texels seen).
+    texels : (m,) int64 distinct flat texel indices the view sees, ascending.
+    inverse : (k,) int64, position in ``texels`` of each hit pixel (``buf.pix`` order).
+    pix_sorted : (k,) int64 hit pixel flat indices grouped by texel (stable order).
+    starts : (m,) int64 start of each texel's group in ``pix_sorted``.
+    count : (m, 1) float32 pixels per texel, the paper's M_{i,n} > 0.
+    quality : (m,) float32, Q_{i,n} = per-texel max of -J (negative Jacobian magnitude).
+    background : (b,) int64 flat indices of pixels that miss the mesh, ascending.
+    depth : (1, 1, h, w) float32 conditioning, or (1, 1, s h, s w) when the buffers carry an
+        image-resolution ``depth_image`` (ControlNet backbone).
     """
-    C = texture.shape[-1]
-    flat = texture.reshape(-1, C)
-    if background is None:
-        out = np.zeros((buf.height * buf.width, C), dtype=texture.dtype)
-    else:
-        out = np.array(background, dtype=texture.dtype, copy=True).reshape(-1, C)
-    out[buf.pix] = flat[buf.pix_texel]
-    return out.reshape(buf.height, buf.width, C)
+
+    buf: ViewBuffers
+    texels: np.ndarray
+    inverse: np.ndarray
+    pix_sorted: np.ndarray
+    starts: np.ndarray
+    count: np.ndarray
+    quality: np.ndarray
+    background: np.ndarray
+    depth: np.ndarray
 
 
-def scatter_mean(buf: ViewBuffers, values: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Inverse-render: mean of the hit pixels that land on each texel this view sees.
-
-    values : (h, w, C). Returns texels (m,) int64 ascending flat indices, mean (m, C) float of
-    values' dtype, count (m,) int64 pixels per texel (the paper's M_{i,n}).
-    """
-    C = values.shape[-1]
+def plan_view(buf: ViewBuffers) -> ViewPlan:
+    """Precompute a :class:`ViewPlan` from geometry buffers (pure function of the buffers)."""
     texels, inverse, count = np.unique(buf.pix_texel, return_inverse=True, return_counts=True)
-    vals = values.reshape(-1, C)[buf.pix]
-    m = texels.size
-    sums = np.empty((m, C), dtype=np.float64)
-    for c in range(C):
-        sums[:, c] = np.bincount(inverse, weights=vals[:, c], minlength=m)
-    mean = (sums / count[:, None]).astype(values.dtype, copy=False)
-    return texels, mean, count
+    order = np.argsort(inverse, kind="stable")
+    starts = np.zeros(texels.size, dtype=np.int64)
+    if texels.size:
+        starts[1:] = np.cumsum(count)[:-1]
+    pix_sorted = buf.pix[order]
+    neg_j = -np.asarray(buf.jacobian, np.float32).reshape(-1)[pix_sorted]
+    quality = np.maximum.reduceat(neg_j, starts) if texels.size else np.zeros(0, np.float32)
+    miss = np.ones(buf.height * buf.width, dtype=bool)
+    miss[buf.pix] = False
+    return ViewPlan(
+        buf=buf,
+        texels=texels.astype(np.int64),
+        inverse=inverse.astype(np.int64).reshape(-1),
+        pix_sorted=pix_sorted,
+        starts=starts,
+        count=count.astype(np.float32)[:, None],
+        quality=quality.astype(np.float32),
+        background=np.flatnonzero(miss),
+        depth=np.asarray(buf.depth if buf.depth_image is None else buf.depth_image, np.float32)[None, None],
+    )
 
 
-def scatter_max(buf: ViewBuffers, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Inverse-render a per-pixel scalar by its maximum per texel.
+def render(plan: ViewPlan, z: np.ndarray, background: np.ndarray | None) -> np.ndarray:
+    """R(z; C_n): the view's latent image, each hit pixel showing its nearest texel.
 
-    values : (h, w). Returns texels (m,) int64 ascending, maxima (m,) of values' dtype.
+    z : (m, C) float32, the texture's values at ``plan.texels``.
+    background : (C, b) float32 values of the b pixels that miss the mesh (``plan.background``
+        order); None only when b = 0.
+    Returns x : (C, h*w) float32, a new array.
     """
-    texels, inverse = np.unique(buf.pix_texel, return_inverse=True)
-    out = np.full(texels.size, -np.inf, dtype=values.dtype)
-    np.maximum.at(out, inverse, values.reshape(-1)[buf.pix])
-    return texels, out
+    buf = plan.buf
+    x = np.empty((z.shape[1], buf.height * buf.width), np.float32)
+    if background is not None:
+        x[:, plan.background] = background
+    elif plan.background.size:
+        raise ValueError(f"render: {plan.background.size} pixels miss the mesh and no background was given")
+    x[:, buf.pix] = np.take(z, plan.inverse, axis=0).T
+    return x
 
 
-def inverse_render_sum_count(
-    buf: ViewBuffers, values: np.ndarray, tex_shape: tuple[int, int] | None = None
-) -> tuple[np.ndarray, np.ndarray]:
-    """Full-texture scatter: per-texel sum (H, W, C) float64 and pixel count (H, W) int64."""
-    H, W = tex_shape or buf.tex_shape
-    C = values.shape[-1]
-    vals = values.reshape(-1, C)[buf.pix].astype(np.float64)
-    sums = np.stack([np.bincount(buf.pix_texel, weights=vals[:, c], minlength=H * W) for c in range(C)], -1)
-    count = np.bincount(buf.pix_texel, minlength=H * W)
-    return sums.reshape(H, W, C), count.reshape(H, W)
+def inverse_render_mean(plan: ViewPlan, x: np.ndarray) -> np.ndarray:
+    """R^-1(x; C_n): per texel the mean of the hit pixels that show it.
 
-
-def inverse_render_max(buf: ViewBuffers, values: np.ndarray, tex_shape: tuple[int, int] | None = None) -> np.ndarray:
-    """Full-texture scatter of a per-pixel scalar by maximum: (H, W), -inf where no pixel lands."""
-    H, W = tex_shape or buf.tex_shape
-    out = np.full(H * W, -np.inf, dtype=np.float64)
-    np.maximum.at(out, buf.pix_texel, values.reshape(-1)[buf.pix].astype(np.float64))
-    return out.reshape(H, W)
+    x : (C, h*w) float32 image. Returns (m, C) float32, row j the mean over the
+    ``plan.count[j]`` pixels of texel ``plan.texels[j]`` (summed in ``plan.pix_sorted`` order).
+    Background pixels of x are never read.
+    """
+    return np.add.reduceat(np.take(x, plan.pix_sorted, axis=1), plan.starts, axis=1).T / plan.count

@@ -1,8 +1,9 @@
 """The Sequential Interlaced Multiview Sampler (SIMS), numpy only.
 
 Paper: TexFusion (Cao et al., ICCV 2023), Section 4.1 (Eq. 3), Section 4.2.2 (Eq. 4, aggregation)
-and Algorithm 1 of the appendix. :func:`sims` is Algorithm 1, top to bottom; the two-round
-driver of Section 4.2.3 is :mod:`texfusion_rt.rounds`.
+and Algorithm 1 of the appendix. :func:`sims` is Algorithm 1, top to bottom; R and R^-1 are
+:func:`~texfusion_rt.projection.render` and :func:`~texfusion_rt.projection.inverse_render_mean`;
+the two-round driver of Section 4.2.3 is :mod:`texfusion_rt.rounds`.
 
 Layouts: a latent texture is (H, W, C) float32 at the API and a flat (H*W, C) float32 array
 inside (row-major texel index ``row * W + col``, see :mod:`texfusion_rt.gbuffer`); latent images
@@ -10,8 +11,9 @@ for the denoiser are (V, C, h, w) float32 channel-first, depth (V, 1, h, w) floa
 
 Speed rule (DESIGN.md): geometry buffers depend on cameras only, so a worker thread computes them
 (and every texture-independent per-view array: unique texels, pixel grouping, quality ``Q_n``,
-and the view's random draws) ahead of the sampler. A camera-step on the critical path touches only
-the texels its view sees; per step, the texture is copied once (z_{i-1,0} = z_i).
+and the view's random draws, :func:`draw_view_noise`) ahead of the sampler. A camera-step on the
+critical path touches only the texels its view sees; per step, the texture is copied once
+(z_{i-1,0} = z_i).
 """
 
 from __future__ import annotations
@@ -19,18 +21,19 @@ from __future__ import annotations
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Callable, Literal, Protocol, Sequence, runtime_checkable
+from typing import Callable, Generic, Literal, Protocol, Sequence, TypeVar, runtime_checkable
 
 import numpy as np
 
 from .cameras import Camera
-from .errors import ConfigError
 from .gbuffer import ViewBuffers
-from .schedule import Schedule, ddim_coefficients, ddim_step, renoise_coefficients
+from .projection import ViewPlan, inverse_render_mean, plan_view, render
+from .schedule import DDIMCoefficients, Schedule, ddim_coefficients, ddim_step, renoise_coefficients
 
 Renoise = Literal["shared", "fresh"]
 Background = Literal["carry", "unit", "sigma", "latent"]
 BufferSource = Callable[[Camera], ViewBuffers]
+_Job = TypeVar("_Job")
 
 
 @runtime_checkable
@@ -50,85 +53,81 @@ class Denoiser(Protocol):
     def __call__(self, x: np.ndarray, t: int, depth: np.ndarray, prompts: Sequence[str]) -> np.ndarray: ...
 
 
-@dataclass(frozen=True, eq=False)
-class ViewPlan:
-    """Texture-independent arrays of one view, computed off the critical path.
-
-    buf : the view's :class:`ViewBuffers` (k hit pixels, m distinct texels seen).
-    texels : (m,) int64 distinct flat texel indices the view sees, ascending.
-    inverse : (k,) int64, position in ``texels`` of each hit pixel (``buf.pix`` order).
-    pix_sorted : (k,) int64 hit pixel flat indices grouped by texel (stable order).
-    starts : (m,) int64 start of each texel's group in ``pix_sorted``.
-    count : (m, 1) float32 pixels per texel, the paper's M_{i,n} > 0.
-    quality : (m,) float32, Q_{i,n} = per-texel max of -J (negative Jacobian magnitude).
-    background : (b,) int64 flat indices of pixels that miss the mesh, ascending.
-    depth : (1, 1, h, w) float32 conditioning, or (1, 1, s h, s w) when the buffers carry an
-        image-resolution ``depth_image`` (ControlNet backbone).
-    """
-
-    buf: ViewBuffers
-    texels: np.ndarray
-    inverse: np.ndarray
-    pix_sorted: np.ndarray
-    starts: np.ndarray
-    count: np.ndarray
-    quality: np.ndarray
-    background: np.ndarray
-    depth: np.ndarray
+# ---------------------------------------------------------------- random draws
 
 
-def plan_view(buf: ViewBuffers) -> ViewPlan:
-    """Precompute a :class:`ViewPlan` from geometry buffers (pure function of the buffers)."""
-    texels, inverse, count = np.unique(buf.pix_texel, return_inverse=True, return_counts=True)
-    order = np.argsort(inverse, kind="stable")
-    starts = np.zeros(texels.size, dtype=np.int64)
-    if texels.size:
-        starts[1:] = np.cumsum(count)[:-1]
-    pix_sorted = buf.pix[order]
-    neg_j = -np.asarray(buf.jacobian, np.float32).reshape(-1)[pix_sorted]
-    quality = np.maximum.reduceat(neg_j, starts) if texels.size else np.zeros(0, np.float32)
-    miss = np.ones(buf.height * buf.width, dtype=bool)
-    miss[buf.pix] = False
-    return ViewPlan(
-        buf=buf,
-        texels=texels.astype(np.int64),
-        inverse=inverse.astype(np.int64).reshape(-1),
-        pix_sorted=pix_sorted,
-        starts=starts,
-        count=count.astype(np.float32)[:, None],
-        quality=quality.astype(np.float32),
-        background=np.flatnonzero(miss),
-        depth=np.asarray(buf.depth if buf.depth_image is None else buf.depth_image, np.float32)[None, None],
-    )
+def run_seed(rng: np.random.Generator) -> int:
+    """The one integer :func:`sims` draws from the run's generator: ``rng.integers(0, 2**63)``.
+    Every noise array of the run then comes from :func:`child_rng` of this seed."""
+    return int(rng.integers(0, 2**63))
+
+
+def child_rng(seed: int, step: int, slot: int) -> np.random.Generator:
+    """The generator of one (step, slot) of a SIMS run: ``default_rng([seed, step, slot])``;
+    slot 0 is the step's eps_i, slot 1 + n view n's draws."""
+    return np.random.default_rng([int(seed), int(step), int(slot)])
 
 
 @dataclass(frozen=True, eq=False)
-class ViewWork:
-    """Everything one camera-step needs that does not depend on texture values.
+class ViewNoise:
+    """The random draws of one camera-step (:func:`draw_view_noise`).
 
-    plan : the view's :class:`ViewPlan`.
-    step_eps : (H*W, C) float32 eps_i of the step on the step's first view with
+    step_eps : (H*W, C) float32 eps_i of the step, on the step's first view with
         ``renoise="shared"``, else None.
     fresh : (m, C) float32 noise for the view's texels (``renoise="fresh"``; rows of the texels
         it re-noises are used), else None.
     background : (b, C) float32 N(0, 1) for the background pixels, or None when b = 0.
-    ddim : (k, C) float32 varepsilon_{i,n} at the hit pixels (``plan.pix_sorted`` order) when
-        tau * sigma_i > 0, else None (background pixels of x_{i-1,n} are never read: no noise).
+    ddim : (C, h*w) float32 varepsilon_{i,n} on the view's image when tau * sigma_i > 0, else
+        None; zero on the background pixels (x_{i-1,n} is never read there).
     """
 
-    plan: ViewPlan
     step_eps: np.ndarray | None
     fresh: np.ndarray | None
     background: np.ndarray | None
     ddim: np.ndarray | None
 
 
-class Prefetcher:
+def draw_view_noise(
+    seed: int, step: int, view: int, plan: ViewPlan, *, texels: int, channels: int, renoise: Renoise, ddim: bool
+) -> ViewNoise:
+    """The random-draw contract of SIMS: every noise array of view ``view`` (n, 0-based) of step
+    ``step`` (0 is the first, noisiest step) of the run with seed :func:`run_seed`.
+
+    Slot 0 of a step (:func:`child_rng` ``(seed, step, 0)``), drawn with the step's first view
+    when ``renoise == "shared"``: eps_i as (texels, channels) float32, texels = H*W. Slot 1 + n,
+    view n, in this order: with ``renoise == "fresh"``, (m, C) float32 for the m texels the view
+    sees (ascending, ``plan.texels``; the rows of the texels it re-noises are used); when b > 0
+    pixels miss, the background (b, C) float32 in ascending pixel order (``plan.background``);
+    when ``ddim`` (tau * sigma_i > 0), varepsilon_{i,n} as (k, C) float32 for the k hit pixels in
+    ``plan.pix_sorted`` order (grouped by texel, texels ascending), returned laid out on the
+    (C, h*w) image. The draws depend on (seed, step, view) and the plan only, so they can be made
+    on any thread, ahead of need.
+    """
+    C = channels
+    step_eps = None
+    if view == 0 and renoise == "shared":
+        step_eps = child_rng(seed, step, 0).standard_normal((texels, C), dtype=np.float32)
+    g = child_rng(seed, step, 1 + view)
+    fresh = g.standard_normal((plan.texels.size, C), dtype=np.float32) if renoise == "fresh" else None
+    nb = plan.background.size
+    bg = g.standard_normal((nb, C), dtype=np.float32) if nb else None
+    image = None
+    if ddim:
+        hit = g.standard_normal((plan.pix_sorted.size, C), dtype=np.float32)
+        image = np.zeros((C, plan.buf.height * plan.buf.width), np.float32)
+        image[:, plan.pix_sorted] = hit.T
+    return ViewNoise(step_eps=step_eps, fresh=fresh, background=bg, ddim=image)
+
+
+# ---------------------------------------------------------------- work ahead of the sampler
+
+
+class Prefetcher(Generic[_Job]):
     """Runs ``work(pos)`` for pos = 0, 1, ... in order on one worker thread, ``ahead`` positions
     ahead of the consumer (0: inline, on the caller's thread). ``wait_s`` accumulates the time
     :meth:`get` spent blocked."""
 
-    def __init__(self, work: Callable[[int], ViewWork], n: int, ahead: int = 24):
+    def __init__(self, work: Callable[[int], _Job], n: int, ahead: int = 24):
         self._work = work
         self._n = int(n)
         self._ahead = max(int(ahead), 0)
@@ -142,7 +141,7 @@ class Prefetcher:
             self._futures[self._next] = self._pool.submit(self._work, self._next)
             self._next += 1
 
-    def get(self, pos: int) -> ViewWork:
+    def get(self, pos: int) -> _Job:
         t0 = time.perf_counter()
         if self._pool is None:
             out = self._work(pos)
@@ -182,10 +181,7 @@ class _PlanCache:
         return plan
 
 
-def child_rng(seed: int, step: int, slot: int) -> np.random.Generator:
-    """The generator of one (step, slot) of a SIMS run: ``default_rng([seed, step, slot])``;
-    slot 0 is the step's eps_i, slot 1 + n view n's draws."""
-    return np.random.default_rng([int(seed), int(step), int(slot)])
+# ---------------------------------------------------------------- events, stats, results
 
 
 @dataclass(frozen=True, eq=False)
@@ -236,6 +232,49 @@ class SimsStats:
         return self.total_s - self.denoise_s - self.wait_s
 
 
+class TimedDenoiser:
+    """A :class:`Denoiser` behind a stopwatch (a model wrapper, as k-diffusion wraps its models):
+    ``calls`` and ``seconds`` count the calls and the time spent inside them; ``observe_view`` is
+    the wrapped denoiser's, or None.
+
+    ``with timed.camera_step(stats):`` around one camera-step appends its critical time (wall time
+    less the denoiser's) to ``stats.camera_step_s`` and counts it in ``stats.camera_steps``."""
+
+    def __init__(self, denoiser: Denoiser):
+        self._denoiser = denoiser
+        self.observe_view = getattr(denoiser, "observe_view", None)
+        self.calls = 0
+        self.seconds = 0.0
+
+    def __call__(self, x: np.ndarray, t: int, depth: np.ndarray, prompts: Sequence[str]) -> np.ndarray:
+        t0 = time.perf_counter()
+        eps = self._denoiser(x, t, depth, prompts)
+        self.seconds += time.perf_counter() - t0
+        self.calls += 1
+        return eps
+
+    def camera_step(self, stats: SimsStats) -> "_CameraStepClock":
+        return _CameraStepClock(self, stats)
+
+
+class _CameraStepClock:
+    """Context manager of :meth:`TimedDenoiser.camera_step`."""
+
+    def __init__(self, timed: TimedDenoiser, stats: SimsStats):
+        self._timed = timed
+        self._stats = stats
+
+    def __enter__(self) -> None:
+        self._t0 = time.perf_counter()
+        self._denoise0 = self._timed.seconds
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            denoise = self._timed.seconds - self._denoise0
+            self._stats.camera_steps += 1
+            self._stats.camera_step_s.append(time.perf_counter() - self._t0 - denoise)
+
+
 @dataclass(frozen=True, eq=False)
 class SimsResult:
     """Output of :func:`sims`.
@@ -268,6 +307,56 @@ class SimsResult:
     background_x0: np.ndarray | None = None
 
 
+# ---------------------------------------------------------------- helpers of the loop
+
+
+class _Backgrounds:
+    """What the pixels that miss the mesh show the denoiser (``background`` of :func:`sims`).
+
+    "unit": N(0, 1); "sigma": N(0, 1 - alpha_i); "latent" (and the first step of "carry" when
+    ``latent`` is given): N(sqrt(alpha_i) c, 1 - alpha_i), c = ``latent`` (C,); "carry": the
+    view's own background after a DDIM step (:meth:`carry_step`), rendered by view n of the next
+    step. Scales and means are float32, one per step (noisiest first)."""
+
+    def __init__(self, mode: Background, schedule: Schedule, channels: int, latent: np.ndarray | None):
+        if mode not in ("carry", "unit", "sigma", "latent"):
+            raise ValueError(f"sims: background must be 'carry', 'unit', 'sigma' or 'latent', got {mode!r}")
+        if mode == "latent" and latent is None:
+            raise ValueError("sims: background='latent' needs background_latent")
+        levels = range(schedule.steps, 0, -1)
+        with_mean = latent is not None and mode in ("latent", "carry")
+        self.mode = mode
+        self.scale = None if mode == "unit" or (mode == "carry" and not with_mean) else [
+            np.float32(np.sqrt(1.0 - float(schedule.abar[i]))) for i in levels]
+        self.mean = None
+        if with_mean:
+            c = np.asarray(latent, np.float32).reshape(channels, 1)
+            self.mean = [np.float32(np.sqrt(float(schedule.abar[i]))) * c for i in levels]
+        self._carry: dict[int, np.ndarray] = {}  # view slot n -> its x_{i-1} (C, h*w) for the next step
+
+    def values(self, step: int, n: int, plan: ViewPlan, draws: ViewNoise) -> np.ndarray | None:
+        """(C, b) float32 background of view n at ``step``, or None when b = 0."""
+        carried = self._carry.get(n) if self.mode == "carry" else None
+        if carried is not None and carried.shape[1] == plan.buf.height * plan.buf.width:
+            return carried[:, plan.background]
+        if draws.background is None:
+            return None
+        bg = draws.background.T if self.scale is None else self.scale[step] * draws.background.T
+        if self.mean is not None:
+            bg = bg + self.mean[step]
+        return bg
+
+    def carry_step(self, n: int, plan: ViewPlan, draws: ViewNoise, coef: DDIMCoefficients,
+                   x0: np.ndarray, eps: np.ndarray) -> None:
+        """"carry": view n's whole image takes its own DDIM step from its x0 prediction, (C, h*w);
+        the view's background draw, unused for rendering after the first step, is the
+        background's DDIM noise (hit pixels take none)."""
+        x_next = coef.prev_x0 * x0 + coef.prev_eps * eps
+        if coef.prev_noise > 0 and draws.background is not None:
+            x_next[:, plan.background] += coef.prev_noise * draws.background.T
+        self._carry[n] = x_next
+
+
 def _advance_unvisited(z: np.ndarray, z_lvl: np.ndarray, visited: np.ndarray, x0_any: np.ndarray,
                        x0_latest: np.ndarray, abar_i: float, abar_prev: float) -> None:
     """Carry the texels no view of step i visited from level i to level i-1 (in place in ``z``),
@@ -286,6 +375,9 @@ def _advance_unvisited(z: np.ndarray, z_lvl: np.ndarray, visited: np.ndarray, x0
 def view_prompt(prompt: str, camera: Camera) -> str:
     """View-dependent prompt of the paper's appendix: ``"<prompt>, <front|side|rear|top> view"``."""
     return f"{prompt}, {camera.label} view"
+
+
+# ---------------------------------------------------------------- the sampler
 
 
 def sims(
@@ -321,56 +413,48 @@ def sims(
     buffers : camera -> :class:`ViewBuffers` with ``tex_shape == (H, W)``; called on a worker
         thread ahead of need (``prefetch`` positions ahead; 0 computes inline).
     schedule : levels t_T .. t_0 and their alpha (see :mod:`texfusion_rt.schedule`).
-    rng : the run's generator. sims draws exactly one integer from it,
-        ``seed = rng.integers(0, 2**63)``; every noise array then comes from a child generator
-        :func:`child_rng` ``(seed, step, slot)`` (step 0 is the first, noisiest step), drawn on the
-        worker thread ahead of need, so the bytes out do not depend on threading or ``prefetch``.
-        Slot 0 of a step: with ``renoise="shared"``, eps_i as (H*W, C) float32. Slot 1 + n, view
-        n, in this order: with ``renoise="fresh"``, (m, C) float32 for the m texels the view sees
-        (ascending; the rows of the texels it re-noises are used); when b > 0 pixels miss, the
-        background (b, C) float32 in ascending pixel order; when tau * sigma_i > 0,
-        varepsilon_{i,n} as (k, C) float32 for the k hit pixels in ``ViewPlan.pix_sorted`` order
-        (grouped by texel, texels ascending).
+    rng : the run's generator. sims draws exactly one integer from it (:func:`run_seed`); every
+        noise array then comes from a child generator :func:`child_rng` ``(seed, step, slot)``,
+        drawn by :func:`draw_view_noise` (which documents the order) on the worker thread ahead
+        of need, so the bytes out do not depend on threading or ``prefetch``.
     prompt : text prompt; with ``view_prompts`` each view gets ``"<prompt>, <label> view"``.
     eta, tau : DDIM noise scale and temperature (appendix: eta 1; tau 0.5 round 1, 0 round 2).
     renoise : "shared" draws eps_i once per step as Algorithm 1 does (a texel re-noised twice in
         one step receives the same noise twice); "fresh" draws new texture-space noise for every
         re-noising, which keeps every marginal exact (re-noising marginals).
-    callback : called with a :class:`SimsEvent` after every camera-step (progress, instruments).
+    callback : called with a :class:`SimsEvent` after every camera-step (progress, checks).
     round_label : copied into events.
     background : the noise of the pixels that miss the mesh: "unit" N(0, 1), or "sigma"
         N(0, 1 - alpha_i) (the paper's "Gaussian noise of standard deviation sigma_i", read as
         the noise of level i alone: the marginal of a background whose x0 is exactly 0).
-        Measured with the oracle's Gaussian prior (unit-variance latents, background x0 ~
-        N(0, 1); ``tests/test_sims_oracle.py``): "unit" keeps the rendered image on the level-i
-        marginal at every level (background std 1.00, as the object pixels'), "sigma" falls to
-        sqrt(1 - alpha_i), 0.66 at t = 314. A model whose training background is a flat colour
-        sees N(sqrt(alpha_i) c, 1 - alpha_i) there, c its latent: neither has that mean;
+        Under the oracle's Gaussian prior (unit-variance latents, background x0 ~ N(0, 1)),
+        "unit" keeps the rendered image on the level-i marginal at every level (background std
+        1, as the object pixels'), "sigma" falls to sqrt(1 - alpha_i), 0.66 at t = 314
+        (``tests/test_sims_oracle.py`` checks both). A model whose training background is a flat
+        colour sees N(sqrt(alpha_i) c, 1 - alpha_i) there, c its latent: neither has that mean;
         "latent" is exactly that marginal, with c = ``background_latent`` ((C,) float32, e.g. the
         VAE latent of a white picture, :meth:`~texfusion_rt.models.Model.background_latent`).
+        "carry": each view's background takes its own DDIM step and view n of the next step
+        renders it (its first step as "latent" when ``background_latent`` is given, else "unit").
+    advance_unvisited : carry texels no view of a step visited to the next level
+        (:func:`_advance_unvisited`). keep_latest : also return each texel's latest x0.
 
-    Returns a :class:`SimsResult`.
-
-    Notation (code -> paper): ``z_lvl`` -> z_i (texture at the start of step i), ``z`` ->
-    z_{i-1,n} (being aggregated), ``visited`` -> M_i > 0, ``Q`` -> Q_i, ``plan.quality`` ->
-    Q_{i,n}, ``plan.count`` -> M_{i,n}, ``(a, b)`` -> re-noising coefficients
-    (sqrt(alpha_i/alpha_{i-1}), sqrt(1 - alpha_i/alpha_{i-1})), ``coef`` -> DDIM scalars,
-    ``x`` -> x'_{i,n} (rendered, (C, h*w)), ``x_prev`` -> x_{i-1,n} at the hit pixels,
-    ``x0_hit`` / ``x0_img`` -> hat x_{0,n} at the hit pixels / on the whole view.
+    Returns a :class:`SimsResult`. The notation (code -> paper) is the block above the loop.
+    Contract violations (inconsistent arguments from the calling code) raise ValueError.
     """
     if renoise not in ("shared", "fresh"):
-        raise ConfigError(f"sims: renoise must be 'shared' or 'fresh', got {renoise!r}")
+        raise ValueError(f"sims: renoise must be 'shared' or 'fresh', got {renoise!r}")
     if len(cameras) != schedule.steps:
-        raise ConfigError(f"sims: {len(cameras)} camera sets given for a {schedule.steps}-step schedule")
+        raise ValueError(f"sims: {len(cameras)} camera sets given for a {schedule.steps}-step schedule")
     if z_T.ndim != 3:
-        raise ConfigError(f"sims: z_T must be (H, W, C), got shape {z_T.shape}")
+        raise ValueError(f"sims: z_T must be (H, W, C), got shape {z_T.shape}")
     H, W, C = z_T.shape
     HW = H * W
     if any(len(c) == 0 for c in cameras):
-        raise ConfigError("sims: every step needs at least one camera")
+        raise ValueError("sims: every step needs at least one camera")
     stats = SimsStats()
     t_start = time.perf_counter()
-    observe = getattr(denoiser, "observe_view", None)
+    timed = TimedDenoiser(denoiser)
     flat_cams = [cam for step_cams in cameras for cam in step_cams]
     flat_step = np.repeat(np.arange(len(cameras)), [len(c) for c in cameras])
     flat_view = np.concatenate([np.arange(len(c)) for c in cameras])
@@ -378,36 +462,17 @@ def sims(
         ddim_coefficients(float(schedule.abar[i]), float(schedule.abar[i - 1]), eta=eta, tau=tau)
         for i in range(schedule.steps, 0, -1)
     ]
-    seed = int(rng.integers(0, 2**63))
+    seed = run_seed(rng)
     plans = _PlanCache(buffers, flat_cams)
-    # background pixels: N(0, 1) ("unit"); N(0, 1 - alpha_i) ("sigma"); N(sqrt(alpha_i) c, 1 - alpha_i)
-    # ("latent", and the first step of "carry" when c is given); "carry": the view's own DDIM
-    if background == "latent" and background_latent is None:
-        raise ValueError("sims: background='latent' needs background_latent")
-    with_mean = background_latent is not None and background in ("latent", "carry")
-    bg_scale = None if background == "unit" or (background == "carry" and not with_mean) else [
-        np.float32(np.sqrt(1.0 - float(schedule.abar[i]))) for i in range(schedule.steps, 0, -1)]
-    carry: dict[int, np.ndarray] = {}  # view slot n -> its x_{i-1} (C, h*w) for the next step
-    bg_mean = None
-    if with_mean:
-        c = np.asarray(background_latent, np.float32).reshape(C, 1)
-        bg_mean = [np.float32(np.sqrt(float(schedule.abar[i]))) * c for i in range(schedule.steps, 0, -1)]
-    bg_x0 = np.zeros(C, np.float64)
-    bg_x0_n = 0
+    backgrounds = _Backgrounds(background, schedule, C, background_latent)
+    track = keep_latest or advance_unvisited  # per-texel latest x0 (costs an R^-1 per camera-step)
 
-    def work(pos: int) -> ViewWork:
+    def work(pos: int) -> tuple[ViewPlan, ViewNoise]:
         """Texture-independent part of camera-step ``pos`` (worker thread)."""
         step, view = int(flat_step[pos]), int(flat_view[pos])
         plan = plans(pos)
-        step_eps = None
-        if view == 0 and renoise == "shared":
-            step_eps = child_rng(seed, step, 0).standard_normal((HW, C), dtype=np.float32)
-        g = child_rng(seed, step, 1 + view)
-        fresh = g.standard_normal((plan.texels.size, C), dtype=np.float32) if renoise == "fresh" else None
-        nb = plan.background.size
-        bg = g.standard_normal((nb, C), dtype=np.float32) if nb else None
-        dd = g.standard_normal((plan.pix_sorted.size, C), dtype=np.float32) if coefs[step].prev_noise > 0 else None
-        return ViewWork(plan=plan, step_eps=step_eps, fresh=fresh, background=bg, ddim=dd)
+        return plan, draw_view_noise(seed, step, view, plan, texels=HW, channels=C, renoise=renoise,
+                                     ddim=coefs[step].prev_noise > 0)
 
     fetch = Prefetcher(work, len(flat_cams), ahead=prefetch)
     pos = 0
@@ -419,115 +484,95 @@ def sims(
     x0_any = np.zeros(HW, bool)
     x0_views: list[np.ndarray] = []
     last_bufs: list[ViewBuffers] = []
+    bg_x0 = np.zeros(C, np.float64)
+    bg_x0_n = 0
+
+    # Notation (code -> paper, Algorithm 1):
+    # - i -> i, the level (T .. 1); t, t_prev -> t_i, t_{i-1}; step = T - i counts steps from 0
+    # - z_lvl -> z_i, the texture at the start of step i; z -> z_{i-1,n}, being aggregated
+    # - visited -> M_i > 0; Q -> Q_i; plan.quality -> Q_{i,n}; plan.count -> M_{i,n} on the view
+    # - (a, b) -> re-noising coefficients (sqrt(alpha_i/alpha_{i-1}), sqrt(1 - alpha_i/alpha_{i-1}))
+    # - eps_i -> eps_i; draws.ddim -> varepsilon_{i,n}; coef -> the DDIM scalars of step i
+    # - z_in -> z_{i,n} at the view's texels; x -> x'_{i,n} = R(z_{i,n}; C_n), (C, h*w)
+    # - eps -> eps_theta^{t_i}(x_{i,n}); x_prev -> x_{i-1,n}; x0 -> hat x_{0,n}, (C, h*w)
+    # - z_new -> z'_{i-1,n} = R^-1(x_{i-1,n}; C_n) at the view's texels; upd -> update area U
     try:
         for step in range(schedule.steps):
-            i = schedule.steps - step  # paper's level index, T .. 1
+            i = schedule.steps - step
             t, t_prev = int(schedule.timesteps[i]), int(schedule.timesteps[i - 1])
             a, b = renoise_coefficients(float(schedule.abar[i]), float(schedule.abar[i - 1]))
             coef = coefs[step]
             last = i == 1
-            step_cams = cameras[step]
-            N = len(step_cams)
-            # Step init: M_i = 0, Q_i = -inf, z_{i-1,0} = z_i; eps_i arrives with the first view.
+            # Init M_i = 0, Q_i = -inf, z_{i-1,0} = z_i; eps_i arrives with the step's first view.
             z_lvl = z
             z = z_lvl.copy()
             visited = np.zeros(HW, bool)
             Q = np.full(HW, -np.inf, np.float32)
             eps_i = None
 
-            for n, cam in enumerate(step_cams):
-                job = fetch.get(pos)
+            for n, cam in enumerate(cameras[step]):
+                plan, draws = fetch.get(pos)
                 pos += 1
-                t_cs = time.perf_counter()
-                plan = job.plan
-                buf = plan.buf
-                if buf.tex_shape != (H, W):
-                    raise ConfigError(f"sims: buffers have tex_shape {buf.tex_shape}, texture is {(H, W)}")
-                if job.step_eps is not None:
-                    eps_i = job.step_eps
-                tx = plan.texels
-                h, w = buf.height, buf.width
+                with timed.camera_step(stats):
+                    buf, tx = plan.buf, plan.texels
+                    h, w = buf.height, buf.width
+                    if buf.tex_shape != (H, W):
+                        raise ValueError(f"sims: buffers have tex_shape {buf.tex_shape}, texture is {(H, W)}")
+                    if draws.step_eps is not None:
+                        eps_i = draws.step_eps
 
-                # Compose (Eq. 3, corrected ratio): z_{i,n} = M_i (a z_{i-1,n-1} + b eps_i) + (1 - M_i) z_i,
-                # evaluated only at the texels this view sees.
-                seen_before = visited[tx]
-                z_in = np.take(z_lvl, tx, axis=0)
-                if seen_before.any():
-                    tv = tx[seen_before]
-                    noise = np.take(eps_i, tv, axis=0) if eps_i is not None else job.fresh[seen_before]
-                    z_in[seen_before] = a * np.take(z, tv, axis=0) + b * noise
+                    # 1. Compose (Eq. 3, corrected ratio): z_{i,n} = M_i (a z_{i-1,n-1} + b eps_i)
+                    #    + (1 - M_i) z_i, evaluated only at the texels this view sees.
+                    seen_before = visited[tx]
+                    z_in = np.take(z_lvl, tx, axis=0)
+                    if seen_before.any():
+                        tv = tx[seen_before]
+                        eps_re = np.take(eps_i, tv, axis=0) if eps_i is not None else draws.fresh[seen_before]
+                        z_in[seen_before] = a * np.take(z, tv, axis=0) + b * eps_re
 
-                # Render R(z_{i,n}; C_n) by nearest texel; background ~ N(0, 1), the variance-preserving
-                # marginal of unit-variance latents at any t (the oracle's background prior).
-                x = np.empty((C, h * w), np.float32)
-                carried = carry.get(n) if background == "carry" else None
-                if carried is not None and carried.shape == x.shape:
-                    x[:, plan.background] = carried[:, plan.background]
-                elif job.background is not None:
-                    x[:, plan.background] = job.background.T if bg_scale is None else bg_scale[step] * job.background.T
-                    if bg_mean is not None:
-                        x[:, plan.background] += bg_mean[step]
-                x[:, buf.pix] = np.take(z_in, plan.inverse, axis=0).T
+                    # 2. Render x'_{i,n} = R(z_{i,n}; C_n) by nearest texel, background per ``background``.
+                    x = render(plan, z_in, backgrounds.values(step, n, plan, draws))
 
-                # Denoise with guidance, the view's prompt and depth.
-                if observe is not None:
-                    observe(buf)
-                t0 = time.perf_counter()
-                eps = denoiser(
-                    x.reshape(1, C, h, w), t, plan.depth, [view_prompt(prompt, cam) if view_prompts else prompt]
-                )
-                t1 = time.perf_counter()
-                stats.denoise_s += t1 - t0
-                t_cs += t1 - t0
-                stats.denoiser_calls += 1
-                eps = np.asarray(eps, np.float32).reshape(C, h * w)
+                    # 3. Denoise with guidance, the view's prompt and depth: eps_theta^{t_i}(x_{i,n}).
+                    if timed.observe_view is not None:
+                        timed.observe_view(buf)
+                    eps = timed(x.reshape(1, C, h, w), t, plan.depth,
+                                [view_prompt(prompt, cam) if view_prompts else prompt])
+                    eps = np.asarray(eps, np.float32).reshape(C, h * w)
 
-                # DDIM step with eta and temperature tau (Algorithm 1, "Perform denoising"), then
-                # inverse render: z'_{i-1,n} = per-texel mean of the hit pixels (grouped by texel).
-                x_hit = np.take(x, plan.pix_sorted, axis=1)
-                e_hit = np.take(eps, plan.pix_sorted, axis=1)
-                noise_hit = job.ddim.T if job.ddim is not None else None  # in pix_sorted order
-                x_prev, x0_hit = ddim_step(x_hit, e_hit, coef, noise_hit)
-                z_new = np.add.reduceat(x_prev, plan.starts, axis=1).T / plan.count
-                track = keep_latest or advance_unvisited
-                if track or last:
-                    x0_mean = np.add.reduceat(x0_hit, plan.starts, axis=1).T / plan.count
+                    # 4. DDIM step with eta and temperature tau ("Perform denoising") and x0 prediction.
+                    x_prev, x0 = ddim_step(x, eps, coef, draws.ddim)
 
-                # Aggregate (Eq. 4): update where M_{i,n} > 0 and Q_{i,n} > Q_i; then M_i, Q_i.
-                q_old = Q[tx]
-                upd = plan.quality > q_old
-                z[tx[upd]] = z_new[upd]
-                if track:  # per-texel latest x0 (off the default path: it costs a reduceat per view)
-                    x0_latest[tx[upd]] = x0_mean[upd]
-                    x0_any[tx] = True
-                visited[tx] = True
-                Q[tx] = np.maximum(q_old, plan.quality)
+                    # 5. Inverse render: z'_{i-1,n} = R^-1(x_{i-1,n}; C_n), the per-texel mean.
+                    z_new = inverse_render_mean(plan, x_prev)
+                    x0_mean = inverse_render_mean(plan, x0) if track or last else None
 
-                if background == "carry" and not last:
-                    # the view's background takes its own DDIM step; view n of the next step
-                    # (the same base camera, re-jittered) renders it (the step's background draw,
-                    # unused for rendering now, is the background's DDIM noise)
-                    x_next = coef.prev_x0 * (coef.x0_x * x + coef.x0_eps * eps) + coef.prev_eps * eps
-                    if coef.prev_noise > 0 and job.background is not None:
-                        x_next[:, plan.background] += coef.prev_noise * job.background.T
-                    carry[n] = x_next
-                if last:  # x0 predictions are the outputs; aggregate them by the same rule.
-                    x0_img = coef.x0_x * x + coef.x0_eps * eps
-                    x0_views.append(x0_img.reshape(C, h, w))
-                    if plan.background.size:
-                        bg_x0 += x0_img[:, plan.background].sum(axis=1)
-                        bg_x0_n += plan.background.size
-                    last_bufs.append(buf)
-                    x0_tex[tx[upd]] = x0_mean[upd]
-                    x0_seen[tx] = True
-                stats.camera_steps += 1
-                stats.camera_step_s.append(time.perf_counter() - t_cs)
+                    # 6. Aggregate (Eq. 4): U = M_{i,n} > 0 and Q_{i,n} > Q_i; then M_i, Q_i.
+                    q_old = Q[tx]
+                    upd = plan.quality > q_old
+                    z[tx[upd]] = z_new[upd]
+                    if track:
+                        x0_latest[tx[upd]] = x0_mean[upd]
+                        x0_any[tx] = True
+                    visited[tx] = True
+                    Q[tx] = np.maximum(q_old, plan.quality)
+
+                    if background == "carry" and not last:
+                        backgrounds.carry_step(n, plan, draws, coef, x0, eps)
+                    if last:  # x0 predictions are the outputs; aggregate them by the same rule.
+                        x0_views.append(x0.reshape(C, h, w))
+                        if plan.background.size:
+                            bg_x0 += x0[:, plan.background].sum(axis=1)
+                            bg_x0_n += plan.background.size
+                        last_bufs.append(buf)
+                        x0_tex[tx[upd]] = x0_mean[upd]
+                        x0_seen[tx] = True
                 if callback is not None:
                     callback(
                         SimsEvent(
                             round=round_label, step=step, steps=schedule.steps, level=i, t=t, t_prev=t_prev,
-                            view=n, views=N, camera=cam, plan=plan, z_in=z_in, renoised=seen_before,
-                            written=upd, x_in=x.reshape(C, h, w), eps=eps.reshape(C, h, w),
+                            view=n, views=len(cameras[step]), camera=cam, plan=plan, z_in=z_in,
+                            renoised=seen_before, written=upd, x_in=x.reshape(C, h, w), eps=eps.reshape(C, h, w),
                         )
                     )
             # z_{i-1} = z_{i-1,N}
@@ -537,6 +582,8 @@ def sims(
     finally:
         stats.wait_s = fetch.wait_s
         fetch.close()
+    stats.denoise_s = timed.seconds
+    stats.denoiser_calls = timed.calls
     stats.total_s = time.perf_counter() - t_start
     return SimsResult(
         texture=z.reshape(H, W, C),
@@ -546,8 +593,8 @@ def sims(
         views=last_bufs,
         cameras=list(cameras[-1]),
         stats=stats,
-        x0_latest=x0_latest.reshape(H, W, C) if keep_latest or advance_unvisited else None,
-        x0_any=x0_any.reshape(H, W) if keep_latest or advance_unvisited else None,
+        x0_latest=x0_latest.reshape(H, W, C) if track else None,
+        x0_any=x0_any.reshape(H, W) if track else None,
         background_x0=(bg_x0 / bg_x0_n).astype(np.float32) if bg_x0_n else None,
     )
 
