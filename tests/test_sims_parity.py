@@ -16,9 +16,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from texfusion_rt.models import load_model
 from texfusion_rt.oracle import quad_buffers
+from texfusion_rt.projection import plan_view
 from texfusion_rt.schedule import alphas_cumprod, ddim_schedule, schedule_from_timesteps
-from texfusion_rt.sims import sims
+from texfusion_rt.sims import draw_view_noise, run_seed, sims
 
 torch = pytest.importorskip("torch")
 diffusers = pytest.importorskip("diffusers")
@@ -48,11 +50,7 @@ class NumpyEps:
 
 
 def _tiny_unet():
-    if not (TINY / "manifest.json").exists():
-        pytest.skip("bundled tiny model models/tiny-sd2-depth not present yet")
-    models = pytest.importorskip("texfusion_rt.models")
-    model = models.load_model(TINY)
-    return model.make_denoiser(guidance="joint", w_joint=5.0)
+    return load_model(TINY).make_denoiser(guidance="joint", w_joint=5.0)
 
 
 def _diffusers_loop(eps_fn, x_T, sched, steps_t_prev, eta, noises):
@@ -82,15 +80,14 @@ def _sims_quad(eps_fn, x_T, schedule, eta, seed):
 
 
 def _injected_noise(seed, schedule):
-    """Replay SIMS's documented draws on a full-frame quad: one integer from the run's generator,
-    then per step s the view's child generator (seed, s, 1) gives varepsilon as (k, C) for the
-    hit pixels grouped by texel, which on the 1:1 quad is every pixel in ascending order."""
-    from texfusion_rt.sims import child_rng
-
-    base = int(np.random.default_rng(seed).integers(0, 2**63))
+    """SIMS's own draws on the full-frame quad (:func:`draw_view_noise` owns the contract): the
+    run seed from the run's generator, then per step s view 0's varepsilon_{s,0} on the image."""
+    base = run_seed(np.random.default_rng(seed))
+    plan = plan_view(quad_buffers(SIZE))
     n = SIZE[0] * SIZE[1]
-    return [child_rng(base, s, 1).standard_normal((n, C), dtype=np.float32).T.reshape((C,) + SIZE)
-            for s in range(schedule.steps)]
+    draws = [draw_view_noise(base, s, 0, plan, texels=n, channels=C, renoise="shared", ddim=True)
+             for s in range(schedule.steps)]
+    return [d.ddim.reshape((C,) + SIZE) for d in draws]
 
 
 def _scheduler():
