@@ -1,5 +1,5 @@
-"""Instruments 2 and 3 on real meshes (bunny, suzanne) with the Foundation's ray caster, and the
-two-round driver end to end with a field oracle.
+"""Oracle recovery and re-noising marginals on real meshes (bunny, suzanne) with the Embree ray
+caster, and the two-round driver end to end with a field oracle.
 
 Camera choice: the re-noising statistics use the object preset's nine cameras without jitter (at
 round 1's FOV and texture size) so that every seen texel is visited at every step. With round 1's
@@ -11,21 +11,21 @@ table. Point-mass recovery (s = 0) is exact either way and is tested with jitter
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 
+from conftest import shared_mesh_path
 from texfusion_rt.cameras import jitter_cameras, object_cameras
+from texfusion_rt.config import load_config
+from texfusion_rt.errors import ConfigError
+from texfusion_rt.mesh import load_mesh
 from texfusion_rt.oracle import FieldOracle, NullDenoiser, OracleDenoiser, PlaneWaveField, WriteTracker, smooth_field
+from texfusion_rt.raycast import RayCaster
+from texfusion_rt.rounds import RoundsConfig, guidance_for, round_schedules, texfusion_rounds, upsample_nearest
 from texfusion_rt.schedule import alphas_cumprod, ddim_schedule
 from texfusion_rt.sims import sims
+from texfusion_rt.texsize import round_layout
 
-raycast = pytest.importorskip("texfusion_rt.raycast")
-texsize = pytest.importorskip("texfusion_rt.texsize")
-mesh_mod = pytest.importorskip("texfusion_rt.mesh")
-
-MESHES = Path(__file__).resolve().parents[1].parent / "shared" / "meshes"
 SD2 = {"num_train_timesteps": 1000, "beta_start": 0.00085, "beta_end": 0.012, "beta_schedule": "scaled_linear"}
 AB = alphas_cumprod(SD2)
 C = 4
@@ -45,12 +45,9 @@ def _session_meshes(request):
 def _scene(name):
     """(mesh, layout, ray caster) of a shared mesh, once per session."""
     if name not in _CACHE:
-        path = MESHES / name
-        if not path.exists():
-            pytest.skip(f"shared mesh {path} not present")
         loader = _CACHE.get("_prepared")
-        m = loader(name) if loader is not None else mesh_mod.load_mesh(path)
-        _CACHE[name] = (m, texsize.round_layout(m), raycast.RayCaster.from_mesh(m))
+        m = loader(name) if loader is not None else load_mesh(shared_mesh_path(name))
+        _CACHE[name] = (m, round_layout(m), RayCaster.from_mesh(m))
     return _CACHE[name]
 
 
@@ -147,8 +144,6 @@ def test_marginals_on_bunny():
 
 
 def test_two_rounds_with_field_oracle():
-    from texfusion_rt.rounds import RoundsConfig, round_schedules, texfusion_rounds, upsample_nearest
-
     m, lay, rc = _scene("suzanne.ply")
     field = PlaneWaveField(C, np.random.default_rng(5))
     oracle = FieldOracle(field, 0.0, AB)
@@ -180,8 +175,6 @@ def test_two_rounds_with_field_oracle():
 
 
 def test_human_preset_rounds():
-    from texfusion_rt.rounds import RoundsConfig, guidance_for, texfusion_rounds
-
     assert guidance_for("human") == {"guidance": "joint+text", "w_joint": 5.0, "w_text": 3.0}
     assert guidance_for("object") == {"guidance": "joint", "w_joint": 5.0}
     m, _, rc = _scene("suzanne.ply")
@@ -202,8 +195,6 @@ def test_human_preset_rounds():
 def test_two_rounds_determinism():
     """Determinism at the driver level: same seed, same bytes (jitter, z_T, encode, both rounds);
     another seed differs."""
-    from texfusion_rt.rounds import RoundsConfig, texfusion_rounds
-
     m, lay, rc = _scene("suzanne.ply")
     field = PlaneWaveField(C, np.random.default_rng(5))
     cfg = RoundsConfig(steps=4)
@@ -227,9 +218,6 @@ def test_background_noise_against_the_oracle_prior_marginal(background):
     pixel of x_{i,n} has std 1 at every level. Object pixels do (s = 0.5, mu scaled to
     E[x0^2] = 1); the background does with "unit", and with "sigma" it is sqrt(1 - alpha_i),
     the noise of level i alone (a background x0 of exactly 0): 0.66 at t = 314."""
-    from texfusion_rt.config import load_config
-    from texfusion_rt.errors import ConfigError
-
     m, lay, rc = _scene("bunny.ply")
     tex = lay.tex_shape1
     s = 0.5
