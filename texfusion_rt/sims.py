@@ -637,17 +637,16 @@ def synchronized_steps(
         t = int(schedule.timesteps[i])
         abar_i, abar_p = float(schedule.abar[i]), float(schedule.abar[i - 1])
         coef = ddim_coefficients(abar_i, abar_p, eta=eta, tau=tau)
-        bufs = [buffers(cam) for cam in cameras[step]]
+        plans = [plan_view(buffers(cam)) for cam in cameras[step]]
+        bufs = [plan.buf for plan in plans]
         h, w = bufs[0].height, bufs[0].width
         xs = np.empty((len(bufs), C, h * w), np.float32)
-        for n, buf in enumerate(bufs):
-            miss = np.ones(h * w, bool)
-            miss[buf.pix] = False
-            xs[n][:, miss] = rng.standard_normal((int(miss.sum()), C), dtype=np.float32).T
+        for n, plan in enumerate(plans):
+            bg = rng.standard_normal((plan.background.size, C), dtype=np.float32).T
             if background_latent is not None:
-                xs[n][:, miss] = (np.float32(np.sqrt(1.0 - abar_i)) * xs[n][:, miss]
-                                  + np.float32(np.sqrt(abar_i)) * np.asarray(background_latent, np.float32)[:, None])
-            xs[n][:, buf.pix] = np.take(z, buf.pix_texel, axis=0).T
+                bg = (np.float32(np.sqrt(1.0 - abar_i)) * bg
+                      + np.float32(np.sqrt(abar_i)) * np.asarray(background_latent, np.float32)[:, None])
+            xs[n] = render(plan, np.take(z, plan.texels, axis=0), bg)  # R(z_i; C_n)
         depth = np.stack([np.asarray(b.depth if b.depth_image is None else b.depth_image, np.float32)[None]
                           for b in bufs])
         prompts = [view_prompt(prompt, b.camera) if view_prompts else prompt for b in bufs]
