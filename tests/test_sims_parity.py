@@ -3,10 +3,11 @@ pixels makes SIMS plain DDIM; its final latents must equal a loop over diffusers
 driving the same denoiser, to <= 1e-5, with eta = 0 and with eta > 0 and the same noise.
 
 Tolerance: 1e-5 relative to the latents' scale, ``max|ours - ref| <= 1e-5 * max(1, max|ref|)``.
-With the numpy stand-in the latents stay O(1) and this is 1e-5 absolute (we see ~2e-6). The tiny
-random-weight UNet drives latents to |x| ~ 40-60, where one float32 ulp is 4-8e-6: the two loops
-differ only by rounding (op order, float64 vs float32 alphas) amplified along 20-50 steps, ~1e-6
-relative. A per-step check (both sides stepping from the same state) agrees to 1e-6 relative.
+With the numpy stand-in the latents stay O(1) and this is 1e-5 absolute. The tiny random-weight
+UNet drives latents to tens, where one float32 ulp is several 1e-6: the two loops differ only by
+rounding (op order, float64 vs float32 alphas) amplified along 20-50 steps. A per-step check
+(both sides stepping from the same state) must agree to 1e-6 relative. bench/bench_sims_parity.py
+prints the deviations and latent scales these tolerances leave room for.
 """
 
 from __future__ import annotations
