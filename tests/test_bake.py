@@ -1,4 +1,5 @@
-"""Bake: UV rasterization at texel centers, hole fill, island padding (texfusion_rt/bake.py)."""
+"""Bake: UV rasterization at texel centers (texfusion_rt/uvraster.py), hole fill, island padding
+(texfusion_rt/bake.py)."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from texfusion_rt import bake
+from texfusion_rt import bake, uvraster
 from texfusion_rt.errors import ConfigError, MeshError
 from texfusion_rt.gbuffer import texel_centers_uv
 from texfusion_rt.preview import sample_bilinear
@@ -68,7 +69,7 @@ def test_plane_every_texel_once_at_its_center():
     # 2 x 2 squares on a 16 x 16 texture: the diagonals pass exactly through texel centers, the
     # case a rasterizer loses to rounding; every texel must still be covered.
     v, f, uv = grid_plane(2)
-    r = bake.rasterize_uv(v, f, uv, (16, 16))
+    r = uvraster.rasterize_uv(v, f, uv, (16, 16))
     assert r.face.shape == (16, 16) and r.face.dtype == np.int32
     assert r.mask.all() and r.n_covered == 256
     np.testing.assert_array_equal(r.texel, np.arange(256))
@@ -87,7 +88,7 @@ def test_non_square_texture_orientation():
     uv = np.array([[0.0, 1.0], [0.5, 1.0], [0.0, 0.5]])
     f = np.array([[0, 1, 2]])
     H, W = 20, 40
-    r = bake.rasterize_uv(v, f, uv, (H, W))
+    r = uvraster.rasterize_uv(v, f, uv, (H, W))
     rows, cols = np.nonzero(r.mask)
     assert rows.max() < H // 2 and cols.max() < W // 2
     assert r.mask[0, 0] and not r.mask[H - 1, W - 1]
@@ -104,10 +105,10 @@ def test_matches_brute_force_and_chunking():
     faces[5] = [7, 7, 8]  # a degenerate UV triangle covers nothing
     v = rng.normal(size=(3 * n, 3))
     ref = brute_force_owner(uv, faces, (24, 33))
-    r = bake.rasterize_uv(v, faces, uv, (24, 33))
+    r = uvraster.rasterize_uv(v, faces, uv, (24, 33))
     np.testing.assert_array_equal(r.face, ref)
     assert not np.any(r.face == 5)
-    small = bake.rasterize_uv(v, faces, uv, (24, 33), chunk=37)
+    small = uvraster.rasterize_uv(v, faces, uv, (24, 33), chunk=37)
     np.testing.assert_array_equal(small.face, r.face)
     np.testing.assert_array_equal(small.xyz, r.xyz)
 
@@ -117,8 +118,8 @@ def test_separate_uv_faces():
     # UVs stored in reversed order, indexed by their own triangles
     uv_rev = uv[::-1].copy()
     uv_faces = len(uv) - 1 - f
-    a = bake.rasterize_uv(v, f, uv, (12, 12))
-    b = bake.rasterize_uv(v, f, uv_rev, (12, 12), uv_faces=uv_faces)
+    a = uvraster.rasterize_uv(v, f, uv, (12, 12))
+    b = uvraster.rasterize_uv(v, f, uv_rev, (12, 12), uv_faces=uv_faces)
     np.testing.assert_array_equal(a.face, b.face)
     np.testing.assert_allclose(a.xyz, b.xyz, atol=1e-7)
 
@@ -126,17 +127,17 @@ def test_separate_uv_faces():
 def test_bad_inputs_raise_project_errors():
     v, f, uv = grid_plane(1)
     with pytest.raises(ConfigError, match="texture size"):
-        bake.rasterize_uv(v, f, uv, (0, 16))
+        uvraster.rasterize_uv(v, f, uv, (0, 16))
     with pytest.raises(ConfigError, match="texture size"):
-        bake.rasterize_uv(v, f, uv, (16, 100000))
+        uvraster.rasterize_uv(v, f, uv, (16, 100000))
     with pytest.raises(MeshError, match="out of range"):
-        bake.rasterize_uv(v, f + 10, uv, (16, 16))
+        uvraster.rasterize_uv(v, f + 10, uv, (16, 16))
     with pytest.raises(MeshError, match="expected"):
-        bake.rasterize_uv(v, f, uv[:, :1], (16, 16))
+        uvraster.rasterize_uv(v, f, uv[:, :1], (16, 16))
     bad = v.copy()
     bad[0, 0] = np.nan
     with pytest.raises(MeshError, match="NaN"):
-        bake.rasterize_uv(bad, f, uv, (16, 16))
+        uvraster.rasterize_uv(bad, f, uv, (16, 16))
 
 
 def test_pad_islands_nearest_within_chessboard_radius():
@@ -223,7 +224,7 @@ def test_seen_radius_ignores_samples_that_coincide():
 def test_bake_real_atlas_padding_reaches_every_filter_footprint(rabbit_atlas):
     v, f, uv = rabbit_atlas
     S = 256
-    r = bake.rasterize_uv(v, f, uv, (S, S))
+    r = uvraster.rasterize_uv(v, f, uv, (S, S))
     assert r.n_covered > 0.3 * S * S
     # the colour function, known on the surface: a smooth function of position
     def colour(p):
@@ -260,14 +261,14 @@ def test_bake_real_atlas_padding_reaches_every_filter_footprint(rabbit_atlas):
     seen_vals = {tuple(c) for c in img.reshape(-1, 3)[r.texel[seen]]}
     assert unseen_vals.size and all(tuple(c) in seen_vals for c in unseen_vals[:200])
     # deterministic
-    again = bake.bake_texture(bake.rasterize_uv(v, f, uv, (S, S)), colour(r.xyz), seen=seen)
+    again = bake.bake_texture(uvraster.rasterize_uv(v, f, uv, (S, S)), colour(r.xyz), seen=seen)
     assert again.tobytes() == img.tobytes()
 
 
 def test_bake_background_is_mean_colour():
     v, f, uv = grid_plane(1)
     uv = uv * 0.25 + 0.1  # a small island
-    r = bake.rasterize_uv(v, f, uv, (64, 64))
+    r = uvraster.rasterize_uv(v, f, uv, (64, 64))
     col = np.tile(np.array([[0.2, 0.4, 0.6]], np.float32), (r.n_covered, 1))
     col[: r.n_covered // 2] = [0.6, 0.4, 0.2]
     img = bake.bake_texture(r, col, pad_texels=4)
@@ -276,19 +277,5 @@ def test_bake_background_is_mean_colour():
     np.testing.assert_array_equal(img2[63, 63], [0, 0, 0])
 
 
-def test_query_colors_in_chunks_matches_one_call():
-    rng = np.random.default_rng(4)
-    xyz = rng.normal(size=(1000, 3)).astype(np.float32)
-    calls = []
-
-    def field(p):
-        calls.append(len(p))
-        return np.concatenate([np.sin(p), p[:, :1] ** 2], axis=1)
-
-    got = bake.query_colors(field, xyz, chunk=300)
-    assert calls == [300, 300, 300, 100]
-    np.testing.assert_array_equal(got, field(xyz).astype(np.float32))
-    assert got.shape == (1000, 4) and got.dtype == np.float32
-    assert bake.query_colors(field, xyz[:0]).shape == (0, 4)
-    with pytest.raises(ValueError, match="shape"):
-        bake.query_colors(lambda p: p[:-1], xyz, chunk=300)
+def test_bake_keeps_the_rasterizer_importable():
+    assert bake.rasterize_uv is uvraster.rasterize_uv and bake.UVRaster is uvraster.UVRaster

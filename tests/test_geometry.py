@@ -15,6 +15,7 @@ from texfusion_rt.cameras import (
     sphere_fov,
     view_label,
 )
+from texfusion_rt.geometry import sample_surface
 from texfusion_rt.projection import (
     inverse_render_max,
     inverse_render_sum_count,
@@ -275,8 +276,6 @@ def test_buffer_fields_are_consistent(bunny_buffers, prepared):
 def test_visible_fraction(prepared):
     m = prepared("bunny.ply")
     rc = RayCaster.from_mesh(m)
-    from texfusion_rt.raycast import sample_surface
-
     pts, _ = sample_surface(m.vertices, m.faces, 4000, np.random.default_rng(0))
     layout = round_layout(m)
     one = rc.visible_fraction(object_cameras(layout.fov2_deg)[:1], pts)

@@ -10,7 +10,8 @@ import trimesh
 
 from conftest import MESH_FILES
 from texfusion_rt.errors import MeshError
-from texfusion_rt.mesh import axis_rotation, load_mesh, read_mesh, triangle_areas
+from texfusion_rt.geometry import triangle_areas
+from texfusion_rt.mesh import axis_rotation, load_mesh, read_mesh
 from texfusion_rt.uv import uv_problems
 
 

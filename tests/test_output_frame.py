@@ -102,7 +102,7 @@ def _same_point_set(a: np.ndarray, b: np.ndarray, tol: float) -> None:
 
 @pytest.mark.parametrize("build", [_zup_stl, _nested_scene, _long_mesh], ids=["z-up-stl", "nested-gltf", "long"])
 def test_meshes_are_written_in_the_input_frame(tmp_path, model, build):
-    from texfusion_rt.outputs import smooth_normals
+    from texfusion_rt.geometry import smooth_normals
     from texfusion_rt.pipeline import texture_mesh
 
     path, input_vertices, extra = build(tmp_path)

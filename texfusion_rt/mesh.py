@@ -30,7 +30,9 @@ from typing import Literal
 
 import numpy as np
 
+from . import uv as uvmod
 from .errors import MeshError
+from .geometry import triangle_areas
 
 log = logging.getLogger(__name__)
 
@@ -117,16 +119,6 @@ class RawMesh:
     source: str
     removed_faces: dict
     source_files: tuple[str, ...] = ()
-
-
-def triangle_areas(tri: np.ndarray) -> np.ndarray:
-    """Areas of triangles. tri : (m, 3, 2) or (m, 3, 3). Returns (m,) float64."""
-    tri = np.asarray(tri, np.float64)
-    e1 = tri[:, 1] - tri[:, 0]
-    e2 = tri[:, 2] - tri[:, 0]
-    if tri.shape[-1] == 2:
-        return 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
-    return 0.5 * np.linalg.norm(np.cross(e1, e2), axis=1)
 
 
 # --------------------------------------------------------------------------- files a mesh names
@@ -496,8 +488,6 @@ def load_mesh(
     fails if the file's UVs are missing or invalid; "xatlas" always builds a new atlas.
     max_faces : refuse meshes above this face count (default :data:`texfusion_rt.uv.MAX_ATLAS_FACES`).
     """
-    from . import uv as uvmod
-
     raw = read_mesh(path)
     name = Path(raw.source).name
     try:

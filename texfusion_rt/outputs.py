@@ -42,6 +42,7 @@ import numpy as np
 
 from .consistency import srgb_to_linear
 from .errors import OutputError
+from .geometry import smooth_normals
 
 log = logging.getLogger(__name__)
 
@@ -656,29 +657,6 @@ def _check_textured_mesh(vertices, faces, uv, path: Path) -> tuple[np.ndarray, n
     if not (np.all(np.isfinite(v)) and np.all(np.isfinite(t))):
         raise ValueError(f"{path.name}: vertices or uv contain NaN or infinite values")
     return v, f.astype(np.int64), t
-
-
-def smooth_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Area-weighted vertex normals that ignore UV seams.
-
-    Vertices at the same position (copies made for a UV seam) share one normal, so shading is
-    smooth across seams. vertices (n, 3) float, faces (m, 3) int. Returns (n, 3) float32 unit
-    vectors; a vertex with no non-degenerate face gets +y.
-    """
-    v = np.asarray(vertices, dtype=np.float64)
-    f = np.asarray(faces, dtype=np.int64)
-    _, weld = np.unique(v, axis=0, return_inverse=True)
-    weld = weld.reshape(-1)
-    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])  # length = 2 * area
-    corner = weld[f].reshape(-1)  # welded vertex of each face corner
-    k = int(weld.max()) + 1
-    acc = np.stack([np.bincount(corner, weights=np.repeat(fn[:, a], 3), minlength=k) for a in range(3)], 1)
-    n = acc[weld]
-    length = np.linalg.norm(n, axis=1)
-    bad = length < 1e-20
-    n[bad] = (0.0, 1.0, 0.0)
-    length[bad] = 1.0
-    return (n / length[:, None]).astype(np.float32)
 
 
 def write_glb(

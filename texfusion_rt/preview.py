@@ -26,7 +26,8 @@ import numpy as np
 from .cameras import Camera, fit_fov, orbit_camera
 from .errors import MeshError
 from .mesh import file_references, trimesh_load
-from .outputs import smooth_normals, tile_images
+from .geometry import smooth_normals
+from .outputs import tile_images
 
 log = logging.getLogger(__name__)
 

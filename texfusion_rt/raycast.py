@@ -36,6 +36,7 @@ import numpy as np
 
 from .cameras import Camera
 from .gbuffer import ViewBuffers, uv_to_texel
+from .geometry import sample_surface  # noqa: F401  re-export: callers import it from here
 
 
 class RayBackend(Protocol):
@@ -444,16 +445,3 @@ def _extra_offsets(n: int) -> np.ndarray:
     off = np.array(_EXTRA_SAMPLES[n], np.float64)
     off.setflags(write=False)
     return off
-
-
-def sample_surface(vertices: np.ndarray, faces: np.ndarray, count: int, rng: np.random.Generator):
-    """Area-uniform random surface points. Returns points (count, 3) float64 and face (count,) int64."""
-    from .mesh import triangle_areas
-
-    tri = np.asarray(vertices, np.float64)[faces]
-    area = triangle_areas(tri)
-    face = rng.choice(len(faces), size=count, p=area / area.sum())
-    r1, r2 = rng.random(count), rng.random(count)
-    s = np.sqrt(r1)
-    b = np.stack([1 - s, s * (1 - r2), s * r2], axis=-1)
-    return np.einsum("kj,kjc->kc", b, tri[face]), face

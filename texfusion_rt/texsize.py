@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .cameras import CAMERA_DISTANCE, Preset, fit_fov, preset_cameras, sphere_fov
+from .geometry import triangle_areas
 
 MAX_LATENT_TEXTURE = 2048
 
@@ -84,8 +85,6 @@ def latent_texture_size(
 
     vertices (n, 3), faces (m, 3), uv (n, 2); fov_deg of the round's cameras at ``distance``.
     """
-    from .mesh import triangle_areas
-
     v = np.asarray(vertices, np.float64)
     area = triangle_areas(v[faces])
     uv_area = triangle_areas(np.asarray(uv, np.float64)[faces])

@@ -4,12 +4,12 @@ Valid UVs: every used vertex inside [0, 1]^2, finite, and no face with (near) ze
 it has surface area (such a face would make the screen-space UV Jacobian, the sampler's quality
 measure, vanish). Overlapping charts are checked by :func:`uv_overlap_fraction` on a coarse grid.
 
-xatlas is tuned for speed (see :data:`DEFAULT_ATLAS` and ``bench/bench_geometry.py``). What
-dominates its run time on large meshes is chart growing and parametrizing large charts: bounding a
-chart's area to 1/256 of the surface made a 65k-face bunny about 10x faster (25 s -> 2.3 s on a
-loaded 2-core machine) for a utilization of 0.65 instead of 0.69, so meshes above
-``large_mesh_faces`` get that bound; smaller meshes keep xatlas's unbounded charts (fewer seams,
-already fast). Packing uses one growing iteration, a coarse resolution, no brute force.
+xatlas is tuned for speed (see :data:`DEFAULT_ATLAS`). What dominates its run time on large
+meshes is chart growing and parametrizing large charts: bounding a chart's area to 1/256 of the
+surface makes a 65k-face mesh several times faster for a slightly lower utilization (re-measure
+with ``bench/bench_geometry.py``), so meshes above ``large_mesh_faces`` get that bound; smaller
+meshes keep xatlas's unbounded charts (fewer seams, already fast). Packing uses one growing
+iteration, a coarse resolution, no brute force.
 Meshes above :data:`MAX_ATLAS_FACES` faces are refused with a clear error: decimate them first
 (``pip install 'texfusion-rt[repair]'`` gives open3d's quadric decimation,
 :func:`decimate_with_open3d`).
@@ -23,11 +23,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import MeshError
+from .geometry import triangle_areas, weld_vertices
+from .uvraster import rasterize_uv
 
 log = logging.getLogger(__name__)
 
-#: Largest face count given to xatlas. Chart computation is roughly linear in faces (about 0.05 ms
-#: per face on one core here), so this bounds the atlas step to well under a minute.
+#: Largest face count given to xatlas. Chart computation is roughly linear in faces (per-face cost:
+#: ``bench/bench_geometry.py``), so this bounds the atlas step to well under a minute.
 MAX_ATLAS_FACES = 500_000
 #: Fraction of UV area that may be covered twice before existing UVs are rejected.
 MAX_UV_OVERLAP = 0.01
@@ -62,8 +64,6 @@ def uv_problems(vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray) -> str 
 
     vertices (n, 3), faces (m, 3), uv (n, 2).
     """
-    from .mesh import triangle_areas
-
     used = np.unique(faces)
     u = uv[used]
     if not np.all(np.isfinite(u)):
@@ -94,9 +94,6 @@ def uv_overlap_fraction(uv_tri: np.ndarray, resolution: int = 512) -> float:
     uv_tri : (m, 3, 2). Compares the summed UV triangle areas with the union's area, measured as
     the texel centers of a ``resolution``^2 raster that some triangle covers.
     """
-    from .bake import rasterize_uv
-    from .mesh import triangle_areas
-
     m = uv_tri.shape[0]
     total = float(triangle_areas(uv_tri).sum())
     if total <= 0:
@@ -113,12 +110,10 @@ def build_atlas(vertices: np.ndarray, faces: np.ndarray, options: AtlasOptions =
 
     Vertices are split along chart seams; faces keep their order.
     """
-    import xatlas
+    import xatlas  # a compiled extension, loaded only when an atlas is built
 
     atlas = xatlas.Atlas()
     atlas.add_mesh(np.ascontiguousarray(vertices, np.float32), np.ascontiguousarray(faces, np.uint32))
-    from .mesh import triangle_areas
-
     co = xatlas.ChartOptions()
     co.max_iterations = options.max_iterations
     if options.max_chart_area_fraction is not None and len(faces) > options.large_mesh_faces:
@@ -150,8 +145,6 @@ def ensure_uvs(
     options: AtlasOptions = DEFAULT_ATLAS,
 ):
     """Keep valid UVs or build an atlas. Returns (vertices, faces, uv, source, utilization)."""
-    from .mesh import triangle_areas
-
     if mode not in ("auto", "keep", "xatlas"):
         raise MeshError(f"{name}: unknown UV mode {mode!r}; expected auto, keep or xatlas")
     if mode != "xatlas":
@@ -173,14 +166,6 @@ def ensure_uvs(
     v, f = weld_vertices(vertices, faces)
     v, f, u, util = build_atlas(v, f, options)
     return v, f, u, "xatlas", util
-
-
-def weld_vertices(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Merge vertices at identical positions, so that xatlas sees connected surfaces: a triangle
-    soup (STL) or a mesh split along discarded UV seams would otherwise become one chart per
-    piece. vertices (n, 3), faces (m, 3) -> (n', 3), (m, 3)."""
-    uniq, inverse = np.unique(np.asarray(vertices, np.float64), axis=0, return_inverse=True)
-    return uniq, inverse.reshape(-1)[np.asarray(faces)]
 
 
 def decimate_with_open3d(vertices: np.ndarray, faces: np.ndarray, target_faces: int):
