@@ -3,7 +3,9 @@
     python bench/bench_geometry.py [--repeats N] [--skip-atlas]
 
 Prints medians. Targets: buffers at 64x64 on bunny (Jacobian and depth included) <= 1 ms per
-view; atlas for bunny subdivided once (65k faces) <= 3 s.
+view; atlas for bunny subdivided once (65k faces) <= 3 s. The atlas lines compare xatlas's own
+defaults (unbounded charts) with texfusion-rt's (charts bounded to 1/256 of the surface on large
+meshes): time, time per face and utilization, the figures ``texfusion_rt/uv.py`` refers to.
 """
 
 from __future__ import annotations
@@ -66,7 +68,8 @@ def bench_atlas() -> None:
     ):
         t0 = time.perf_counter()
         _, _, _, util = build_atlas(v, f, opts)
-        print(f"  {label:22s} {time.perf_counter() - t0:6.2f} s  utilization {util:.3f}")
+        dt = time.perf_counter() - t0
+        print(f"  {label:22s} {dt:6.2f} s  ({1e3 * dt / len(f):.4f} ms/face)  utilization {util:.3f}")
 
 
 def main() -> None:
