@@ -7,8 +7,12 @@ import json
 
 import numpy as np
 
+from texfusion_rt.cameras import preset_cameras
 from texfusion_rt.errors import ConfigError
-from texfusion_rt.mesh import AXES
+from texfusion_rt.geometry import sample_surface
+from texfusion_rt.mesh import AXES, load_mesh
+from texfusion_rt.raycast import RayCaster
+from texfusion_rt.texsize import round_layout
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -26,14 +30,19 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+def visible_fraction(caster: RayCaster, cameras, points: np.ndarray) -> float:
+    """Fraction of ``points`` (n, 3) on the surface seen by at least one camera.
+
+    A point is seen when it projects inside the image and the ray from the eye towards it
+    first hits the surface within 1e-4 (normalized units) of it (:meth:`RayCaster.visibility`).
+    """
+    seen = caster.visibility(cameras, points)
+    return float(seen.any(axis=0).mean())
+
+
 def inspect_mesh(path: str, preset: str = "object", up: str = "+y", front: str = "+x", uv: str = "auto",
                  resolution: int = 64, samples: int = 20000) -> dict:
     """The report of ``texfusion-rt inspect`` as a dict."""
-    from texfusion_rt.cameras import preset_cameras
-    from texfusion_rt.mesh import load_mesh
-    from texfusion_rt.raycast import RayCaster, sample_surface
-    from texfusion_rt.texsize import round_layout
-
     if resolution < 8:
         raise ConfigError(f"--resolution {resolution} is too small; expected at least 8")
     mesh = load_mesh(path, up=up, front=front, uv=uv)
@@ -57,8 +66,8 @@ def inspect_mesh(path: str, preset: str = "object", up: str = "+y", front: str =
         "fov_deg": [round(layout.fov1_deg, 2), round(layout.fov2_deg, 2)],
         "latent_texture": [layout.size1, layout.size2],
         "round1_pixels_below_one_texel": round(float((jac < 1.0).mean()) if jac.size else 0.0, 4),
-        "surface_seen": round(caster.visible_fraction(cams2, pts), 4),
-        "surface_seen_round1_fixed": round(caster.visible_fraction(cams1, pts), 4),
+        "surface_seen": round(visible_fraction(caster, cams2, pts), 4),
+        "surface_seen_round1_fixed": round(visible_fraction(caster, cams1, pts), 4),
     }
 
 

@@ -6,9 +6,15 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from conftest import shared_mesh_path
+from texfusion_rt.cameras import object_cameras
+from texfusion_rt.cli.inspect_cmd import visible_fraction
+from texfusion_rt.geometry import sample_surface
+from texfusion_rt.raycast import RayCaster
+from texfusion_rt.texsize import round_layout
 
 
 def _cli(*args, cwd=None):
@@ -55,3 +61,13 @@ def test_inspect_bad_input_one_line_exit_2(tmp_path, content, name, needle):
 def test_inspect_bad_option_exit_2():
     r = _cli("inspect", str(shared_mesh_path("rabbit.obj")), "--preset", "robot")
     assert r.returncode == 2 and "Traceback" not in r.stderr
+
+
+def test_visible_fraction(prepared):
+    m = prepared("bunny.ply")
+    rc = RayCaster.from_mesh(m)
+    pts, _ = sample_surface(m.vertices, m.faces, 4000, np.random.default_rng(0))
+    layout = round_layout(m)
+    one = visible_fraction(rc, object_cameras(layout.fov2_deg)[:1], pts)
+    nine = visible_fraction(rc, object_cameras(layout.fov2_deg), pts)
+    assert 0.2 < one < 0.6 < nine <= 1.0
