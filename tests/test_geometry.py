@@ -3,6 +3,11 @@ render / inverse-render properties."""
 
 from __future__ import annotations
 
+import builtins
+import logging
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 
@@ -15,7 +20,6 @@ from texfusion_rt.cameras import (
     sphere_fov,
     view_label,
 )
-from texfusion_rt.geometry import sample_surface
 from texfusion_rt.projection import (
     inverse_render_max,
     inverse_render_sum_count,
@@ -23,7 +27,8 @@ from texfusion_rt.projection import (
     scatter_max,
     scatter_mean,
 )
-from texfusion_rt.raycast import RayCaster
+from texfusion_rt import raycast
+from texfusion_rt.raycast import EmbreeBackend, NumpyBackend, RayCaster
 from texfusion_rt.texsize import round_layout
 
 
@@ -273,11 +278,60 @@ def test_buffer_fields_are_consistent(bunny_buffers, prepared):
         assert np.array_equal(buf.pix_texel, buf.texel.ravel()[buf.pix])
 
 
-def test_visible_fraction(prepared):
-    m = prepared("bunny.ply")
-    rc = RayCaster.from_mesh(m)
-    pts, _ = sample_surface(m.vertices, m.faces, 4000, np.random.default_rng(0))
-    layout = round_layout(m)
-    one = rc.visible_fraction(object_cameras(layout.fov2_deg)[:1], pts)
-    nine = rc.visible_fraction(object_cameras(layout.fov2_deg), pts)
-    assert 0.2 < one < 0.6 < nine <= 1.0
+# ---------------------------------------------------------------- backend seam and fallback
+
+
+def test_coarse_hits_go_through_the_backend_protocol(prepared):
+    m = prepared("suzanne.ply")
+    cam = orbit_camera(30.0, 20.0, 40.0)
+    eye, dirs = cam.pixel_rays(32, 32)
+    d = dirs.reshape(-1, 3)
+    for backend in (EmbreeBackend(m.vertices, m.faces), NumpyBackend(m.vertices, m.faces)):
+        fine = backend.intersect(eye, d)
+        coarse = backend.intersect(eye, d, refine=False)
+        hit = fine[0] >= 0
+        assert hit.any() and np.mean(coarse[0] == fine[0]) > 0.999
+        same = hit & (coarse[0] == fine[0])
+        assert np.abs(coarse[1][same] - fine[1][same]).max() <= 1e-5
+
+
+def _block_embreex(monkeypatch):
+    """Make every ``import embreex...`` fail, as on a platform without an embreex wheel."""
+    for name in [k for k in sys.modules if k.split(".")[0] == "embreex"]:
+        monkeypatch.delitem(sys.modules, name)
+    real_import = builtins.__import__
+
+    def no_embreex(name, *args, **kwargs):
+        if name.split(".")[0] == "embreex":
+            raise ImportError(f"No module named {name!r}")
+        return real_import(name, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "__import__", no_embreex)
+    raycast._warn_numpy_fallback.cache_clear()
+
+
+def test_without_embreex_the_numpy_backend_casts_the_same_buffers(prepared, monkeypatch, caplog):
+    m = prepared("suzanne.ply")
+    cam = orbit_camera(0.0, 30.0, 40.0)
+    want = RayCaster.from_mesh(m, backend="numpy").buffers(cam, (64, 64), 32)
+    _block_embreex(monkeypatch)
+    with caplog.at_level(logging.WARNING, logger="texfusion_rt.raycast"):
+        first = RayCaster.from_mesh(m)  # backend="embree" asked for
+        second = RayCaster.from_mesh(m)
+    assert isinstance(first.backend, NumpyBackend) and isinstance(second.backend, NumpyBackend)
+    warnings = [r for r in caplog.records if "embreex is not installed" in r.getMessage()]
+    assert len(warnings) == 1 and "\n" not in warnings[0].getMessage()  # one line, once
+    got = first.buffers(cam, (64, 64), 32)
+    for name in ("face", "bary", "xyz", "texel", "jacobian", "depth"):
+        np.testing.assert_array_equal(getattr(got, name), getattr(want, name))
+    with pytest.raises(ImportError, match="embreex"):
+        EmbreeBackend(m.vertices, m.faces)
+
+
+def test_geometry_module_imports_numpy_only():
+    code = ("import sys, texfusion_rt.geometry; "
+            "print(sorted(k for k in sys.modules if k.split('.')[0] in "
+            "('texfusion_rt', 'scipy', 'trimesh', 'embreex', 'onnxruntime', 'xatlas')))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "['texfusion_rt', 'texfusion_rt.errors', 'texfusion_rt.geometry']"

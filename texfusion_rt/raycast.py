@@ -8,50 +8,58 @@ hit point ``(1 - u - v) p0 + u p1 + v p2``.
 
 :class:`RayCaster` turns hits into :class:`~texfusion_rt.gbuffer.ViewBuffers`:
 
-- Jacobian: analytic, from ray differentials on the hit triangle (no neighbour differences). For
-  a pixel ray ``o + s d(p, q)`` hitting the plane ``n . x = n . p0``, the hit point moves as
-  ``dX/dp = s (d_p - d (n . d_p) / (n . d))`` (same for q), and UV moves as ``M dX`` with the
-  per-face linear map ``M = T (E^T E)^-1 E^T`` (E: the face's edge vectors, T: its UV edges).
-  In texels, ``J = W H |du/dp dv/dq - du/dq dv/dp|``.
-- Depth for SD2-depth: inverse depth ``1 / z`` (z along the view axis), near is high. Per view,
-  the nearest surface maps to 1, the farthest to ``-1 + 2 * depth_gap`` and background to -1 (a
-  gap keeps the far side of the object apart from the background, as monocular depth of a
-  rendered object on an empty background would). Supersampling is adaptive: inverse depth is
-  linear in screen space on a plane, so a pixel that one plane covers has its exact pixel mean at
-  the center; only pixels at silhouettes and depth discontinuities (a 4-neighbour differs in hit,
-  or the second difference of inverse depth is large) get 2 (or 4, rotated grid) extra
-  sub-pixel rays, averaged with their center sample. A ray caster with ``depth_scale`` s > 1
-  also casts the depth map at s times the view resolution (``ViewBuffers.depth_image``), by the
-  same rule, for a ControlNet, which reads depth at image resolution (s = the VAE scale factor).
+- Jacobian (:func:`uv_jacobian`): analytic, from ray differentials on the hit triangle (no
+  neighbour differences). For a pixel ray ``o + s d(p, q)`` hitting the plane
+  ``n . x = n . p0``, the hit point moves as ``dX/dp = s (d_p - d (n . d_p) / (n . d))`` (same
+  for q), and UV moves as ``M dX`` with the per-face linear map ``M = T (E^T E)^-1 E^T``
+  (E: the face's edge vectors, T: its UV edges). In texels, ``J = W H |du/dp dv/dq - du/dq dv/dp|``.
+- Depth for SD2-depth: :func:`texfusion_rt.depth.sd2_depth` (the convention lives there), fed
+  with this caster's pixel-center hits and coarse (float32) hits for its supersamples. A ray
+  caster with ``depth_scale`` s > 1 also casts the depth map at s times the view resolution
+  (``ViewBuffers.depth_image``), by the same rule, for a ControlNet, which reads depth at image
+  resolution (s = the VAE scale factor).
+
+Backends: :func:`ray_backend` builds one by name. Where embreex is not installed (no wheel for
+the platform: it is an optional dependency there), "embree" falls back to the numpy backend with
+a one-line warning: the same results, far slower on large meshes.
 """
 
 from __future__ import annotations
 
 import copy
-from dataclasses import dataclass
+import logging
 from functools import lru_cache
 from typing import Protocol
 
 import numpy as np
 
 from .cameras import Camera
+from .depth import DepthOptions, sd2_depth
 from .gbuffer import ViewBuffers, uv_to_texel
 from .geometry import sample_surface  # noqa: F401  re-export: callers import it from here
 
+log = logging.getLogger(__name__)
+
 
 class RayBackend(Protocol):
-    def intersect(self, origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """origins (r, 3), directions (r, 3) float64 -> face (r,) int64, t (r,), u (r,), v (r,) float64."""
+    def intersect(self, origins: np.ndarray, directions: np.ndarray, refine: bool = True
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """origins (r, 3) or (3,), directions (r, 3) float64 -> face (r,) int64 (-1 on a miss),
+        t (r,), u (r,), v (r,) float64.
+
+        refine : exact hits (float64 t, u, v); False allows a faster, less precise answer where
+        float32 ``t`` is enough (depth supersamples, previews).
+        """
 
 
 class EmbreeBackend:
     """Embree scene of one triangle mesh (float32 inside Embree)."""
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray):
-        try:
+        try:  # imported here: embreex is optional where no wheel exists (see ray_backend)
             from embreex import rtcore_scene
             from embreex.mesh_construction import TriangleMesh
-        except ImportError:  # pragma: no cover - embreex is a runtime dependency
+        except ImportError:
             raise ImportError("embreex is missing: pip install embreex (or use backend='numpy')") from None
         self._scene = rtcore_scene.EmbreeScene()
         # keep references: Embree shares these buffers
@@ -119,7 +127,8 @@ class NumpyBackend:
         self.e2 = tri[:, 2] - tri[:, 0]
         self.chunk = chunk
 
-    def intersect(self, origins, directions):
+    def intersect(self, origins, directions, refine: bool = True):
+        """See :class:`RayBackend`; always exact (float64), so ``refine`` changes nothing."""
         d_all = np.asarray(directions, np.float64).reshape(-1, 3)
         o_all = np.broadcast_to(np.asarray(origins, np.float64), d_all.shape)
         r = d_all.shape[0]
@@ -155,16 +164,27 @@ class NumpyBackend:
         return face, tbest, ub, vb
 
 
-@dataclass(frozen=True)
-class DepthOptions:
-    """SD2-depth map settings: ``supersample`` extra rays per edge pixel (0, 2 or 4), averaged
-    with the pixel center's sample, ``gap`` between the
-    farthest surface and the background (normalized units), ``edge_jump`` second difference of inverse
-    depth, relative to the view's inverse-depth range, that marks a depth discontinuity."""
+def ray_backend(vertices: np.ndarray, faces: np.ndarray, backend: str = "embree") -> RayBackend:
+    """The ray backend ``backend`` ("embree" or "numpy") of a triangle mesh.
 
-    supersample: int = 2
-    gap: float = 0.1
-    edge_jump: float = 0.1
+    vertices (n, 3) float, faces (m, 3) int. "embree" without embreex installed gives the numpy
+    backend, with one warning per process.
+    """
+    if backend == "embree":
+        try:
+            return EmbreeBackend(vertices, faces)
+        except ImportError:
+            _warn_numpy_fallback()
+            return NumpyBackend(vertices, faces)
+    if backend == "numpy":
+        return NumpyBackend(vertices, faces)
+    raise ValueError(f"unknown ray backend {backend!r}; expected 'embree' or 'numpy'")
+
+
+@lru_cache(maxsize=1)
+def _warn_numpy_fallback() -> None:
+    log.warning("embreex is not installed (pip install embreex where a wheel exists); "
+                "casting rays with the numpy backend, which is much slower on large meshes")
 
 
 class RayCaster:
@@ -183,12 +203,7 @@ class RayCaster:
         self.vertices = np.asarray(vertices, np.float64)
         self.faces = np.asarray(faces, np.int64)
         self.uv = np.zeros((len(self.vertices), 2)) if uv is None else np.asarray(uv, np.float64)
-        if backend == "embree":
-            self.backend: RayBackend = EmbreeBackend(self.vertices, self.faces)
-        elif backend == "numpy":
-            self.backend = NumpyBackend(self.vertices, self.faces)
-        else:
-            raise ValueError(f"unknown ray backend {backend!r}; expected 'embree' or 'numpy'")
+        self.backend: RayBackend = ray_backend(self.vertices, self.faces, backend)
         tri = self.vertices[self.faces]
         e1 = tri[:, 1] - tri[:, 0]
         e2 = tri[:, 2] - tri[:, 0]
@@ -224,9 +239,7 @@ class RayCaster:
 
     def _intersect_coarse(self, origins: np.ndarray, directions: np.ndarray):
         """Hits where float32 t is enough (depth supersamples)."""
-        if isinstance(self.backend, EmbreeBackend):
-            return self.backend.intersect(origins, directions, refine=False)
-        return self.backend.intersect(origins, directions)
+        return self.backend.intersect(origins, directions, refine=False)
 
     def buffers(
         self,
@@ -261,22 +274,7 @@ class RayCaster:
         nd = _dot(nrm, d)
         nrm_out = nrm * np.where(nd > 0, -1.0, 1.0)[:, None]
 
-        # --- Jacobian (texels per pixel) from ray differentials (module docstring) ---
-        # X(p, q) = o + s d with s = t; dX/dp = t (d_p - d (n.d_p) / (n.d)); duv/dp = M dX/dp
-        right, up, _ = camera.basis()
-        tanh = camera.tan_half_fov
-        d_p = (2.0 * tanh / w) * right  # dd/dp
-        d_q = -(2.0 * tanh / h) * up  # dd/dq
-        M = tab[:, 9:15].reshape(-1, 2, 3)
-        Md = np.einsum("kij,kj->ki", M, d)  # (k, 2)
-        Mpq = M.reshape(-1, 3) @ np.stack([d_p, d_q], axis=1)  # (2k, 2): rows (M d_p, M d_q) per uv axis
-        Mpq = Mpq.reshape(-1, 2, 2)
-        nd_safe = np.where(np.abs(nd) > 1e-300, nd, 1e-300)
-        a = (nrm @ d_p) / nd_safe
-        c = (nrm @ d_q) / nd_safe
-        duv_dp = Mpq[:, :, 0] - Md * a[:, None]
-        duv_dq = Mpq[:, :, 1] - Md * c[:, None]
-        jac_k = (W * H) * tk * tk * np.abs(duv_dp[:, 0] * duv_dq[:, 1] - duv_dq[:, 0] * duv_dp[:, 1])
+        jac_k = uv_jacobian(camera, (h, w), (H, W), tk, d, nrm, nd, tab[:, 9:15].reshape(-1, 2, 3))
 
         n = h * w
         hit = hit_flat.reshape(h, w)
@@ -292,7 +290,7 @@ class RayCaster:
         jac = np.zeros(n, np.float32)
         jac[pix] = jac_k
         depth_img = (
-            self._depth(camera, h, w, hit_flat, t, depth) if depth is not None else np.zeros((h, w), np.float32)
+            sd2_depth(camera, h, w, hit_flat, t, self._intersect_coarse, depth) if depth is not None else np.zeros((h, w), np.float32)
         )
         s = self.depth_scale
         depth_hi = self.depth_map(camera, (s * h, s * w), depth) if depth is not None and s > 1 else None
@@ -318,66 +316,14 @@ class RayCaster:
     def depth_map(self, camera: Camera, resolution: int | tuple[int, int],
                   depth: DepthOptions = DepthOptions()) -> np.ndarray:
         """The depth map alone (h, w) float32 at ``resolution``: pixel-center rays (float32 hits,
-        enough for inverse depth), then :meth:`_depth`'s supersampling and normalization."""
+        enough for inverse depth), then :func:`~texfusion_rt.depth.sd2_depth`'s supersampling and
+        normalization."""
         h, w = (resolution, resolution) if np.isscalar(resolution) else tuple(resolution)
         # the broadcast form of the pixel-center rays (a zero offset): at 512 x 512 it is several
         # times faster than the matrix product pixel_rays uses without offsets
         eye, dirs = camera.pixel_rays(h, w, offsets=np.zeros((1, 2)))
         face, t, _, _ = self._intersect_coarse(eye, dirs.reshape(-1, 3))
-        return self._depth(camera, h, w, face >= 0, t, depth)
-
-    def _depth(self, camera: Camera, h: int, w: int, hit: np.ndarray, t: np.ndarray, opt: DepthOptions) -> np.ndarray:
-        """SD2-depth map (h, w) float32, see the module docstring."""
-        if not hit.any():
-            return np.full((h, w), -1.0, np.float32)
-        # t is the z-depth: pixel directions have a unit forward component
-        disp = np.where(hit, 1.0 / np.where(hit, t, 1.0), 0.0).reshape(h, w)
-        hit2 = hit.reshape(h, w)
-        lo, hi = disp[hit2].min(), disp[hit2].max()
-        # pixels whose 3x3 neighbourhood changes hit status, or where inverse depth is not locally
-        # linear (second difference along a row or column: zero on a plane, large at a jump)
-        # silhouette: a pixel whose 4-neighbourhood changes hit status (on either side of it)
-        edge = np.zeros((h, w), bool)
-        diff_x = hit2[:, 1:] != hit2[:, :-1]
-        diff_y = hit2[1:, :] != hit2[:-1, :]
-        edge[:, 1:] |= diff_x
-        edge[:, :-1] |= diff_x
-        edge[1:, :] |= diff_y
-        edge[:-1, :] |= diff_y
-        thr = opt.edge_jump * max(hi - lo, 1e-12)
-        d2 = np.zeros((h, w))
-        d2[:, 1:-1] = np.abs(disp[:, 2:] + disp[:, :-2] - 2.0 * disp[:, 1:-1])
-        d2[1:-1, :] = np.maximum(d2[1:-1, :], np.abs(disp[2:, :] + disp[:-2, :] - 2.0 * disp[1:-1, :]))
-        edge |= hit2 & (d2 > thr)
-        ss = int(opt.supersample)
-        sub = None
-        if ss > 0 and edge.any():
-            rows, cols = np.nonzero(edge)
-            off = _extra_offsets(ss)  # (s, 2) (dp, dq)
-            right, up, fwd = camera.basis()
-            tanh = camera.tan_half_fov
-            x = (2.0 * (cols[:, None] + 0.5 + off[None, :, 0]) / w - 1.0) * tanh
-            y = (2.0 * (rows[:, None] + 0.5 + off[None, :, 1]) / h - 1.0) * tanh
-            dirs = fwd + x[..., None] * right - y[..., None] * up  # (e, s, 3)
-            f2, t2, _, _ = self._intersect_coarse(np.asarray(camera.eye, np.float64), dirs.reshape(-1, 3))
-            hit_s = f2 >= 0
-            disp_s = np.where(hit_s, 1.0 / np.where(hit_s, t2, 1.0), 0.0)
-            if hit_s.any():
-                lo = min(lo, disp_s[hit_s].min())
-                hi = max(hi, disp_s[hit_s].max())
-            sub = (rows, cols, hit_s.reshape(len(rows), -1), disp_s.reshape(len(rows), -1))
-
-        def norm(dv, hv):
-            span = hi - lo
-            scaled = (dv - lo) / span if span > 0 else np.ones_like(dv)
-            val = (-1.0 + 2.0 * opt.gap) + (2.0 - 2.0 * opt.gap) * scaled
-            return np.where(hv, val, -1.0)
-
-        out = norm(disp, hit2)
-        if sub is not None:
-            rows, cols, hs, ds = sub
-            out[rows, cols] = (out[rows, cols] + norm(ds, hs).sum(axis=1)) / (1.0 + ds.shape[1])
-        return out.astype(np.float32)
+        return sd2_depth(camera, h, w, face >= 0, t, self._intersect_coarse, depth)
 
     def surface_points(
         self, camera: Camera, resolution: int | tuple[int, int], offset: tuple[float, float] | None = None
@@ -397,15 +343,6 @@ class RayCaster:
         xyz = np.zeros((h * w, 3), np.float32)
         xyz[hit] = eye + t[hit, None] * dirs.reshape(-1, 3)[hit]
         return xyz.reshape(h, w, 3), hit.reshape(h, w)
-
-    def visible_fraction(self, cameras, points: np.ndarray, normals: np.ndarray | None = None) -> float:
-        """Fraction of ``points`` (n, 3) on the surface seen by at least one camera.
-
-        A point is seen when it projects inside the image and the ray from the eye towards it
-        first hits the surface within 1e-4 (normalized units) of it.
-        """
-        seen = self.visibility(cameras, points)
-        return float(seen.any(axis=0).mean())
 
     def visibility(self, cameras, points: np.ndarray) -> np.ndarray:
         """(len(cameras), n) bool: which camera sees which surface point."""
@@ -430,18 +367,33 @@ def _depth_scale(value) -> int:
     return int(value)
 
 
-_EXTRA_SAMPLES = {
-    # extra sub-pixel offsets (dp, dq) of an edge pixel; the pixel center is always sample 0
-    2: ((-0.25, -0.25), (0.25, 0.25)),
-    4: ((-0.125, -0.375), (0.375, -0.125), (0.125, 0.375), (-0.375, 0.125)),  # rotated grid
-}
+def uv_jacobian(camera: Camera, resolution: tuple[int, int], tex_shape: tuple[int, int], t: np.ndarray,
+                d: np.ndarray, normal: np.ndarray, nd: np.ndarray, uv_map: np.ndarray) -> np.ndarray:
+    """Screen-space UV Jacobian determinant, in texels per pixel, of hit pixels (module docstring).
 
+    Notation: the pixel ray ``o + s d(p, q)`` hits the plane ``n . x = n . p0`` at ``s = t``, so
+    ``dX/dp = t (d_p - d (n . d_p) / (n . d))`` (same for q) and ``duv/dp = M dX/dp``;
+    ``J = W H |du/dp dv/dq - du/dq dv/dp|``.
 
-@lru_cache(maxsize=8)
-def _extra_offsets(n: int) -> np.ndarray:
-    """(n, 2) extra sub-pixel offsets (dp, dq) for depth supersampling (2 or 4 of them)."""
-    if n not in _EXTRA_SAMPLES:
-        raise ValueError(f"depth supersample {n} must be one of {sorted(_EXTRA_SAMPLES)} (or 0 for none)")
-    off = np.array(_EXTRA_SAMPLES[n], np.float64)
-    off.setflags(write=False)
-    return off
+    resolution : (h, w) of the view; tex_shape : (H, W) of the texture. t : (k,) float64 ray
+    parameters, d : (k, 3) float64 ray directions, normal : (k, 3) float64 face normals n,
+    nd : (k,) float64 ``n . d``, uv_map : (k, 2, 3) float64 per-face UV maps M of the hits.
+    Returns (k,) float64.
+    """
+    h, w = resolution
+    H, W = tex_shape
+    # X(p, q) = o + s d with s = t; dX/dp = t (d_p - d (n.d_p) / (n.d)); duv/dp = M dX/dp
+    right, up, _ = camera.basis()
+    tanh = camera.tan_half_fov
+    d_p = (2.0 * tanh / w) * right  # dd/dp
+    d_q = -(2.0 * tanh / h) * up  # dd/dq
+    M = uv_map
+    Md = np.einsum("kij,kj->ki", M, d)  # (k, 2)
+    Mpq = M.reshape(-1, 3) @ np.stack([d_p, d_q], axis=1)  # (2k, 2): rows (M d_p, M d_q) per uv axis
+    Mpq = Mpq.reshape(-1, 2, 2)
+    nd_safe = np.where(np.abs(nd) > 1e-300, nd, 1e-300)
+    a = (normal @ d_p) / nd_safe
+    c = (normal @ d_q) / nd_safe
+    duv_dp = Mpq[:, :, 0] - Md * a[:, None]
+    duv_dq = Mpq[:, :, 1] - Md * c[:, None]
+    return (W * H) * t * t * np.abs(duv_dp[:, 0] * duv_dq[:, 1] - duv_dq[:, 0] * duv_dp[:, 1])
