@@ -1,4 +1,5 @@
-"""Turntable preview of a textured mesh: Embree ray casting with bilinear texture lookup.
+"""Turntable preview of a textured mesh: ray casting (the ray backend of :mod:`texfusion_rt.raycast`,
+Embree where embreex is installed) with bilinear texture lookup.
 
 ``OUT.preview.png`` of a run and ``texfusion-rt preview``. The mesh (all its parts together) is
 centered and scaled into the unit cube, as the pipeline normalizes meshes; ``n_views`` cameras
@@ -11,7 +12,7 @@ Conventions (see :mod:`texfusion_rt.gbuffer`): UV ``u`` right, ``v`` up, origin 
 of the texture image; textures ``(H, W, C)``, row 0 at the top, texel centers at
 ``u = (col + 0.5) / W``, ``v = 1 - (row + 0.5) / H``.
 
-embreex is imported when rendering, trimesh when loading a file.
+trimesh is imported when loading a file.
 """
 
 from __future__ import annotations
@@ -25,9 +26,10 @@ import numpy as np
 
 from .cameras import Camera, fit_fov, orbit_camera
 from .errors import MeshError
-from .mesh import file_references, trimesh_load
 from .geometry import smooth_normals
-from .outputs import tile_images
+from .mesh import file_references, trimesh_load
+from .outputs import tile_images, to_float
+from .raycast import ray_backend
 
 log = logging.getLogger(__name__)
 
@@ -117,19 +119,13 @@ def render_views(
     parts : meshes in the cameras' world frame. size : image side in pixels. Returns one
     (size, size, 3) float32 image in [0, 1] per camera, row 0 at the top.
     """
-    try:
-        from embreex import rtcore_scene
-        from embreex.mesh_construction import TriangleMesh
-    except ImportError:
-        raise MeshError("preview needs embreex (pip install embreex)") from None
-    verts = np.concatenate([p.vertices for p in parts]).astype(np.float32)
+    verts = np.concatenate([p.vertices for p in parts])
     offs = np.cumsum([0] + [len(p.vertices) for p in parts])
     faces = np.concatenate([p.faces + o for p, o in zip(parts, offs[:-1])]).astype(np.int32)
     part_of_face = np.repeat(np.arange(len(parts)), [len(p.faces) for p in parts])
     face_start = np.cumsum([0] + [len(p.faces) for p in parts])
     vnormals = np.concatenate([smooth_normals(p.vertices, p.faces) for p in parts]).astype(np.float64)
-    scene = rtcore_scene.EmbreeScene()
-    TriangleMesh(scene, verts, faces)
+    backend = ray_backend(verts, faces)
 
     s = int(ssaa)
     n = int(size) * s
@@ -138,15 +134,13 @@ def render_views(
         eye, dirs = cam.pixel_rays(n, n)
         d = dirs.reshape(-1, 3)
         d /= np.linalg.norm(d, axis=1, keepdims=True)
-        org = np.broadcast_to(eye.astype(np.float32), d.shape).copy()
-        hit = scene.run(org, d.astype(np.float32), output=1)
-        prim = hit["primID"].astype(np.int64)
+        prim, _, bu_all, bv_all = backend.intersect(eye, d, refine=False)  # float32 hits are enough
         rgb = np.full((n * n, 3), background, np.float32)
         on = np.flatnonzero(prim >= 0)
         if on.size:
             fid = prim[on]
-            bu = hit["u"][on].astype(np.float64)
-            bv = hit["v"][on].astype(np.float64)
+            bu = bu_all[on]
+            bv = bv_all[on]
             b = np.stack([1.0 - bu - bv, bu, bv], axis=1)  # Embree: p = (1-u-v) p0 + u p1 + v p2
             nrm = np.einsum("kc,kcd->kd", b, vnormals[faces[fid]])  # smooth shading normal
             cos = np.abs(np.sum(nrm * d[on], axis=1)) / np.maximum(np.linalg.norm(nrm, axis=1), 1e-30)
@@ -198,8 +192,6 @@ def _image_to_float(img) -> np.ndarray | None:
     """PIL image or array -> (H, W, 3) float32 in [0, 1] (alpha dropped), None if absent."""
     if img is None:
         return None
-    from .outputs import to_float
-
     if hasattr(img, "convert"):
         img = img.convert("RGBA" if "A" in img.getbands() else "RGB")
     a = to_float(np.asarray(img))
