@@ -7,6 +7,9 @@ import logging
 from pathlib import Path
 
 from texfusion_rt.errors import ConfigError, OutputError
+from texfusion_rt.mesh import input_files
+from texfusion_rt.outputs import check_destination, refuse_inputs, write_texture
+from texfusion_rt.preview import load_textured, render_turntable
 
 log = logging.getLogger("texfusion_rt.preview")
 
@@ -46,10 +49,6 @@ def _check(args: argparse.Namespace) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from texfusion_rt.mesh import input_files
-    from texfusion_rt.outputs import check_destination, refuse_inputs, write_texture
-    from texfusion_rt.preview import load_textured, render_turntable
-
     _check(args)
     check_destination(args.output)
     refuse_inputs([args.output], input_files(args.mesh))

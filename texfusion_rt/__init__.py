@@ -8,6 +8,7 @@ from __future__ import annotations
 
 __version__ = "0.1.0"
 
+import importlib as _importlib
 from pathlib import Path as _Path
 
 from .errors import Cancelled, ConfigError, MeshError, ModelError, OutputError, TexFusionError
@@ -52,10 +53,8 @@ _LAZY = {
 def __getattr__(name: str):
     """The public API, imported on first use: ``texfusion_rt.texture_mesh(...)``."""
     if name in _LAZY:
-        import importlib
-
         module, attr = _LAZY[name]
-        return getattr(importlib.import_module(module), attr)
+        return getattr(_importlib.import_module(module), attr)
     raise AttributeError(f"module 'texfusion_rt' has no attribute {name!r}")
 
 

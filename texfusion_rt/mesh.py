@@ -98,7 +98,7 @@ class PreparedMesh:
 
     def to_trimesh(self):
         """The mesh as a ``trimesh.Trimesh`` with TextureVisuals carrying the UVs."""
-        import trimesh
+        import trimesh  # heavy: loaded where a mesh is read or built, never by ``import texfusion_rt``
 
         return trimesh.Trimesh(
             self.vertices, self.faces, visual=trimesh.visual.TextureVisuals(uv=self.uv), process=False
@@ -244,7 +244,7 @@ class _TextResolver:
     Latin-1), so reading them never needs an encoding guess."""
 
     def __init__(self, folder: Path):
-        import trimesh
+        import trimesh  # heavy: loaded where a mesh is read, never by ``import texfusion_rt``
 
         self._inner = trimesh.resolvers.FilePathResolver(str(folder))
 
@@ -265,7 +265,7 @@ def trimesh_load(path: str | os.PathLike, **kwargs):
     """``trimesh.load(path, process=False, **kwargs)``, except that an OBJ (and the MTL it names)
     that is not UTF-8 text (a Latin-1 comment) is decoded here, as Latin-1, so trimesh never has
     to guess an encoding (it would need charset-normalizer for that)."""
-    import trimesh
+    import trimesh  # heavy: loaded where a mesh is read, never by ``import texfusion_rt``
 
     path = Path(path)
     if path.suffix.lower() == ".obj":
@@ -296,7 +296,7 @@ def _read_trimesh(path: Path):
 
 def _geometry_parts(loaded, name: str):
     """Yield (vertices (n,3), faces (m,3), uv (n,2) or None) of every triangle geometry, transformed."""
-    import trimesh
+    import trimesh  # heavy: loaded where a mesh is read, never by ``import texfusion_rt``
 
     if isinstance(loaded, trimesh.Scene):
         items = []

@@ -20,7 +20,8 @@ are: PNG stores them as they are (so does the GLB's embedded PNG, glTF's ``baseC
 sRGB by the spec), while EXR, a scene-linear format, stores them linear (the sRGB curve decoded,
 :func:`~texfusion_rt.consistency.srgb_to_linear`; alpha, a fourth or second channel, as given).
 
-trimesh, Pillow and OpenImageIO are imported inside the functions that need them.
+trimesh, Pillow and OpenImageIO are imported inside the functions that need them: they are heavy,
+and ``import texfusion_rt`` (or a math module) must not load them.
 """
 
 from __future__ import annotations

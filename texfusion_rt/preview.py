@@ -250,7 +250,7 @@ def load_textured(path: str | Path) -> list[TexturedPart]:
         if found is None:
             what = {"mtllib": "material library", "map": "texture image"}.get(kind, kind)
             log.warning("%s: %s %r not found; the preview shows the mesh without it", p.name, what, name)
-    try:
+    try:  # heavy: loaded where a mesh is read, never by ``import texfusion_rt``
         import trimesh
     except ImportError:
         raise MeshError(f"{p}: reading meshes needs trimesh (pip install trimesh)") from None
