@@ -11,6 +11,13 @@ import sys
 import numpy as np
 import pytest
 
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10
+    import tomli as tomllib
+
+from conftest import REPO
+
 from texfusion_rt.cameras import (
     fit_fov,
     human_cameras,
@@ -326,6 +333,12 @@ def test_without_embreex_the_numpy_backend_casts_the_same_buffers(prepared, monk
         np.testing.assert_array_equal(getattr(got, name), getattr(want, name))
     with pytest.raises(ImportError, match="embreex"):
         EmbreeBackend(m.vertices, m.faces)
+
+
+def test_pyproject_installs_without_embreex_where_no_wheel_exists():
+    deps = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["dependencies"]
+    embree = [d for d in deps if d.lower().startswith("embreex")]
+    assert len(embree) == 1 and "platform_machine" in embree[0].split(";", 1)[1]
 
 
 def test_geometry_module_imports_numpy_only():
