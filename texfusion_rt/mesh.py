@@ -30,7 +30,9 @@ from typing import Literal
 
 import numpy as np
 
+from . import uv as uvmod
 from .errors import MeshError
+from .geometry import triangle_areas
 
 log = logging.getLogger(__name__)
 
@@ -96,7 +98,7 @@ class PreparedMesh:
 
     def to_trimesh(self):
         """The mesh as a ``trimesh.Trimesh`` with TextureVisuals carrying the UVs."""
-        import trimesh
+        import trimesh  # heavy: loaded where a mesh is read or built, never by ``import texfusion_rt``
 
         return trimesh.Trimesh(
             self.vertices, self.faces, visual=trimesh.visual.TextureVisuals(uv=self.uv), process=False
@@ -117,16 +119,6 @@ class RawMesh:
     source: str
     removed_faces: dict
     source_files: tuple[str, ...] = ()
-
-
-def triangle_areas(tri: np.ndarray) -> np.ndarray:
-    """Areas of triangles. tri : (m, 3, 2) or (m, 3, 3). Returns (m,) float64."""
-    tri = np.asarray(tri, np.float64)
-    e1 = tri[:, 1] - tri[:, 0]
-    e2 = tri[:, 2] - tri[:, 0]
-    if tri.shape[-1] == 2:
-        return 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
-    return 0.5 * np.linalg.norm(np.cross(e1, e2), axis=1)
 
 
 # --------------------------------------------------------------------------- files a mesh names
@@ -252,7 +244,7 @@ class _TextResolver:
     Latin-1), so reading them never needs an encoding guess."""
 
     def __init__(self, folder: Path):
-        import trimesh
+        import trimesh  # heavy: loaded where a mesh is read, never by ``import texfusion_rt``
 
         self._inner = trimesh.resolvers.FilePathResolver(str(folder))
 
@@ -273,7 +265,7 @@ def trimesh_load(path: str | os.PathLike, **kwargs):
     """``trimesh.load(path, process=False, **kwargs)``, except that an OBJ (and the MTL it names)
     that is not UTF-8 text (a Latin-1 comment) is decoded here, as Latin-1, so trimesh never has
     to guess an encoding (it would need charset-normalizer for that)."""
-    import trimesh
+    import trimesh  # heavy: loaded where a mesh is read, never by ``import texfusion_rt``
 
     path = Path(path)
     if path.suffix.lower() == ".obj":
@@ -304,7 +296,7 @@ def _read_trimesh(path: Path):
 
 def _geometry_parts(loaded, name: str):
     """Yield (vertices (n,3), faces (m,3), uv (n,2) or None) of every triangle geometry, transformed."""
-    import trimesh
+    import trimesh  # heavy: loaded where a mesh is read, never by ``import texfusion_rt``
 
     if isinstance(loaded, trimesh.Scene):
         items = []
@@ -496,8 +488,6 @@ def load_mesh(
     fails if the file's UVs are missing or invalid; "xatlas" always builds a new atlas.
     max_faces : refuse meshes above this face count (default :data:`texfusion_rt.uv.MAX_ATLAS_FACES`).
     """
-    from . import uv as uvmod
-
     raw = read_mesh(path)
     name = Path(raw.source).name
     try:

@@ -20,7 +20,8 @@ are: PNG stores them as they are (so does the GLB's embedded PNG, glTF's ``baseC
 sRGB by the spec), while EXR, a scene-linear format, stores them linear (the sRGB curve decoded,
 :func:`~texfusion_rt.consistency.srgb_to_linear`; alpha, a fourth or second channel, as given).
 
-trimesh, Pillow and OpenImageIO are imported inside the functions that need them.
+trimesh, Pillow and OpenImageIO are imported inside the functions that need them: they are heavy,
+and ``import texfusion_rt`` (or a math module) must not load them.
 """
 
 from __future__ import annotations
@@ -42,6 +43,7 @@ import numpy as np
 
 from .consistency import srgb_to_linear
 from .errors import OutputError
+from .geometry import smooth_normals
 
 log = logging.getLogger(__name__)
 
@@ -656,29 +658,6 @@ def _check_textured_mesh(vertices, faces, uv, path: Path) -> tuple[np.ndarray, n
     if not (np.all(np.isfinite(v)) and np.all(np.isfinite(t))):
         raise ValueError(f"{path.name}: vertices or uv contain NaN or infinite values")
     return v, f.astype(np.int64), t
-
-
-def smooth_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Area-weighted vertex normals that ignore UV seams.
-
-    Vertices at the same position (copies made for a UV seam) share one normal, so shading is
-    smooth across seams. vertices (n, 3) float, faces (m, 3) int. Returns (n, 3) float32 unit
-    vectors; a vertex with no non-degenerate face gets +y.
-    """
-    v = np.asarray(vertices, dtype=np.float64)
-    f = np.asarray(faces, dtype=np.int64)
-    _, weld = np.unique(v, axis=0, return_inverse=True)
-    weld = weld.reshape(-1)
-    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])  # length = 2 * area
-    corner = weld[f].reshape(-1)  # welded vertex of each face corner
-    k = int(weld.max()) + 1
-    acc = np.stack([np.bincount(corner, weights=np.repeat(fn[:, a], 3), minlength=k) for a in range(3)], 1)
-    n = acc[weld]
-    length = np.linalg.norm(n, axis=1)
-    bad = length < 1e-20
-    n[bad] = (0.0, 1.0, 0.0)
-    length[bad] = 1.0
-    return (n / length[:, None]).astype(np.float32)
 
 
 def write_glb(
