@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 
 from texfusion_rt.config import TextureConfig, load_config, parse_value
@@ -71,3 +73,68 @@ def test_latent_resolution_and_sampler_settings():
     d = TextureConfig().rounds
     assert d.with_default_resolution(16).resolution == 16 and d.resolution is None
     assert load_config(None, ["rounds.resolution=none"]).rounds.resolution is None
+
+
+@pytest.mark.parametrize(
+    "item,needle",
+    [
+        ("bake.texture_size=5", "bake.texture_size = 5; expected 16..4096"),
+        ("bake.pad_texels=-1", "bake.pad_texels = -1; expected >= 0"),
+        ("bake.round2_fov_scale=0.1", "bake.round2_fov_scale = 0.1; expected 0.2..1"),
+        ("rounds.steps=0", "rounds.steps = 0; expected at least 1"),
+        ("rounds.t_min=1000", "rounds.t_min, t_max = 1000, 1000"),
+        ("rounds.tau1=2", "rounds.tau1, tau2 in [0, 1]"),
+        ("rounds.resolution=12", "rounds.resolution = 12; expected a multiple of 8"),
+        ("output.formats=[]", "output.formats is empty"),
+        ("runtime.threads=0", "runtime.threads = 0"),
+    ],
+)
+def test_a_section_checks_its_values_at_load(item, needle):
+    with pytest.raises(ConfigError) as exc:
+        load_config(None, [item])
+    assert needle in str(exc.value) and "\n" not in str(exc.value)
+
+
+def test_sections_check_themselves_when_built_in_python():
+    from texfusion_rt.config import BakeConfig, RoundsConfig
+
+    with pytest.raises(ConfigError, match="bake.texture_size = 8"):
+        BakeConfig(texture_size=8)
+    with pytest.raises(ConfigError, match="rounds.steps = 0"):
+        RoundsConfig(steps=0)
+
+
+def test_config_imports_with_the_standard_library_alone():
+    import subprocess
+    import sys
+
+    script = ("import sys, texfusion_rt; before = set(sys.modules); import texfusion_rt.config; "
+              "print(sorted(m for m in set(sys.modules) - before if m.split('.')[0] not in sys.stdlib_module_names "
+              "and m.split('.')[0] != 'texfusion_rt'))")
+    r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "[]"
+
+
+def test_rounds_config_is_the_one_from_config():
+    from texfusion_rt import config, rounds
+
+    assert rounds.RoundsConfig is config.RoundsConfig
+
+
+def test_config_choices_match_the_modules_that_use_them():
+    """config names the choices and defaults with the standard library alone; the numpy modules
+    that act on them must agree (a drift here would accept a value the sampler cannot run)."""
+    import typing
+
+    from texfusion_rt import cameras, colorfield, config, guidance, schedule, sims
+
+    assert typing.get_args(config.Preset) == typing.get_args(cameras.Preset)
+    assert typing.get_args(config.Renoise) == typing.get_args(sims.Renoise)
+    assert (config.DEFAULT_STEPS, config.DEFAULT_T_MIN, config.DEFAULT_T_MAX) == (
+        schedule.DEFAULT_STEPS, schedule.DEFAULT_T_MIN, schedule.DEFAULT_T_MAX)
+    assert guidance.GuidanceMode is config.GuidanceMode
+    assert set(guidance.PRESET_GUIDANCE) == set(typing.get_args(config.Preset))
+    ours = [(f.name, f.default) for f in dataclasses.fields(config.ColorFieldConfig)]
+    theirs = [(f.name, f.default) for f in dataclasses.fields(colorfield.ColorFieldConfig)]
+    assert ours == theirs

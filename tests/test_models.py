@@ -178,7 +178,7 @@ def test_guidance_combine_is_the_papers_sum():
     np.testing.assert_allclose(guidance.combine(eps, c), np.tensordot(c, eps, axes=1), atol=1e-5)
     assert [b.depth for b in guidance.branches("text")] == [True, True]
     assert [(b.text, b.depth) for b in guidance.branches("joint")] == [(False, False), (True, True)]
-    with pytest.raises(ConfigError):
+    with pytest.raises(ValueError, match="do not sum to 1"):  # an internal contract, not user input
         guidance.combine(eps, np.array([0.5, 0.6, 0.1]))
 
 

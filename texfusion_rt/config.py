@@ -1,10 +1,13 @@
 """Run configuration: frozen, typed dataclasses with the paper's defaults, loadable from TOML and
-overridable with ``key=value`` strings (``--set rounds.steps=20``). Numpy-free, stdlib only.
+overridable with ``key=value`` strings (``--set rounds.steps=20``) or typed ``(key, value)`` pairs
+(the command-line flags). Standard library only: every other module may import it, and a section
+checks its own values when it is built (``__post_init__``), so a bad value fails at load with a
+one-line :class:`~texfusion_rt.errors.ConfigError` naming its key.
 
-Sections: ``mesh`` (:class:`MeshConfig`), ``rounds`` (:class:`~texfusion_rt.rounds.RoundsConfig`:
-preset, steps, eta, tau, jitter), ``guidance`` (:class:`GuidanceConfig`), ``colorfield``
-(:class:`~texfusion_rt.colorfield.ColorFieldConfig`), ``bake`` (:class:`BakeConfig`), ``output``
-(:class:`OutputConfig`), ``runtime`` (:class:`RuntimeConfig`). A TOML file holds the same tables::
+Sections: ``mesh`` (:class:`MeshConfig`), ``rounds`` (:class:`RoundsConfig`: preset, steps, eta,
+tau, jitter), ``guidance`` (:class:`GuidanceConfig`), ``colorfield`` (:class:`ColorFieldConfig`),
+``bake`` (:class:`BakeConfig`), ``output`` (:class:`OutputConfig`), ``runtime``
+(:class:`RuntimeConfig`). A TOML file holds the same tables::
 
     [rounds]
     steps = 30
@@ -15,6 +18,7 @@ preset, steps, eta, tau, jitter), ``guidance`` (:class:`GuidanceConfig`), ``colo
 from __future__ import annotations
 
 import dataclasses
+import math
 import sys
 import types
 import typing
@@ -22,14 +26,36 @@ from dataclasses import dataclass, field, fields, is_dataclass, replace
 from pathlib import Path
 from typing import Any, Literal
 
-from .colorfield import ColorFieldConfig
 from .errors import ConfigError
-from .rounds import RoundsConfig
+
+if typing.TYPE_CHECKING:  # annotations only: numpy loads when ColorFieldConfig.resolutions runs
+    import numpy as np
 
 if sys.version_info >= (3, 11):
     import tomllib
 else:  # pragma: no cover
     import tomli as tomllib  # type: ignore[no-redef]
+
+
+# ------------------------------------------------------------------------- choices and defaults
+
+Preset = Literal["object", "human"]
+"""Camera preset (:mod:`texfusion_rt.cameras`): the 9 object cameras or the 24 human ones."""
+Renoise = Literal["shared", "fresh"]
+"""Re-noising of visited texels (:func:`~texfusion_rt.sims.sims`): eps_i once per step or fresh."""
+Sampler = Literal["sims", "independent"]
+"""What runs the two rounds (:func:`~texfusion_rt.rounds.run_rounds`)."""
+GuidanceMode = Literal["joint", "text", "joint+text"]
+"""Classifier-free guidance mode (:mod:`texfusion_rt.guidance`, which also takes ControlNet's
+names for two of them)."""
+
+# Paper appendix: 50 uniformly spaced DDIM steps with t truncated to (300, 1000).
+DEFAULT_STEPS = 50
+DEFAULT_T_MIN = 300
+DEFAULT_T_MAX = 1000
+# Latent view side when neither the config nor a model says otherwise (SD2's 64 x 64 latents);
+# the pipeline fills ``RoundsConfig.resolution`` from the model's ``sample_size``.
+DEFAULT_RESOLUTION = 64
 
 
 @dataclass(frozen=True)
@@ -45,6 +71,88 @@ class MeshConfig:
 
 
 @dataclass(frozen=True)
+class RoundsConfig:
+    """Settings of the two rounds; defaults follow the paper's appendix.
+
+    steps, t_min, t_max : round 1's DDIM levels (50 inside (300, 1000)).
+    round2_t : the level round 2 starts from (500). round2_steps : its steps down to t_min; None
+        keeps round 1's spacing (14 for the defaults).
+    eta : DDIM noise scale (1); tau1, tau2 : temperatures of the rounds (0.5, 0).
+    jitter : round-1 jitter and duplication; None means the preset's default (object: yes,
+        2 copies x 9 = 18 views per step; human: the 24 fixed cameras in both rounds).
+    jitter_copies, jitter_deg : 2 draws per camera, up to 10 degrees on azimuth and elevation.
+    renoise : "shared" (Algorithm 1, eps_i once per step) or "fresh".
+    resolution : latent view size h = w; None means the model's ``sample_size`` (64 for SD2),
+        filled in by the pipeline (:meth:`with_default_resolution`); the rounds run at
+        :data:`DEFAULT_RESOLUTION` when it is still None.
+    sampler : "sims" (both rounds of SIMS, :func:`texfusion_rounds`) or "independent" (every view
+        on its own, :func:`independent_rounds`: the ablation baseline).
+    background : what the pixels that miss the mesh show the denoiser. "carry" (default): each
+        view's background takes its own DDIM step and view n of the next step (the same base
+        camera, re-jittered in round 1) renders it; round 2 starts it from round 1's background
+        x0. "unit": fresh N(0, 1) every camera-step; "sigma": fresh N(0, 1 - alpha_i) (the
+        paper's "Gaussian noise of standard deviation sigma_i"); "white": fresh samples of the
+        level-i marginal of a white picture's latent. Beyond the paper, measured with the toy
+        model on bunny (20 steps, bench/bench_toy.py): any fresh background, even the exact
+        marginal of the white training background, drags the object's colour (one full-frame
+        view: "a red object" comes out pink or purple where plain DDIM on the same view gives
+        red; two rounds: named colours 2/8 with "unit", 8/8 with "carry").
+    round2_from : "last" (the paper's z_{0,lr}: the last step's aggregated x0) or "latest"
+        (each texel's most recent x0 prediction over round 1, so texels the last step's views
+        missed do not start round 2 from 0).
+    advance_unvisited : carry texels no view of a step visited to the next level with a DDIM step
+        on their latest x0 (Algorithm 1 leaves them a level behind).
+    sync_steps : the first steps of round 1 as synchronized-x0 texture DDIM
+        (:func:`~texfusion_rt.sims.synchronized_steps`) over the 9 fixed cameras
+        (``sync_fixed``) or the step's jittered ones, before the sequential SIMS steps.
+    view_prompts : append ", <front|side|rear|top> view" to the prompt per view.
+    """
+
+    preset: Preset = "object"
+    steps: int = DEFAULT_STEPS
+    t_min: int = DEFAULT_T_MIN
+    t_max: int = DEFAULT_T_MAX
+    round2_t: int = 500
+    round2_steps: int | None = None
+    eta: float = 1.0
+    tau1: float = 0.5
+    tau2: float = 0.0
+    jitter: bool | None = None
+    jitter_copies: int = 2
+    jitter_deg: float = 10.0
+    renoise: Renoise = "shared"
+    resolution: int | None = None
+    sampler: Sampler = "sims"
+    round2_from: Literal["last", "latest"] = "last"
+    advance_unvisited: bool = False
+    sync_steps: int = 0
+    sync_fixed: bool = True
+    view_prompts: bool = True
+    background: Literal["carry", "unit", "sigma", "white"] = "carry"
+
+    def __post_init__(self) -> None:
+        if self.steps < 1:
+            raise ConfigError(f"rounds.steps = {self.steps}; expected at least 1")
+        if not 0 <= self.t_min < self.t_max <= 1000:
+            raise ConfigError(f"rounds.t_min, t_max = {self.t_min}, {self.t_max}; expected 0 <= t_min < t_max <= 1000")
+        if not (self.eta >= 0 and 0 <= self.tau1 <= 1 and 0 <= self.tau2 <= 1):
+            raise ConfigError("rounds.eta must be >= 0 and rounds.tau1, tau2 in [0, 1]")
+        if self.resolution is not None and (self.resolution < 8 or self.resolution % 8):
+            raise ConfigError(f"rounds.resolution = {self.resolution}; expected a multiple of 8, at least 8 "
+                              "(or none: the model's sample_size)")
+
+    def with_default_resolution(self, sample_size: int) -> "RoundsConfig":
+        """This config with ``resolution`` set to ``sample_size`` (the model's latent side) when
+        it is None; an explicit resolution is kept."""
+        return self if self.resolution is not None else replace(self, resolution=int(sample_size))
+
+    @property
+    def latent_resolution(self) -> int:
+        """The effective latent view side: ``resolution``, or :data:`DEFAULT_RESOLUTION` when None."""
+        return DEFAULT_RESOLUTION if self.resolution is None else int(self.resolution)
+
+
+@dataclass(frozen=True)
 class GuidanceConfig:
     """Classifier-free guidance (paper appendix). mode None: the model's own mode where its
     manifest names one (``sampling.guidance``), else the preset's choice (object: joint, w_joint 5;
@@ -52,7 +160,7 @@ class GuidanceConfig:
     diffusers' ``controlnet_conditioning_scale``: every ControlNet residual is multiplied by it
     (in guess mode, ``joint``, also by ``logspace(-1, 0, n)`` as in diffusers)."""
 
-    mode: Literal["joint", "text", "joint+text"] | None = None
+    mode: GuidanceMode | None = None
     w_joint: float = 5.0
     w_text: float = 3.0
     negative_prompt: str = ""
@@ -65,6 +173,100 @@ class GuidanceConfig:
 
 
 @dataclass(frozen=True)
+class ColorFieldConfig:
+    """Hash grid, MLP and optimizer settings of the colour field (:mod:`texfusion_rt.colorfield`
+    explains the defaults).
+
+    levels : L, number of resolution levels.
+    features : F, feature entries per table row.
+    log2_table : log2 of T, rows per level table.
+    base_resolution, finest_resolution : N_min and N_max, cells across [-0.5, 0.5] at the
+        coarsest and finest level; the growth factor b follows from them.
+    hidden, layers : width and number of hidden ReLU layers of the MLP (0 layers: linear + sigmoid).
+    iterations, lr : Adam steps and learning rate (the paper: about 100, 0.01).
+    perceptual_weight : weight of the structure term; 0 trains on L2 only, on uniformly drawn pixels.
+    structure : ``"gradient"`` (gradient difference loss) or ``"ssim"`` (1 - SSIM), see colorfield.
+    batch : pixel slots per iteration (patches of ``patch x patch``; background slots are skipped).
+    patch : patch side in pixels (shrunk to fit the smallest view).
+    ssim_window : SSIM window side; with ``structure="ssim"``, ``patch`` must be a multiple of it.
+    query_chunk : points per chunk in :meth:`~texfusion_rt.colorfield.ColorField.query`, bounding its memory.
+    """
+
+    levels: int = 8
+    features: int = 2
+    log2_table: int = 18
+    base_resolution: int = 16
+    finest_resolution: int = 512
+    hidden: int = 64
+    layers: int = 1
+    iterations: int = 100
+    lr: float = 0.01
+    perceptual_weight: float = 1.0
+    batch: int = 8192
+    patch: int = 4
+    ssim_window: int = 8
+    structure: Literal["gradient", "ssim"] = "gradient"
+    query_chunk: int = 65536
+
+    def __post_init__(self) -> None:
+        positive = ("levels", "features", "base_resolution", "finest_resolution", "hidden",
+                    "batch", "patch", "ssim_window", "query_chunk")
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if f.name == "structure":
+                if value not in ("gradient", "ssim"):
+                    raise ConfigError(f"colorfield.structure = {value!r}; expected 'gradient' or 'ssim'")
+                continue
+            if f.name in ("lr", "perceptual_weight"):
+                if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                    raise ConfigError(f"colorfield.{f.name} = {value!r}; expected a finite number")
+            elif isinstance(value, bool) or not isinstance(value, int):
+                raise ConfigError(f"colorfield.{f.name} = {value!r}; expected an integer")
+            if f.name in positive and value < 1:
+                raise ConfigError(f"colorfield.{f.name} = {value!r}; expected at least 1")
+        if not 4 <= self.log2_table <= 26:
+            raise ConfigError(f"colorfield.log2_table = {self.log2_table}; expected 4..26")
+        if self.levels * (1 << self.log2_table) >= 2**31:
+            raise ConfigError(
+                f"colorfield.levels * 2^log2_table = {self.levels << self.log2_table}; expected < 2^31 rows")
+        if self.finest_resolution < self.base_resolution:
+            raise ConfigError(
+                f"colorfield.finest_resolution = {self.finest_resolution} is below base_resolution = "
+                f"{self.base_resolution}")
+        if self.layers < 0 or self.iterations < 0:
+            raise ConfigError(f"colorfield.layers = {self.layers}, iterations = {self.iterations}; "
+                              "expected values >= 0")
+        if not self.lr > 0:
+            raise ConfigError(f"colorfield.lr = {self.lr}; expected > 0")
+        if self.perceptual_weight < 0:
+            raise ConfigError(f"colorfield.perceptual_weight = {self.perceptual_weight}; expected >= 0")
+        if self.structure == "ssim" and self.patch % self.ssim_window:
+            raise ConfigError(f"colorfield.patch = {self.patch} is not a multiple of ssim_window = "
+                              f"{self.ssim_window}")
+
+    @property
+    def table_size(self) -> int:
+        """T, rows per level."""
+        return 1 << self.log2_table
+
+    @property
+    def growth_factor(self) -> float:
+        """b of instant-NGP eq. 3: ``exp((ln N_max - ln N_min) / (L - 1))`` (1 for one level)."""
+        if self.levels == 1:
+            return 1.0
+        return math.exp((math.log(self.finest_resolution) - math.log(self.base_resolution)) / (self.levels - 1))
+
+    def resolutions(self) -> np.ndarray:
+        """N_l of every level: (L,) int64, ``floor(N_min * b^l)`` (instant-NGP eq. 2)."""
+        # numpy only when the hash grid asks: this module imports with the standard library alone
+        import numpy as np
+
+        b = self.growth_factor
+        res = np.floor(self.base_resolution * b ** np.arange(self.levels) + 1e-6).astype(np.int64)
+        return np.minimum(res, self.finest_resolution)
+
+
+@dataclass(frozen=True)
 class BakeConfig:
     """texture_size : output texture side (texels). pad_texels : island padding. round2_fov_scale :
     narrows round 2's cameras below the tight fit (1 = tight)."""
@@ -72,6 +274,14 @@ class BakeConfig:
     texture_size: int = 1024
     pad_texels: int = 16
     round2_fov_scale: float = 1.0
+
+    def __post_init__(self) -> None:
+        if not 16 <= self.texture_size <= 4096:
+            raise ConfigError(f"bake.texture_size = {self.texture_size}; expected 16..4096")
+        if self.pad_texels < 0:
+            raise ConfigError(f"bake.pad_texels = {self.pad_texels}; expected >= 0")
+        if not 0.2 <= self.round2_fov_scale <= 1.0:
+            raise ConfigError(f"bake.round2_fov_scale = {self.round2_fov_scale}; expected 0.2..1")
 
 
 @dataclass(frozen=True)
@@ -88,6 +298,10 @@ class OutputConfig:
     views: bool = True
     preview: bool = True
     preview_size: int = 256
+
+    def __post_init__(self) -> None:
+        if not self.formats:
+            raise ConfigError("output.formats is empty; expected glb and/or obj")
 
 
 @dataclass(frozen=True)

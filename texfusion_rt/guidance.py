@@ -21,6 +21,9 @@ Paper: TexFusion (Cao et al., ICCV 2023), appendix "Algorithm Details", paragrap
 
 ``normal`` / ``guess``: ControlNet's names (paper section 4.3) for ``text`` / ``joint``.
 
+The paper's choice per camera preset (:data:`PRESET_GUIDANCE`): ``object`` -> ``joint`` with
+``w_joint = 5``; ``human`` -> ``joint+text`` with ``w_text = 3``.
+
 Notation: ``eps[k]`` -> epsilon_theta^{t_i}(x_{i,n}; branch k), ``x`` -> x_{i,n} (view n's latent
 at step i), ``d`` -> d_n (view n's depth), ``coeffs[k]`` -> the formula's weight of branch k
 (they sum to 1). The UNet evaluates all branches of all views in one batched call
@@ -29,15 +32,31 @@ at step i), ``d`` -> d_n (view n's depth), ``coeffs[k]`` -> the formula's weight
 
 from __future__ import annotations
 
+import typing
 from dataclasses import dataclass
-from typing import Literal
 
 import numpy as np
 
+from .config import GuidanceMode, Preset
 from .errors import ConfigError
 
-GuidanceMode = Literal["joint", "text", "joint+text", "normal", "guess"]
-MODES: tuple[str, ...] = ("joint", "text", "joint+text", "normal", "guess")
+# GuidanceMode (the paper's three modes) is defined in config, which names the choices of
+# ``guidance.mode`` with the standard library alone; this module is where it is documented and used.
+__all__ = ["GuidanceMode", "MODES", "PRESET_GUIDANCE", "Branch", "branches", "coefficients", "combine",
+           "guidance_for"]
+
+# ControlNet's names (paper section 4.3) for two of the modes: "normal mode" guides the text only
+# (control in both branches) = ``text``; "guess mode" guides text and depth (no control in the
+# unconditional branch: zero residuals) = ``joint``.
+CONTROLNET_NAMES: dict[str, str] = {"normal": "text", "guess": "joint"}
+MODES: tuple[str, ...] = (*typing.get_args(GuidanceMode), *CONTROLNET_NAMES)
+
+# The paper's denoiser settings per camera preset (appendix): objects use the joint (text and
+# depth) guidance with w_joint = 5; human heads and bodies add the text-only term with w_text = 3.
+PRESET_GUIDANCE: dict[str, dict] = {
+    "object": {"guidance": "joint", "w_joint": 5.0},
+    "human": {"guidance": "joint+text", "w_joint": 5.0, "w_text": 3.0},
+}
 
 
 @dataclass(frozen=True)
@@ -56,11 +75,13 @@ _BRANCHES: dict[str, tuple[Branch, ...]] = {
     "joint+text": (Branch("uncond", False, False), Branch("depth+text", True, True),
                    Branch("text", True, False)),
 }
-# ControlNet's names (paper section 4.3): "normal mode" guides the text only (control in both
-# branches) = ``text``; "guess mode" guides text and depth (no control in the unconditional
-# branch: zero residuals) = ``joint``.
-_BRANCHES["normal"] = _BRANCHES["text"]
-_BRANCHES["guess"] = _BRANCHES["joint"]
+_BRANCHES.update({name: _BRANCHES[mode] for name, mode in CONTROLNET_NAMES.items()})
+
+
+def guidance_for(preset: Preset) -> dict:
+    """Denoiser settings of the paper for ``preset`` (:data:`PRESET_GUIDANCE`), a new dict: pass it
+    to ``Model.make_denoiser(**guidance_for(preset))``."""
+    return dict(PRESET_GUIDANCE[preset])
 
 
 def branches(mode: str) -> tuple[Branch, ...]:
@@ -94,9 +115,9 @@ def combine(eps: np.ndarray, coeffs: np.ndarray) -> np.ndarray:
     eps = np.asarray(eps)
     coeffs = np.asarray(coeffs, dtype=np.float64)
     if eps.ndim < 2 or eps.shape[0] != coeffs.shape[0]:
-        raise ConfigError(f"guidance: {coeffs.shape[0]} weights for eps of shape {eps.shape}")
+        raise ValueError(f"guidance: {coeffs.shape[0]} weights for eps of shape {eps.shape}")
     if abs(coeffs.sum() - 1.0) > 1e-9:
-        raise ConfigError(f"guidance: weights {coeffs.tolist()} do not sum to 1")
+        raise ValueError(f"guidance: weights {coeffs.tolist()} do not sum to 1")
     base = eps[0].astype(np.float32, copy=True)
     for k in range(1, eps.shape[0]):
         base += np.float32(coeffs[k]) * (eps[k].astype(np.float32) - eps[0])

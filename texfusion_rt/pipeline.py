@@ -24,9 +24,19 @@ from typing import Callable
 
 import numpy as np
 
-from . import __version__
+from . import __version__, outputs
+from .bake import bake_texture, rasterize_uv, seen_by_samples
+from .colorfield import fit_color_field
 from .config import TextureConfig
 from .errors import Cancelled, ConfigError, OutputError
+from .guidance import guidance_for
+from .mesh import PreparedMesh, is_trimesh, load_mesh
+from .models import Model, load_model
+from .preview import TexturedPart, render_turntable
+from .raycast import RayCaster
+from .rounds import run_rounds
+from .schedule import alphas_cumprod
+from .texsize import round_layout
 
 log = logging.getLogger(__name__)
 
@@ -75,8 +85,6 @@ class TexturedAsset:
         temporary file behind. The advisory lock ``OUT.lock`` is held meanwhile
         (:func:`~texfusion_rt.outputs.output_lock`): a second writer of ``OUT`` waits its turn.
         Returns the written paths, ``OUT.json`` last."""
-        from . import outputs
-
         cfg = config or TextureConfig()
         stem = outputs.output_stem(path)
         outputs.refuse_inputs(output_files(stem, cfg), getattr(self.mesh, "source_files", ()))
@@ -90,8 +98,6 @@ class TexturedAsset:
 
     def _write_all(self, stem: Path, cfg: TextureConfig, txn, t0: float) -> None:
         """Write every output of :meth:`save` inside the transaction ``txn``, the JSON last."""
-        from . import outputs
-
         m = self.mesh
         names = output_files(stem, cfg)
         bits = {"png": 8, "png16": 16, "exr": 32}[cfg.output.texture_format]
@@ -111,8 +117,6 @@ class TexturedAsset:
         if "views" in names and len(self.views):
             outputs.write_views_grid(names["views"], list(self.views))
         if "preview" in names:
-            from .preview import TexturedPart, render_turntable
-
             part = TexturedPart(m.vertices, m.faces, m.uv, self.texture)
             grid = render_turntable([part], n_views=8, size=cfg.output.preview_size)
             outputs.write_texture(names["preview"], grid, bits=8)
@@ -175,27 +179,6 @@ class _Timer:
             self.times[name] = round(time.perf_counter() - t0, 3)
 
 
-def _check_config(cfg: TextureConfig) -> None:
-    r = cfg.rounds
-    if r.steps < 1:
-        raise ConfigError(f"rounds.steps = {r.steps}; expected at least 1")
-    if not 0 <= r.t_min < r.t_max <= 1000:
-        raise ConfigError(f"rounds.t_min, t_max = {r.t_min}, {r.t_max}; expected 0 <= t_min < t_max <= 1000")
-    if not (r.eta >= 0 and 0 <= r.tau1 <= 1 and 0 <= r.tau2 <= 1):
-        raise ConfigError("rounds.eta must be >= 0 and rounds.tau1, tau2 in [0, 1]")
-    if r.resolution is not None and (r.resolution < 8 or r.resolution % 8):
-        raise ConfigError(f"rounds.resolution = {r.resolution}; expected a multiple of 8, at least 8 "
-                          "(or none: the model's sample_size)")
-    if not 16 <= cfg.bake.texture_size <= 4096:
-        raise ConfigError(f"bake.texture_size = {cfg.bake.texture_size}; expected 16..4096")
-    if cfg.bake.pad_texels < 0:
-        raise ConfigError(f"bake.pad_texels = {cfg.bake.pad_texels}; expected >= 0")
-    if not 0.2 <= cfg.bake.round2_fov_scale <= 1.0:
-        raise ConfigError(f"bake.round2_fov_scale = {cfg.bake.round2_fov_scale}; expected 0.2..1")
-    if not cfg.output.formats:
-        raise ConfigError("output.formats is empty; expected glb and/or obj")
-
-
 def texture_mesh(
     mesh,
     prompt: str,
@@ -219,17 +202,7 @@ def texture_mesh(
     :class:`~texfusion_rt.errors.Cancelled` after the current camera-step (or before the next
     stage). Nothing is written either way: writing is :meth:`TexturedAsset.save`.
     """
-    from .bake import bake_texture, rasterize_uv, seen_by_samples
-    from .colorfield import fit_color_field
-    from .mesh import PreparedMesh, is_trimesh, load_mesh
-    from .models import Model, load_model
-    from .raycast import RayCaster
-    from .rounds import guidance_for, run_rounds
-    from .schedule import alphas_cumprod
-    from .texsize import round_layout
-
-    cfg = config or TextureConfig()
-    _check_config(cfg)
+    cfg = config or TextureConfig()  # every section checked its values when it was built
     if not isinstance(prompt, str) or not prompt.strip():
         raise ConfigError("the prompt is empty; say what the texture should look like")
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:

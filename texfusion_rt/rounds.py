@@ -31,105 +31,18 @@ measure what SIMS buys (:mod:`texfusion_rt.consistency`).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
-from typing import Callable, Literal, Sequence
+from dataclasses import dataclass
+from typing import Callable, Sequence
 
 import numpy as np
 
-from .cameras import Camera, Preset, jitter_cameras, preset_cameras
+from .cameras import Camera, jitter_cameras, preset_cameras
+from .config import RoundsConfig
 from .errors import ConfigError
 from .gbuffer import ViewBuffers
-from .schedule import (
-    DEFAULT_STEPS, DEFAULT_T_MAX, DEFAULT_T_MIN, Schedule, ddim_coefficients, ddim_schedule, ddim_step,
-    forward_diffuse,
-)
-from .sims import Denoiser, Renoise, SimsEvent, SimsResult, sims, view_prompt
-
-Guidance = Literal["joint", "text", "joint+text"]
-Sampler = Literal["sims", "independent"]
-# Latent view side when neither the config nor a model says otherwise (SD2's 64 x 64 latents);
-# the pipeline fills ``RoundsConfig.resolution`` from the model's ``sample_size``.
-DEFAULT_RESOLUTION = 64
-
-
-@dataclass(frozen=True)
-class RoundsConfig:
-    """Settings of the two rounds; defaults follow the paper's appendix.
-
-    steps, t_min, t_max : round 1's DDIM levels (50 inside (300, 1000)).
-    round2_t : the level round 2 starts from (500). round2_steps : its steps down to t_min; None
-        keeps round 1's spacing (14 for the defaults).
-    eta : DDIM noise scale (1); tau1, tau2 : temperatures of the rounds (0.5, 0).
-    jitter : round-1 jitter and duplication; None means the preset's default (object: yes,
-        2 copies x 9 = 18 views per step; human: the 24 fixed cameras in both rounds).
-    jitter_copies, jitter_deg : 2 draws per camera, up to 10 degrees on azimuth and elevation.
-    renoise : "shared" (Algorithm 1, eps_i once per step) or "fresh".
-    resolution : latent view size h = w; None means the model's ``sample_size`` (64 for SD2),
-        filled in by the pipeline (:meth:`with_default_resolution`); the rounds run at
-        :data:`DEFAULT_RESOLUTION` when it is still None.
-    sampler : "sims" (both rounds of SIMS, :func:`texfusion_rounds`) or "independent" (every view
-        on its own, :func:`independent_rounds`: the ablation baseline).
-    background : what the pixels that miss the mesh show the denoiser. "carry" (default): each
-        view's background takes its own DDIM step and view n of the next step (the same base
-        camera, re-jittered in round 1) renders it; round 2 starts it from round 1's background
-        x0. "unit": fresh N(0, 1) every camera-step; "sigma": fresh N(0, 1 - alpha_i) (the
-        paper's "Gaussian noise of standard deviation sigma_i"); "white": fresh samples of the
-        level-i marginal of a white picture's latent. Beyond the paper, measured with the toy
-        model on bunny (20 steps, bench/bench_toy.py): any fresh background, even the exact
-        marginal of the white training background, drags the object's colour (one full-frame
-        view: "a red object" comes out pink or purple where plain DDIM on the same view gives
-        red; two rounds: named colours 2/8 with "unit", 8/8 with "carry").
-    round2_from : "last" (the paper's z_{0,lr}: the last step's aggregated x0) or "latest"
-        (each texel's most recent x0 prediction over round 1, so texels the last step's views
-        missed do not start round 2 from 0).
-    advance_unvisited : carry texels no view of a step visited to the next level with a DDIM step
-        on their latest x0 (Algorithm 1 leaves them a level behind).
-    sync_steps : the first steps of round 1 as synchronized-x0 texture DDIM
-        (:func:`~texfusion_rt.sims.synchronized_steps`) over the 9 fixed cameras
-        (``sync_fixed``) or the step's jittered ones, before the sequential SIMS steps.
-    view_prompts : append ", <front|side|rear|top> view" to the prompt per view.
-    """
-
-    preset: Preset = "object"
-    steps: int = DEFAULT_STEPS
-    t_min: int = DEFAULT_T_MIN
-    t_max: int = DEFAULT_T_MAX
-    round2_t: int = 500
-    round2_steps: int | None = None
-    eta: float = 1.0
-    tau1: float = 0.5
-    tau2: float = 0.0
-    jitter: bool | None = None
-    jitter_copies: int = 2
-    jitter_deg: float = 10.0
-    renoise: Renoise = "shared"
-    resolution: int | None = None
-    sampler: Sampler = "sims"
-    round2_from: Literal["last", "latest"] = "last"
-    advance_unvisited: bool = False
-    sync_steps: int = 0
-    sync_fixed: bool = True
-    view_prompts: bool = True
-    background: Literal["carry", "unit", "sigma", "white"] = "carry"
-
-    def with_default_resolution(self, sample_size: int) -> "RoundsConfig":
-        """This config with ``resolution`` set to ``sample_size`` (the model's latent side) when
-        it is None; an explicit resolution is kept."""
-        return self if self.resolution is not None else replace(self, resolution=int(sample_size))
-
-    @property
-    def latent_resolution(self) -> int:
-        """The effective latent view side: ``resolution``, or :data:`DEFAULT_RESOLUTION` when None."""
-        return DEFAULT_RESOLUTION if self.resolution is None else int(self.resolution)
-
-
-def guidance_for(preset: Preset) -> dict:
-    """Denoiser settings of the paper per preset: ``object`` uses the joint (text and depth)
-    guidance with w_joint = 5; ``human`` adds the text-only term, ``joint+text`` with w_text = 3.
-    Pass the result to ``Model.make_denoiser(**guidance_for(preset))``."""
-    if preset == "human":
-        return {"guidance": "joint+text", "w_joint": 5.0, "w_text": 3.0}
-    return {"guidance": "joint", "w_joint": 5.0}
+from .guidance import guidance_for  # noqa: F401 (re-exported: rounds.guidance_for)
+from .schedule import Schedule, ddim_coefficients, ddim_schedule, ddim_step, forward_diffuse
+from .sims import Denoiser, SimsEvent, SimsResult, sims, view_prompt
 
 
 def round_schedules(abar_train: np.ndarray, cfg: RoundsConfig) -> tuple[Schedule, Schedule]:
