@@ -7,6 +7,8 @@ import os
 import platform
 import sys
 
+from texfusion_rt.models import MODEL_ENV, available_providers, default_model, resolve_provider
+
 PACKAGES = ("texfusion-rt", "numpy", "onnxruntime", "onnxruntime-gpu", "tokenizers", "trimesh",
             "embreex", "xatlas", "OpenImageIO", "scipy", "pillow", "torch", "diffusers",
             "transformers", "onnx", "onnxscript")
@@ -26,15 +28,11 @@ def report() -> list[str]:
         except md.PackageNotFoundError:
             ver = "-"
         lines.append(f"{name:<15} {ver}")
-    try:
-        from texfusion_rt.models import available_providers, resolve_provider
-
+    try:  # these load onnxruntime
         lines.append(f"providers       {', '.join(available_providers())}")
         lines.append(f"default         {resolve_provider(None)} (texture --provider overrides)")
     except Exception as exc:  # report, do not fail: doctor is for diagnosing broken installs
         lines.append(f"providers       unavailable ({exc})")
-    from texfusion_rt.models import MODEL_ENV, default_model
-
     folder, origin = default_model()
     if folder is None:
         where = f"none (no bundled model in this install; set {MODEL_ENV} or pass texture -m)"

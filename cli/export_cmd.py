@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+from dataclasses import replace
 from pathlib import Path
 
 from texfusion_rt.errors import ConfigError
@@ -15,7 +16,7 @@ ARCHES = ("sd2-depth", "sd15-controlnet-depth")
 
 
 def _exporter():
-    try:
+    try:  # torch-side (the export extra): loaded only by export commands
         from texfusion_rt.export import sd2_depth
     except ImportError as exc:
         raise ConfigError(f"export needs the export extra ({exc.name} is missing): install "
@@ -75,9 +76,7 @@ def _run_random(args) -> int:
 def _run_toy(args) -> int:
     _exporter()
     _quiet()
-    from dataclasses import replace
-
-    from texfusion_rt.export import toy
+    from texfusion_rt.export import toy  # torch-side: loaded only by export commands
 
     recipe = toy.ToyRecipe(seed=args.seed, minutes=args.minutes)
     for name in ("meshes", "views_per_mesh", "vae_steps", "unet_steps"):

@@ -1,7 +1,8 @@
 """The ``texfusion-rt`` command: argument parsing, one line per error, exit statuses.
 
-Each subcommand lives in its own module with ``register(subparsers)``; the module is imported only
-when needed so that ``texfusion-rt inspect`` never loads onnxruntime or torch. Any
+Each subcommand lives in its own module with ``register(subparsers)``; every one is imported to
+build the parser (a module that fails to import fails the command, it is never dropped), and
+each keeps onnxruntime and torch out of its imports, so ``texfusion-rt inspect`` loads neither. Any
 :class:`~texfusion_rt.errors.TexFusionError` becomes one line on stderr and exit status 2.
 SIGINT (Ctrl-C), SIGTERM and SIGHUP all raise in the main thread, so the same cleanup runs
 (temporary files removed, the previous outputs kept), and exit with 128 + the signal number:
@@ -137,14 +138,8 @@ def build_parser() -> argparse.ArgumentParser:
     for dest, (flags, help_) in _VERBOSITY.items():
         parser.add_argument(*flags, dest=dest, action="store_true", help=help_)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
-    for name, module in COMMANDS.items():
-        try:
-            mod = importlib.import_module(f"texfusion_rt.cli.{module}")
-        except ModuleNotFoundError as exc:
-            if exc.name == f"texfusion_rt.cli.{module}":
-                continue  # subcommand not built yet in this checkout
-            raise
-        mod.register(sub)
+    for module in COMMANDS.values():
+        importlib.import_module(f"texfusion_rt.cli.{module}").register(sub)
     _verbosity_everywhere(parser)
     return parser
 

@@ -9,12 +9,11 @@ from pathlib import Path
 import numpy as np
 
 from texfusion_rt.errors import ModelError
+from texfusion_rt.models import load_model
 
 
 def verify(folder: Path, provider: str | None = None, threads: int | None = None, seed: int = 0) -> list[str]:
     """Check ``folder`` fully; returns human-readable report lines. Raises ModelError."""
-    from texfusion_rt.models import load_model
-
     t0 = time.perf_counter()
     model = load_model(folder, provider=provider, threads=threads)
     lines = [f"manifest   {model.manifest.folder / 'manifest.json'} (sha256 {model.manifest_sha256[:16]})",

@@ -8,8 +8,12 @@ import sys
 import time
 from pathlib import Path
 
+from texfusion_rt.config import load_config
 from texfusion_rt.errors import ConfigError, OutputError
-from texfusion_rt.mesh import AXES
+from texfusion_rt.mesh import AXES, input_files
+from texfusion_rt.models import MODEL_ENV, default_model
+from texfusion_rt.outputs import output_lock, output_stem, refuse_inputs
+from texfusion_rt.pipeline import output_files, texture_mesh
 
 
 class Setting(argparse.Action):
@@ -80,8 +84,6 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def build_config(args: argparse.Namespace):
     """Defaults, ``--config``, then the flags and ``--set`` items in command-line order."""
-    from texfusion_rt.config import load_config
-
     return load_config(args.config, getattr(args, "settings", None) or [])
 
 
@@ -135,8 +137,6 @@ class Progress:
 def model_folder(arg: str | None) -> Path:
     """The model folder of ``-m`` or, without it, the default one (``$TEXFUSION_MODEL``, else the
     bundled model)."""
-    from texfusion_rt.models import MODEL_ENV, default_model
-
     if arg is not None:
         folder, origin = Path(arg), ""
     else:
@@ -150,10 +150,6 @@ def model_folder(arg: str | None) -> Path:
 
 
 def run(args: argparse.Namespace) -> int:
-    from texfusion_rt.mesh import input_files
-    from texfusion_rt.outputs import output_lock, output_stem, refuse_inputs
-    from texfusion_rt.pipeline import output_files, texture_mesh
-
     cfg = build_config(args)
     out = Path(args.output)
     folder = out.parent if str(out.parent) else Path(".")
