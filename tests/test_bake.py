@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 
@@ -12,7 +10,7 @@ from texfusion_rt.errors import ConfigError, MeshError
 from texfusion_rt.gbuffer import texel_centers_uv
 from texfusion_rt.preview import sample_bilinear
 
-SHARED_MESHES = Path(__file__).resolve().parents[1].parent / "shared" / "meshes"
+from conftest import shared_mesh_path
 
 
 def grid_plane(n: int):
@@ -32,9 +30,7 @@ def rabbit_atlas():
     """A real mesh with an xatlas atlas: (vertices, faces, uv), per-vertex UVs."""
     trimesh = pytest.importorskip("trimesh")
     xatlas = pytest.importorskip("xatlas")
-    path = SHARED_MESHES / "rabbit.obj"
-    if not path.exists():
-        pytest.skip(f"shared mesh {path} is not present")
+    path = shared_mesh_path("rabbit.obj")
     m = trimesh.load(path, force="mesh", process=False)
     v = np.asarray(m.vertices, np.float64)
     v = (v - (v.min(0) + v.max(0)) / 2) / np.ptp(v, 0).max()

@@ -9,8 +9,7 @@ import json
 
 import pytest
 
-from conftest import shared_mesh_path
-from test_end_to_end import FAST, MODEL
+from conftest import FAST, MODEL, shared_mesh_path
 
 MESH = "mesh.obj"
 

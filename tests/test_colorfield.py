@@ -14,17 +14,7 @@ from texfusion_rt.cameras import fit_fov, object_cameras
 from texfusion_rt.colorfield import ColorFieldConfig, fit_color_field, hash_corners
 from texfusion_rt.errors import ConfigError, TexFusionError
 
-MESHES = Path(__file__).resolve().parents[1].parent / "shared" / "meshes"
-
-
-def known_colour(p: np.ndarray) -> np.ndarray:
-    """Smooth colour of position, (n, 3) -> (n, 3) float32 in [0.15, 0.85] (same as the benchmark)."""
-    p = np.asarray(p, np.float64)
-    r = 0.5 + 0.35 * np.sin(2 * np.pi * (1.3 * p[:, 0] + 0.4 * p[:, 1]) + 0.3)
-    g = 0.5 + 0.35 * np.sin(2 * np.pi * (1.1 * p[:, 1] - 0.7 * p[:, 2]) + 1.1)
-    b = 0.5 + 0.35 * np.cos(2 * np.pi * (0.9 * p[:, 2] + 0.8 * p[:, 0] - 0.5 * p[:, 1]))
-    return np.stack([r, g, b], axis=-1).astype(np.float32)
-
+from conftest import known_colour, shared_mesh_path
 
 def _views_of(mesh, cameras, size, offset=0.0):
     """Per camera: xyz (size, size, 3) float32 and mask (size, size) bool of the first hits."""
@@ -44,9 +34,7 @@ def bunny_views():
     points that some camera sees but that are not training pixels.
     """
     trimesh = pytest.importorskip("trimesh")
-    path = MESHES / "bunny.ply"
-    if not path.exists():
-        pytest.skip(f"{path} not found")
+    path = shared_mesh_path("bunny.ply")
     mesh = trimesh.load(path, force="mesh")
     v = np.asarray(mesh.vertices, np.float64)
     v = v - (v.max(0) + v.min(0)) / 2

@@ -6,25 +6,12 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 import trimesh
 
-from conftest import MESH_FILES, REPO, shared_mesh_path
-from test_outputs import validate_gltf
-
-MODEL = REPO / "models" / "tiny-sd2-depth"
-FAST = [
-    "rounds.steps=2",
-    "rounds.round2_steps=1",
-    "rounds.resolution=32",
-    "colorfield.iterations=8",
-    "bake.texture_size=128",
-    "bake.pad_texels=8",
-    "output.preview_size=64",
-]
+from conftest import FAST, MESH_FILES, MODEL, shared_mesh_path, validate_gltf
 
 
 @pytest.fixture(scope="module")
@@ -55,11 +42,19 @@ def test_every_shared_mesh_end_to_end(tmp_path, model, prepared, name):
         assert "asset" + suffix in names, suffix
     tex = asset.texture
     assert tex.shape == (128, 128, 3) and np.all(np.isfinite(tex)) and tex.min() >= 0 and tex.max() <= 1
-    # every atlas texel holds a finite colour (texels no camera saw are filled by the bake)
+    # every atlas texel is covered: the asset's atlas is the UV rasterization of the mesh, and
+    # each of its texels holds either its own colour (some view saw it) or, filled by the bake,
+    # exactly the colour of a texel a view saw
     raster = rasterize_uv(mesh.vertices, mesh.faces, mesh.uv, (128, 128))
-    assert raster.n_covered > 0
-    inside = tex.reshape(-1, 3)[raster.texel]
-    assert np.all(np.isfinite(inside))
+    atlas = np.zeros(128 * 128, bool)
+    atlas[raster.texel] = True
+    np.testing.assert_array_equal(asset.texel_xyz.reshape(-1, 3)[raster.texel], raster.xyz)
+    assert not asset.texel_xyz.reshape(-1, 3)[~atlas].any()
+    seen = asset.seen.reshape(-1)[raster.texel]
+    assert seen.any()
+    colours = tex.reshape(-1, 3)[raster.texel]
+    seen_colours = {c.tobytes() for c in colours[seen]}
+    assert all(c.tobytes() in seen_colours for c in colours[~seen])
     rep = json.loads((tmp_path / "asset.json").read_text())
     assert rep["unet_calls"] > 0 and rep["seed"] == 1 and 0 < rep["texture_coverage"] <= 1
     assert rep["model"]["manifest_sha256"] and rep["config"]["rounds"]["steps"] == 2

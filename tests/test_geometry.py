@@ -117,7 +117,7 @@ def test_embree_matches_numpy_reference(prepared, name, res):
         both = same & a.hit
         assert np.abs(a.bary[both] - b.bary[both]).max() <= 1e-4
         assert np.abs(a.xyz[both] - b.xyz[both]).max() <= 1e-4
-        assert np.array_equal(a.texel[both], b.texel[both]) or np.mean(a.texel[both] == b.texel[both]) > 0.999
+        assert np.mean(a.texel[both] == b.texel[both]) > 0.999
         # depth maps agree except where a pixel's face differs (an edge ray grazing another face)
         dd = np.abs(a.depth - b.depth)
         assert np.quantile(dd, 0.999) <= 1e-4
@@ -195,7 +195,7 @@ def test_depth_conventions(prepared):
     far = np.unravel_index(np.argmax(np.where(interior, z, -np.inf)), z.shape)
     assert d[near] > d[far]
     # silhouette pixels are partial: strictly between background and their surface value
-    assert np.any((d > -1.0) & (d < -0.8 + 1e-6) & ~buf.hit) or np.any(~buf.hit & (d > -1.0))
+    assert np.any(~buf.hit & (d > -1.0))
 
 
 def test_depth_of_a_plane_is_exact_without_supersampling():

@@ -23,7 +23,8 @@ from texfusion_rt.schedule import alphas_cumprod
 from texfusion_rt.sims import view_prompt
 from texfusion_rt.texsize import round_layout
 
-SD2 = {"num_train_timesteps": 1000, "beta_start": 0.00085, "beta_end": 0.012, "beta_schedule": "scaled_linear"}
+from conftest import SD2_SCHEDULER as SD2
+
 AB = alphas_cumprod(SD2)
 C = 4
 PROMPT = "a monkey"

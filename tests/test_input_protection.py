@@ -12,8 +12,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from conftest import shared_mesh_path
-from test_end_to_end import FAST, MODEL
+from conftest import FAST, MODEL, shared_mesh_path
 
 
 def _snapshot(folder: Path) -> dict[str, bytes]:

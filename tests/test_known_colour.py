@@ -11,15 +11,7 @@ from texfusion_rt.colorfield import ColorFieldConfig, fit_color_field
 from texfusion_rt.raycast import RayCaster
 from texfusion_rt.texsize import round_layout
 
-
-def known_colour(xyz: np.ndarray) -> np.ndarray:
-    """A smooth colour function of the surface point: (n, 3) -> (n, 3) in [0.1, 0.9]."""
-    x, y, z = xyz[..., 0], xyz[..., 1], xyz[..., 2]
-    return np.stack([
-        0.5 + 0.4 * np.sin(3.0 * x + 1.0),
-        0.5 + 0.4 * np.cos(2.5 * y - 0.5 * z),
-        0.5 + 0.4 * np.sin(2.0 * z + 1.5 * x),
-    ], axis=-1).astype(np.float32)
+from conftest import known_colour
 
 
 def test_fit_and_bake_give_the_known_colour_back(prepared):

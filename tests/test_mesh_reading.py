@@ -17,7 +17,7 @@ try:
 except ModuleNotFoundError:  # Python 3.10
     import tomli as tomllib
 
-from conftest import REPO, shared_mesh_path
+from conftest import FAST, MODEL, REPO, shared_mesh_path
 from texfusion_rt.errors import MeshError
 from texfusion_rt.mesh import load_mesh
 
@@ -79,7 +79,6 @@ def test_face_limit_names_the_setting_that_raises_it():
 
 
 def test_texture_mesh_takes_a_loaded_trimesh_and_a_scene():
-    from test_end_to_end import FAST, MODEL
 
     from texfusion_rt.config import load_config
     from texfusion_rt.models import load_model

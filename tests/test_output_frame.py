@@ -13,8 +13,7 @@ import trimesh
 from scipy.spatial import cKDTree
 from trimesh.exchange.gltf import load_glb
 
-from conftest import SHARED_MESHES
-from test_end_to_end import FAST, MODEL
+from conftest import FAST, MODEL, SHARED_MESHES
 
 
 @pytest.fixture(scope="module")

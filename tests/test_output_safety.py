@@ -20,8 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import shared_mesh_path
-from test_end_to_end import FAST, MODEL
+from conftest import FAST, MODEL, shared_mesh_path
 
 SMALL = [*FAST, "bake.texture_size=64", "output.views=false"]
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -15,53 +14,10 @@ from texfusion_rt import outputs
 from texfusion_rt.consistency import srgb_to_linear
 from texfusion_rt.errors import OutputError
 
+from conftest import shared_mesh_path, validate_gltf
+
 trimesh = pytest.importorskip("trimesh")
 pytest.importorskip("OpenImageIO")
-
-SHARED_MESHES = Path(__file__).resolve().parents[1].parent / "shared" / "meshes"
-
-_VALIDATE_JS = r"""
-const fs = require('fs');
-const [modulePath, file] = process.argv.slice(-2);
-const validator = require(modulePath);
-validator.validateBytes(new Uint8Array(fs.readFileSync(file)), {maxIssues: 200})
-  .then((r) => { process.stdout.write(JSON.stringify(r.issues)); })
-  .catch((e) => { process.stderr.write(String(e)); process.exit(3); });
-"""
-
-
-def gltf_validator_module() -> str | None:
-    """Path of the gltf-validator package: $TEXFUSION_GLTF_VALIDATOR_DIR/node_modules/gltf-validator
-    (an npm --prefix folder) or the global npm root's gltf-validator; None when absent."""
-    cands = []
-    env = os.environ.get("TEXFUSION_GLTF_VALIDATOR_DIR")
-    if env:
-        cands.append(Path(env) / "node_modules" / "gltf-validator")
-    if shutil.which("npm"):
-        try:
-            root = subprocess.run(["npm", "root", "-g"], capture_output=True, text=True, timeout=30).stdout.strip()
-        except (OSError, subprocess.SubprocessError):
-            root = ""
-        if root:
-            cands.append(Path(root) / "gltf-validator")
-    for c in cands:
-        if (c / "package.json").is_file():
-            return str(c)
-    return None
-
-
-def validate_gltf(path: Path) -> dict:
-    node = shutil.which("node")
-    module = gltf_validator_module()
-    if node is None or module is None:
-        pytest.skip(
-            "glTF Validator not available: install it with "
-            "`npm install --prefix DIR gltf-validator` and set TEXFUSION_GLTF_VALIDATOR_DIR=DIR "
-            "(or `npm install -g gltf-validator`); node/npm are needed"
-        )
-    res = subprocess.run([node, "-e", _VALIDATE_JS, module, str(path)], capture_output=True, text=True, timeout=120)
-    assert res.returncode == 0, res.stderr
-    return json.loads(res.stdout)
 
 
 def block_texture(H=64, W=96, block=8, seed=0):
@@ -134,9 +90,7 @@ def test_glb_passes_gltf_validator(tmp_path, quad_grid):
 
 
 def test_glb_of_real_mesh_float_texture_passes_validator(tmp_path):
-    path = SHARED_MESHES / "rabbit.obj"
-    if not path.exists():
-        pytest.skip(f"shared mesh {path} is not present")
+    path = shared_mesh_path("rabbit.obj")
     m = trimesh.load(path, force="mesh", process=False)
     rng = np.random.default_rng(0)
     uv = rng.uniform(size=(len(m.vertices), 2))

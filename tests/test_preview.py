@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 
@@ -11,19 +9,12 @@ from texfusion_rt import outputs, preview
 from texfusion_rt.cameras import orbit_camera
 from texfusion_rt.errors import MeshError
 
+from conftest import shared_mesh_path
+
 pytest.importorskip("embreex")
 trimesh = pytest.importorskip("trimesh")
 
-SHARED_MESHES = Path(__file__).resolve().parents[1].parent / "shared" / "meshes"
-
 RED, GREEN, BLUE, WHITE = (1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0), (1.0, 1.0, 1.0)
-
-
-def shared(name: str) -> Path:
-    p = SHARED_MESHES / name
-    if not p.exists():
-        pytest.skip(f"shared mesh {p} is not present")
-    return p
 
 
 def quadrant_texture(n=32):
@@ -97,7 +88,7 @@ def test_glb_written_by_outputs_renders_the_same(tmp_path):
 
 
 def test_turntable_of_real_textured_mesh():
-    parts = preview.load_textured(shared("Duck.glb"))
+    parts = preview.load_textured(shared_mesh_path("Duck.glb"))
     assert any(p.texture is not None for p in parts)
     grid = preview.render_turntable(parts, n_views=4, size=64, ssaa=1)
     assert grid.shape == (2 * 64 + 3 * 4, 2 * 64 + 3 * 4, 3)
@@ -107,12 +98,12 @@ def test_turntable_of_real_textured_mesh():
     # the duck's texture is mostly yellow: red and green well above blue on the object
     yellow = (fg[:, 0] > 1.5 * fg[:, 2]) & (fg[:, 1] > 1.5 * fg[:, 2])
     assert yellow.mean() > 0.5
-    again = preview.render_turntable(preview.load_textured(shared("Duck.glb")), n_views=4, size=64, ssaa=1)
+    again = preview.render_turntable(preview.load_textured(shared_mesh_path("Duck.glb")), n_views=4, size=64, ssaa=1)
     assert again.tobytes() == grid.tobytes()
 
 
 def test_untextured_mesh_and_bad_files(tmp_path):
-    parts = preview.load_textured(shared("bunny.ply"))
+    parts = preview.load_textured(shared_mesh_path("bunny.ply"))
     assert parts[0].texture is None
     grid = preview.render_turntable(parts, n_views=2, size=32, ssaa=1)
     assert grid.shape[1] == 2 * 32 + 3 * 4
@@ -128,13 +119,13 @@ def test_cli_preview(tmp_path, capsys):
     from texfusion_rt.cli.main import main
 
     out = tmp_path / "p.png"
-    rc = main(["preview", str(shared("BoxTextured.glb")), "-o", str(out), "--views", "4", "--size", "48"])
+    rc = main(["preview", str(shared_mesh_path("BoxTextured.glb")), "-o", str(out), "--views", "4", "--size", "48"])
     assert rc == 0
     img = outputs.read_image(out)
     assert img.shape == (2 * 48 + 12, 2 * 48 + 12, 3) and img.dtype == np.uint8
-    assert main(["preview", str(shared("BoxTextured.glb")), "-o", str(tmp_path / "no" / "p.png")]) == 2
+    assert main(["preview", str(shared_mesh_path("BoxTextured.glb")), "-o", str(tmp_path / "no" / "p.png")]) == 2
     assert main(["preview", str(tmp_path / "missing.glb"), "-o", str(tmp_path / "m.png")]) == 2
-    assert main(["preview", str(shared("BoxTextured.glb")), "-o", str(tmp_path / "v.png"), "--views", "0"]) == 2
+    assert main(["preview", str(shared_mesh_path("BoxTextured.glb")), "-o", str(tmp_path / "v.png"), "--views", "0"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 3 and all(line.startswith("texfusion-rt: error: ") for line in err)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["p.png"]

@@ -7,8 +7,7 @@ import re
 
 import pytest
 
-from conftest import REPO, shared_mesh_path
-from test_end_to_end import FAST, MODEL
+from conftest import FAST, MODEL, REPO, shared_mesh_path
 
 
 @pytest.fixture(scope="module")

@@ -24,8 +24,7 @@ try:
 except ModuleNotFoundError:  # Python 3.10
     import tomli as tomllib
 
-from conftest import REPO, shared_mesh_path
-from test_end_to_end import FAST, MODEL
+from conftest import FAST, MODEL, REPO, shared_mesh_path
 
 SETS = [x for s in [*FAST, "bake.texture_size=64", "output.views=false"] for x in ("--set", s)]
 

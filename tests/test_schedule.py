@@ -17,7 +17,7 @@ from texfusion_rt.schedule import (
     sigma,
 )
 
-SD2 = {"num_train_timesteps": 1000, "beta_start": 0.00085, "beta_end": 0.012, "beta_schedule": "scaled_linear"}
+from conftest import SD2_SCHEDULER as SD2
 
 
 def test_alphas_cumprod_scaled_linear_by_hand():

@@ -20,7 +20,8 @@ from texfusion_rt.oracle import (
 from texfusion_rt.schedule import alphas_cumprod, ddim_coefficients, ddim_schedule, schedule_from_timesteps
 from texfusion_rt.sims import sims
 
-SD2 = {"num_train_timesteps": 1000, "beta_start": 0.00085, "beta_end": 0.012, "beta_schedule": "scaled_linear"}
+from conftest import SD2_SCHEDULER as SD2
+
 AB = alphas_cumprod(SD2)
 TEX = (64, 64)
 C = 4

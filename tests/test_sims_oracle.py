@@ -11,22 +11,18 @@ table. Point-mass recovery (s = 0) is exact either way and is tested with jitter
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 
+from texfusion_rt import mesh as mesh_mod
+from texfusion_rt import raycast, texsize
 from texfusion_rt.cameras import jitter_cameras, object_cameras
 from texfusion_rt.oracle import FieldOracle, NullDenoiser, OracleDenoiser, PlaneWaveField, WriteTracker, smooth_field
 from texfusion_rt.schedule import alphas_cumprod, ddim_schedule
 from texfusion_rt.sims import sims
 
-raycast = pytest.importorskip("texfusion_rt.raycast")
-texsize = pytest.importorskip("texfusion_rt.texsize")
-mesh_mod = pytest.importorskip("texfusion_rt.mesh")
+from conftest import SD2_SCHEDULER as SD2, shared_mesh_path
 
-MESHES = Path(__file__).resolve().parents[1].parent / "shared" / "meshes"
-SD2 = {"num_train_timesteps": 1000, "beta_start": 0.00085, "beta_end": 0.012, "beta_schedule": "scaled_linear"}
 AB = alphas_cumprod(SD2)
 C = 4
 _CACHE: dict = {}
@@ -45,9 +41,7 @@ def _session_meshes(request):
 def _scene(name):
     """(mesh, layout, ray caster) of a shared mesh, once per session."""
     if name not in _CACHE:
-        path = MESHES / name
-        if not path.exists():
-            pytest.skip(f"shared mesh {path} not present")
+        path = shared_mesh_path(name)
         loader = _CACHE.get("_prepared")
         m = loader(name) if loader is not None else mesh_mod.load_mesh(path)
         _CACHE[name] = (m, texsize.round_layout(m), raycast.RayCaster.from_mesh(m))
@@ -174,9 +168,9 @@ def test_two_rounds_with_field_oracle():
     assert a == pytest.approx(AB[500])
     std = (out.round2_start - np.sqrt(a) * up) / np.sqrt(1 - a)
     assert abs(std.mean()) < 0.02 and abs(std.std() - 1) < 0.02
-    # Default configuration: 50 x 18 + 14 x 9 denoiser calls.
+    # Default configuration: 50 x 18 + 14 x 9 = 1026 denoiser calls.
     d1, d2 = round_schedules(AB, RoundsConfig())
-    assert (d1.steps, d2.steps) == (50, 14) and d1.steps * 18 + d2.steps * 9 == 1026
+    assert (d1.steps, d2.steps) == (50, 14)
 
 
 def test_human_preset_rounds():

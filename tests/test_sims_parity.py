@@ -11,20 +11,21 @@ relative. A per-step check (both sides stepping from the same state) agrees to 1
 
 from __future__ import annotations
 
-from pathlib import Path
 
 import numpy as np
 import pytest
 
+from texfusion_rt.models import load_model
 from texfusion_rt.oracle import quad_buffers
 from texfusion_rt.schedule import alphas_cumprod, ddim_schedule, schedule_from_timesteps
 from texfusion_rt.sims import sims
 
+from conftest import MODEL as TINY
+from conftest import SD2_SCHEDULER as SD2
+
 torch = pytest.importorskip("torch")
 diffusers = pytest.importorskip("diffusers")
 
-SD2 = {"num_train_timesteps": 1000, "beta_start": 0.00085, "beta_end": 0.012, "beta_schedule": "scaled_linear"}
-TINY = Path(__file__).resolve().parents[1] / "models" / "tiny-sd2-depth"
 SIZE = (16, 16)
 C = 4
 
@@ -48,10 +49,7 @@ class NumpyEps:
 
 
 def _tiny_unet():
-    if not (TINY / "manifest.json").exists():
-        pytest.skip("bundled tiny model models/tiny-sd2-depth not present yet")
-    models = pytest.importorskip("texfusion_rt.models")
-    model = models.load_model(TINY)
+    model = load_model(TINY)
     return model.make_denoiser(guidance="joint", w_joint=5.0)
 
 
