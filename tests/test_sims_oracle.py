@@ -174,7 +174,8 @@ def test_two_rounds_with_field_oracle():
 
 
 def test_human_preset_rounds():
-    from texfusion_rt.rounds import RoundsConfig, guidance_for, texfusion_rounds
+    from texfusion_rt.guidance import guidance_for
+    from texfusion_rt.rounds import RoundsConfig, texfusion_rounds
 
     assert guidance_for("human") == {"guidance": "joint+text", "w_joint": 5.0, "w_text": 3.0}
     assert guidance_for("object") == {"guidance": "joint", "w_joint": 5.0}

@@ -1,6 +1,10 @@
 """Project errors. Each carries one line that names the file and what is wrong.
 
 The CLI turns any :class:`TexFusionError` into that line on stderr and exit status 2.
+
+They are raised only where user input enters (a mesh file, a model folder, a setting, an output
+path). A broken internal contract (arrays of the wrong shape passed between our own functions) is
+a bug: it raises ``ValueError`` or ``AssertionError`` and shows its traceback.
 """
 
 from __future__ import annotations

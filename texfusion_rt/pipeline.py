@@ -24,7 +24,7 @@ from typing import Callable
 
 import numpy as np
 
-from . import __version__, outputs
+from . import __version__, outputs, preview
 from .bake import bake_texture, rasterize_uv, seen_by_samples
 from .colorfield import fit_color_field
 from .config import TextureConfig
@@ -32,7 +32,6 @@ from .errors import Cancelled, ConfigError, OutputError
 from .guidance import guidance_for
 from .mesh import PreparedMesh, is_trimesh, load_mesh
 from .models import Model, load_model
-from .preview import TexturedPart, render_turntable
 from .raycast import RayCaster
 from .rounds import run_rounds
 from .schedule import alphas_cumprod
@@ -117,8 +116,8 @@ class TexturedAsset:
         if "views" in names and len(self.views):
             outputs.write_views_grid(names["views"], list(self.views))
         if "preview" in names:
-            part = TexturedPart(m.vertices, m.faces, m.uv, self.texture)
-            grid = render_turntable([part], n_views=8, size=cfg.output.preview_size)
+            part = preview.TexturedPart(m.vertices, m.faces, m.uv, self.texture)
+            grid = preview.render_turntable([part], n_views=8, size=cfg.output.preview_size)
             outputs.write_texture(names["preview"], grid, bits=8)
         # the frame of the written meshes, and the input -> normalized map (x_norm = T @ (x_in, 1))
         self.report["frame"] = {"written": cfg.output.frame, "to_normalized": T.tolist()}
