@@ -162,3 +162,23 @@ def test_typed_settings_in_load_config():
     assert cfg.bake.texture_size == 96 and cfg.rounds.steps == 5 and cfg.guidance.negative_prompt == "a\nb"
     with pytest.raises(ConfigError, match="bake.texture_size = '96'; expected an integer"):
         load_config(None, [("bake.texture_size", "96")])
+
+
+def test_a_subcommand_that_fails_to_import_fails_the_command(monkeypatch):
+    """A broken subcommand module is an error, never a command that silently is not there."""
+    from texfusion_rt.cli import main as cli_main
+
+    monkeypatch.setitem(cli_main.COMMANDS, "missing", "no_such_cmd")
+    with pytest.raises(ModuleNotFoundError, match="no_such_cmd"):
+        cli_main.build_parser()
+
+
+def test_building_the_parser_loads_neither_onnxruntime_nor_torch():
+    import subprocess
+    import sys
+
+    script = ("import sys; from texfusion_rt.cli.main import build_parser; build_parser(); "
+              "print(sorted({m.split('.')[0] for m in sys.modules} & {'onnxruntime', 'torch', 'embreex'}))")
+    r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "[]"
