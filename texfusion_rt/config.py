@@ -155,8 +155,9 @@ class RoundsConfig:
 @dataclass(frozen=True)
 class GuidanceConfig:
     """Classifier-free guidance (paper appendix). mode None: the model's own mode where its
-    manifest names one (``sampling.guidance``), else the preset's choice (object: joint, w_joint 5;
-    human: joint+text, w_text 3). controlnet_scale : ControlNet backbone only,
+    manifest names one (``sampling.guidance``), else the preset's choice
+    (:data:`~texfusion_rt.guidance.PRESET_GUIDANCE`; object: joint, w_joint 5; human: joint+text,
+    w_text 3). controlnet_scale : ControlNet backbone only,
     diffusers' ``controlnet_conditioning_scale``: every ControlNet residual is multiplied by it
     (in guess mode, ``joint``, also by ``logspace(-1, 0, n)`` as in diffusers)."""
 
