@@ -14,19 +14,20 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from conftest import shared_mesh_path
 from texfusion_rt.cameras import jitter_cameras, object_cameras
 from texfusion_rt.config import load_config
 from texfusion_rt.errors import ConfigError
 from texfusion_rt.mesh import load_mesh
 from texfusion_rt.oracle import FieldOracle, NullDenoiser, OracleDenoiser, PlaneWaveField, WriteTracker, smooth_field
 from texfusion_rt.raycast import RayCaster
-from texfusion_rt.rounds import RoundsConfig, guidance_for, round_schedules, texfusion_rounds, upsample_nearest
+from texfusion_rt.guidance import guidance_for
+from texfusion_rt.rounds import RoundsConfig, round_schedules, texfusion_rounds, upsample_nearest
 from texfusion_rt.schedule import alphas_cumprod, ddim_schedule
 from texfusion_rt.sims import sims
 from texfusion_rt.texsize import round_layout
 
-SD2 = {"num_train_timesteps": 1000, "beta_start": 0.00085, "beta_end": 0.012, "beta_schedule": "scaled_linear"}
+from conftest import SD2_SCHEDULER as SD2, shared_mesh_path
+
 AB = alphas_cumprod(SD2)
 C = 4
 _CACHE: dict = {}
@@ -169,9 +170,9 @@ def test_two_rounds_with_field_oracle():
     assert a == pytest.approx(AB[500])
     std = (out.round2_start - np.sqrt(a) * up) / np.sqrt(1 - a)
     assert abs(std.mean()) < 0.02 and abs(std.std() - 1) < 0.02
-    # Default configuration: 50 x 18 + 14 x 9 denoiser calls.
+    # Default configuration: 50 x 18 + 14 x 9 = 1026 denoiser calls.
     d1, d2 = round_schedules(AB, RoundsConfig())
-    assert (d1.steps, d2.steps) == (50, 14) and d1.steps * 18 + d2.steps * 9 == 1026
+    assert (d1.steps, d2.steps) == (50, 14)
 
 
 def test_human_preset_rounds():

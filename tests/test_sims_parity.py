@@ -12,7 +12,6 @@ prints the deviations and latent scales these tolerances leave room for.
 
 from __future__ import annotations
 
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -23,11 +22,12 @@ from texfusion_rt.projection import plan_view
 from texfusion_rt.schedule import alphas_cumprod, ddim_schedule, schedule_from_timesteps
 from texfusion_rt.sims import draw_view_noise, run_seed, sims
 
+from conftest import MODEL as TINY
+from conftest import SD2_SCHEDULER as SD2
+
 torch = pytest.importorskip("torch")
 diffusers = pytest.importorskip("diffusers")
 
-SD2 = {"num_train_timesteps": 1000, "beta_start": 0.00085, "beta_end": 0.012, "beta_schedule": "scaled_linear"}
-TINY = Path(__file__).resolve().parents[1] / "models" / "tiny-sd2-depth"
 SIZE = (16, 16)
 C = 4
 
