@@ -102,7 +102,7 @@ def test_weights_are_trilinear_and_rows_stay_in_their_level():
     level = np.arange(L)[None, :, None]
     assert np.all(rows >= level * T) and np.all(rows < (level + 1) * T)
     # dense levels ((N+1)^3 <= T): 4 and 8 here; the others hash
-    res = config.resolutions()
+    res = np.asarray(config.resolutions())
     assert res[0] == 4 and res[-1] == 64
     assert ((res + 1) ** 3 <= T).tolist() == [True, True, False, False, False]
 
@@ -113,7 +113,7 @@ def test_dense_levels_reproduce_a_linear_function_exactly():
     config = ColorFieldConfig(levels=2, features=1, log2_table=12, base_resolution=8, finest_resolution=12)
     T = config.table_size
     table = np.zeros((2 * T, 1), np.float64)
-    for l, res in enumerate(config.resolutions().tolist()):
+    for l, res in enumerate(config.resolutions()):
         g = np.arange(res + 1)
         x, y, z = np.meshgrid(g, g, g, indexing="ij")
         row = x + y * (res + 1) + z * (res + 1) ** 2

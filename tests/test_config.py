@@ -129,12 +129,8 @@ def test_config_choices_match_the_modules_that_use_them():
 
     from texfusion_rt import cameras, colorfield, config, guidance, schedule, sims
 
-    assert typing.get_args(config.Preset) == typing.get_args(cameras.Preset)
-    assert typing.get_args(config.Renoise) == typing.get_args(sims.Renoise)
-    assert (config.DEFAULT_STEPS, config.DEFAULT_T_MIN, config.DEFAULT_T_MAX) == (
-        schedule.DEFAULT_STEPS, schedule.DEFAULT_T_MIN, schedule.DEFAULT_T_MAX)
+    assert cameras.Preset is config.Preset and sims.Renoise is config.Renoise
+    assert (schedule.DEFAULT_STEPS, schedule.DEFAULT_T_MIN, schedule.DEFAULT_T_MAX) == (50, 300, 1000)
     assert guidance.GuidanceMode is config.GuidanceMode
     assert set(guidance.PRESET_GUIDANCE) == set(typing.get_args(config.Preset))
-    ours = [(f.name, f.default) for f in dataclasses.fields(config.ColorFieldConfig)]
-    theirs = [(f.name, f.default) for f in dataclasses.fields(colorfield.ColorFieldConfig)]
-    assert ours == theirs
+    assert colorfield.ColorFieldConfig is config.ColorFieldConfig

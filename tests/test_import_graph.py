@@ -20,24 +20,14 @@ ROOTS = {"texfusion_rt": PKG, "texfusion_rt.cli": REPO / "cli"}
 
 # The numpy-only math modules (STYLE.md, habit 3). Every one that exists is checked; the list is
 # explicit so that a module that disappears or is renamed fails here instead of going unchecked.
-MATH_MODULES = ("schedule", "sims", "projection", "guidance", "colorfield", "hashgrid", "cameras", "geometry")
-# Math modules still being written. Delete a name from here once its module exists: from then on
-# its absence fails the suite.
-MATH_MODULES_NOT_YET_WRITTEN = ("hashgrid", "geometry")
+MATH_MODULES = ("schedule", "sims", "projection", "guidance", "colorfield", "hashgrid", "optim", "cameras",
+                "geometry")
 # What a math module may import from outside the project (besides the standard library).
 MATH_THIRD_PARTY = {"numpy"}
 # Our modules that import the standard library alone (every module may import them).
 STDLIB_ONLY_MODULES = ("config", "errors")
 # tomllib's backport on Python 3.10 (config imports it only there): the standard library's part.
 STDLIB_BACKPORTS = {"tomli"}
-# (module, package) imports inside a function of a stdlib-only module, known today and to go:
-# ColorFieldConfig.resolutions() still returns the hash grid's level sizes as a numpy array (the
-# colour field calls .tolist() on it); once the hash grid computes them itself, delete this.
-KNOWN_STDLIB_ONLY_EXCEPTIONS = {("texfusion_rt.config", "numpy")}
-
-# Import edges (importer, imported) that close a cycle known today and are being removed; the test
-# fails once an edge listed here no longer exists, so that this exception is deleted with it.
-KNOWN_CYCLE_EDGES = {("texfusion_rt.uv", "texfusion_rt.mesh")}
 
 
 def _modules() -> dict[str, Path]:
@@ -146,19 +136,12 @@ def test_the_graph_is_read(graph):
     edges, _ = graph
     assert "texfusion_rt.config" in edges["texfusion_rt.pipeline"]
     assert "texfusion_rt.guidance" in edges["texfusion_rt.models.model"]  # from .. import guidance
-    assert "texfusion_rt.mesh" in edges["texfusion_rt.uv"]  # an import inside a function counts
+    assert "texfusion_rt.raycast" in edges["texfusion_rt.evaluation"]  # an import inside a function counts
 
 
 def test_no_import_cycles(graph):
     edges, _ = graph
-    pruned = {m: {t for t in ts if (m, t) not in KNOWN_CYCLE_EDGES} for m, ts in edges.items()}
-    assert _cycles(pruned) == [], "import cycles among texfusion_rt modules"
-
-
-def test_known_cycle_edges_are_still_there(graph):
-    edges, _ = graph
-    gone = sorted(e for e in KNOWN_CYCLE_EDGES if e[1] not in edges.get(e[0], ()))
-    assert not gone, f"delete {gone} from KNOWN_CYCLE_EDGES: the edge is gone"
+    assert _cycles(edges) == [], "import cycles among texfusion_rt modules"
 
 
 def test_the_cycle_detector_finds_a_cycle():
@@ -168,10 +151,7 @@ def test_the_cycle_detector_finds_a_cycle():
 
 def test_every_math_module_exists():
     missing = [m for m in MATH_MODULES if not (PKG / f"{m}.py").exists()]
-    assert sorted(missing) == sorted(m for m in MATH_MODULES_NOT_YET_WRITTEN if m in missing), (
-        f"math modules missing: {missing}")
-    written = [m for m in MATH_MODULES_NOT_YET_WRITTEN if (PKG / f"{m}.py").exists()]
-    assert not written, f"{written} exist now: delete them from MATH_MODULES_NOT_YET_WRITTEN"
+    assert not missing, f"math modules missing: {missing}"
 
 
 def _closure(start: str, edges: dict[str, set[str]]) -> set[str]:
@@ -184,7 +164,7 @@ def _closure(start: str, edges: dict[str, set[str]]) -> set[str]:
     return seen
 
 
-@pytest.mark.parametrize("name", [m for m in MATH_MODULES if (PKG / f"{m}.py").exists()])
+@pytest.mark.parametrize("name", MATH_MODULES)
 def test_math_modules_import_numpy_only(graph, name):
     """The module and every module of ours it imports, however deep, use numpy and the standard
     library only, so the math can be imported and tested without onnxruntime, embreex or trimesh."""
@@ -198,12 +178,7 @@ def test_math_modules_import_numpy_only(graph, name):
 @pytest.mark.parametrize("name", STDLIB_ONLY_MODULES)
 def test_config_and_errors_import_the_standard_library_only(graph, name):
     edges, external = graph
-    bad = {m: sorted(p for p in external[m] - STDLIB_BACKPORTS if (m, p) not in KNOWN_STDLIB_ONLY_EXCEPTIONS)
+    bad = {m: sorted(external[m] - STDLIB_BACKPORTS)
            for m in sorted(_closure(f"texfusion_rt.{name}", edges))}
     assert {m: b for m, b in bad.items() if b} == {}
 
-
-def test_known_stdlib_only_exceptions_are_still_there(graph):
-    _, external = graph
-    gone = sorted((m, p) for m, p in KNOWN_STDLIB_ONLY_EXCEPTIONS if p not in external[m])
-    assert not gone, f"delete {gone} from KNOWN_STDLIB_ONLY_EXCEPTIONS: the import is gone"

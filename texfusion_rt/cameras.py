@@ -27,7 +27,8 @@ from typing import Literal, Sequence
 
 import numpy as np
 
-Preset = Literal["object", "human"]
+from .config import Preset
+
 CAMERA_DISTANCE = 1.5
 TOP_ELEVATION_DEG = 60.0
 

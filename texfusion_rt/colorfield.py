@@ -88,12 +88,13 @@ the calling thread (see ``_GEMM_BLOCK``), because its threaded path is several t
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, fields
-from typing import Callable, Literal, Sequence
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
 
 import numpy as np
 
-from .errors import ConfigError, TexFusionError
+from .config import ColorFieldConfig
+from .errors import TexFusionError
 from .hashgrid import encode, encode_backward, hash_corners, init_table
 from .optim import Adam, SparseRowAdam
 
@@ -103,99 +104,6 @@ _SSIM_C1 = 0.01**2  # (K1 L)^2 with K1 = 0.01 and data range L = 1 (Wang et al. 
 _SSIM_C2 = 0.03**2  # (K2 L)^2 with K2 = 0.03
 _ADAM_BETAS = (0.9, 0.99)  # instant-NGP's Adam settings
 _ADAM_EPS = 1e-15
-
-
-@dataclass(frozen=True)
-class ColorFieldConfig:
-    """Hash grid, MLP and optimizer settings of the colour field (see the module doc for defaults).
-
-    It is the :class:`~texfusion_rt.hashgrid.GridLevels` its encoding runs on (``levels``,
-    ``table_size``, ``resolutions()``).
-
-    levels : L, number of resolution levels.
-    features : F, feature entries per table row.
-    log2_table : log2 of T, rows per level table.
-    base_resolution, finest_resolution : N_min and N_max, cells across [-0.5, 0.5] at the
-        coarsest and finest level; the growth factor b follows from them.
-    hidden, layers : width and number of hidden ReLU layers of the MLP (0 layers: linear + sigmoid).
-    iterations, lr : Adam steps and learning rate (the paper: about 100, 0.01).
-    perceptual_weight : weight of the structure term; 0 trains on L2 only, on uniformly drawn pixels.
-    structure : ``"gradient"`` (gradient difference loss) or ``"ssim"`` (1 - SSIM), module doc.
-    batch : pixel slots per iteration (patches of ``patch x patch``; background slots are skipped).
-    patch : patch side in pixels (shrunk to fit the smallest view).
-    ssim_window : SSIM window side; with ``structure="ssim"``, ``patch`` must be a multiple of it.
-    query_chunk : points per chunk in :meth:`ColorField.query`, bounding its memory.
-    """
-
-    levels: int = 8
-    features: int = 2
-    log2_table: int = 18
-    base_resolution: int = 16
-    finest_resolution: int = 512
-    hidden: int = 64
-    layers: int = 1
-    iterations: int = 100
-    lr: float = 0.01
-    perceptual_weight: float = 1.0
-    batch: int = 8192
-    patch: int = 4
-    ssim_window: int = 8
-    structure: Literal["gradient", "ssim"] = "gradient"
-    query_chunk: int = 65536
-
-    def __post_init__(self) -> None:
-        positive = ("levels", "features", "base_resolution", "finest_resolution", "hidden",
-                    "batch", "patch", "ssim_window", "query_chunk")
-        for f in fields(self):
-            value = getattr(self, f.name)
-            if f.name == "structure":
-                if value not in ("gradient", "ssim"):
-                    raise ConfigError(f"colorfield.structure = {value!r}; expected 'gradient' or 'ssim'")
-                continue
-            if f.name in ("lr", "perceptual_weight"):
-                if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-                    raise ConfigError(f"colorfield.{f.name} = {value!r}; expected a finite number")
-            elif isinstance(value, bool) or not isinstance(value, int):
-                raise ConfigError(f"colorfield.{f.name} = {value!r}; expected an integer")
-            if f.name in positive and value < 1:
-                raise ConfigError(f"colorfield.{f.name} = {value!r}; expected at least 1")
-        if not 4 <= self.log2_table <= 26:
-            raise ConfigError(f"colorfield.log2_table = {self.log2_table}; expected 4..26")
-        if self.levels * (1 << self.log2_table) >= 2**31:
-            raise ConfigError(
-                f"colorfield.levels * 2^log2_table = {self.levels << self.log2_table}; expected < 2^31 rows")
-        if self.finest_resolution < self.base_resolution:
-            raise ConfigError(
-                f"colorfield.finest_resolution = {self.finest_resolution} is below base_resolution = "
-                f"{self.base_resolution}")
-        if self.layers < 0 or self.iterations < 0:
-            raise ConfigError(f"colorfield.layers = {self.layers}, iterations = {self.iterations}; "
-                              "expected values >= 0")
-        if not self.lr > 0:
-            raise ConfigError(f"colorfield.lr = {self.lr}; expected > 0")
-        if self.perceptual_weight < 0:
-            raise ConfigError(f"colorfield.perceptual_weight = {self.perceptual_weight}; expected >= 0")
-        if self.structure == "ssim" and self.patch % self.ssim_window:
-            raise ConfigError(f"colorfield.patch = {self.patch} is not a multiple of ssim_window = "
-                              f"{self.ssim_window}")
-
-    @property
-    def table_size(self) -> int:
-        """T, rows per level."""
-        return 1 << self.log2_table
-
-    @property
-    def growth_factor(self) -> float:
-        """b of instant-NGP eq. 3: ``exp((ln N_max - ln N_min) / (L - 1))`` (1 for one level)."""
-        if self.levels == 1:
-            return 1.0
-        return math.exp((math.log(self.finest_resolution) - math.log(self.base_resolution)) / (self.levels - 1))
-
-    def resolutions(self) -> np.ndarray:
-        """N_l of every level: (L,) int64, ``floor(N_min * b^l)`` (instant-NGP eq. 2)."""
-        b = self.growth_factor
-        res = np.floor(self.base_resolution * b ** np.arange(self.levels) + 1e-6).astype(np.int64)
-        return np.minimum(res, self.finest_resolution)
 
 
 # --------------------------------------------------------------------------------------------

@@ -257,14 +257,11 @@ class ColorFieldConfig:
             return 1.0
         return math.exp((math.log(self.finest_resolution) - math.log(self.base_resolution)) / (self.levels - 1))
 
-    def resolutions(self) -> np.ndarray:
-        """N_l of every level: (L,) int64, ``floor(N_min * b^l)`` (instant-NGP eq. 2)."""
-        # numpy only when the hash grid asks: this module imports with the standard library alone
-        import numpy as np
-
+    def resolutions(self) -> tuple[int, ...]:
+        """N_l of every level, ``floor(N_min * b^l)`` (instant-NGP eq. 2), capped at N_max."""
         b = self.growth_factor
-        res = np.floor(self.base_resolution * b ** np.arange(self.levels) + 1e-6).astype(np.int64)
-        return np.minimum(res, self.finest_resolution)
+        return tuple(min(int(math.floor(self.base_resolution * b**l + 1e-6)), self.finest_resolution)
+                     for l in range(self.levels))
 
 
 @dataclass(frozen=True)

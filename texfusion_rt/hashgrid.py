@@ -24,7 +24,7 @@ per-corner, per-level pass runs over a contiguous vector.
 
 from __future__ import annotations
 
-from typing import Protocol
+from typing import Protocol, Sequence
 
 import numpy as np
 
@@ -39,7 +39,7 @@ _ENCODE_BLOCK = 32768  # points per block in hash_corners
 class GridLevels(Protocol):
     """The grid a :func:`hash_corners` call encodes on (:class:`~texfusion_rt.colorfield.ColorFieldConfig` is one).
 
-    levels : L. table_size : T, rows per level (a power of 2). resolutions() : (L,) int64, N_l.
+    levels : L. table_size : T, rows per level (a power of 2). resolutions() : the L ints N_l.
     """
 
     @property
@@ -48,7 +48,7 @@ class GridLevels(Protocol):
     @property
     def table_size(self) -> int: ...
 
-    def resolutions(self) -> np.ndarray: ...
+    def resolutions(self) -> Sequence[int]: ...
 
 
 def init_table(rows: int, features: int, rng: np.random.Generator) -> np.ndarray:
@@ -101,7 +101,7 @@ def _hash_block(pts: np.ndarray, grid: GridLevels, rows: np.ndarray, weights: np
     u = np.clip(pts.astype(np.float32).T + np.float32(0.5), 0.0, 1.0)  # (3, b), rows contiguous
     u = np.ascontiguousarray(u)
     tmask = np.uint32(T - 1)
-    for l, res in enumerate(grid.resolutions().tolist()):
+    for l, res in enumerate(grid.resolutions()):
         pos = u * np.float32(res)
         cell = np.minimum(np.floor(pos), np.float32(res - 1))
         f = pos - cell

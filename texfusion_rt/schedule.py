@@ -36,12 +36,8 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
+from .config import DEFAULT_STEPS, DEFAULT_T_MAX, DEFAULT_T_MIN  # noqa: F401  (the paper's 50 steps in (300, 1000))
 from .errors import ConfigError
-
-# Paper appendix: 50 uniformly spaced DDIM steps with t truncated to (300, 1000).
-DEFAULT_STEPS = 50
-DEFAULT_T_MIN = 300
-DEFAULT_T_MAX = 1000
 
 # The scheduler settings the runtime reads, with diffusers' defaults (DDIMScheduler and
 # PNDMScheduler ``__init__`` agree on all of them): a scheduler_config.json that leaves one out

@@ -26,11 +26,11 @@ from typing import Callable, Generic, Literal, Protocol, Sequence, TypeVar, runt
 import numpy as np
 
 from .cameras import Camera
+from .config import Renoise
 from .gbuffer import ViewBuffers
 from .projection import ViewPlan, inverse_render_mean, plan_view, render
 from .schedule import DDIMCoefficients, Schedule, ddim_coefficients, ddim_step, renoise_coefficients
 
-Renoise = Literal["shared", "fresh"]
 Background = Literal["carry", "unit", "sigma", "latent"]
 BufferSource = Callable[[Camera], ViewBuffers]
 _Job = TypeVar("_Job")

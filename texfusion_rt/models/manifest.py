@@ -24,8 +24,9 @@ import hashlib
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, get_args
 
+from ..config import GuidanceMode
 from ..errors import ModelError
 from ..schedule import PREDICTION_TYPES, SCHEDULER_DEFAULTS
 from .graphs import CONTROLNET_ROLES, GRAPH_ROLES, GraphSpec, TensorSpec
@@ -35,8 +36,8 @@ FORMAT_VERSION = 1
 MANIFEST_NAME = "manifest.json"
 # latent side of a folder whose manifest has no "sample_size" (SD2's 64 x 64 latents)
 DEFAULT_SAMPLE_SIZE = 64
-# what ``sampling.guidance`` may name (texfusion_rt.guidance's modes without ControlNet's aliases)
-GUIDANCE_MODES = ("joint", "text", "joint+text")
+# what ``sampling.guidance`` may name (the guidance modes without ControlNet's aliases)
+GUIDANCE_MODES = get_args(GuidanceMode)
 
 # backbone kind -> graph roles it must name, and where its depth goes
 BACKBONE_GRAPHS = {"sd2-depth": GRAPH_ROLES, "sd15-controlnet-depth": CONTROLNET_ROLES}
