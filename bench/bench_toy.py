@@ -38,6 +38,7 @@ ABLATION = {
     "defaults": [],
     "paper (round 2 from the last step's x0)": ["rounds.round2_from=last"],
     "round 2 from each texel's latest x0": ["rounds.round2_from=latest"],
+    "round 2 from the last views, projected densely": ["rounds.round2_from=views"],
     "advance texels no view visited": ["rounds.advance_unvisited=true"],
     "jitter off": ["rounds.jitter=false"],
     "renoise fresh": ["rounds.renoise=fresh"],
@@ -45,6 +46,7 @@ ABLATION = {
     "one prompt for all views": ["rounds.view_prompts=false"],
     "synchronized x0, first 10 steps": ["rounds.sync_steps=10"],
     "synchronized x0, first 20 steps": ["rounds.sync_steps=20"],
+    "the paper's joint guidance": ["guidance.mode=joint"],
 }
 GRID_PROMPTS = ("a red object", "a green object", "a blue object", "a red and blue object", "an object")
 

@@ -381,6 +381,6 @@ def test_module_imports_numpy_and_stdlib_only(module):
         elif isinstance(node, ast.ImportFrom) and node.level == 0:
             names.add(node.module.split(".")[0])
         elif isinstance(node, ast.ImportFrom):
-            assert node.module in ("errors", "hashgrid", "optim"), \
-                "only the project's errors, hashgrid and optim modules may be imported"
+            assert node.module in ("config", "errors", "hashgrid", "optim"), \
+                "only the project's config, errors, hashgrid and optim modules may be imported"
     assert names - {"numpy"} <= set(sys.stdlib_module_names), names

@@ -97,9 +97,14 @@ class RoundsConfig:
         marginal of the white training background, drags the object's colour (one full-frame
         view: "a red object" comes out pink or purple where plain DDIM on the same view gives
         red; two rounds: named colours 2/8 with "unit", 8/8 with "carry").
-    round2_from : "last" (the paper's z_{0,lr}: the last step's aggregated x0) or "latest"
+    round2_from : "last" (the paper's z_{0,lr}: the last step's aggregated x0), "latest"
         (each texel's most recent x0 prediction over round 1, so texels the last step's views
-        missed do not start round 2 from 0).
+        missed do not start round 2 from 0) or "views" (the last step's x0 views projected
+        densely onto round 2's texture, :func:`~texfusion_rt.rounds.project_views`: a view reads
+        about one of every four round-1 texels it covers, so "last" leaves half of the texels
+        round 2 reads at 0; measured with the toy model at 20 steps, the share of round 2's read
+        texels that start from 0 is 0.49-0.59 with "last", 0.04-0.09 "latest", 0.02-0.03
+        "views" (4x supersampled) on bunny and suzanne, ``bench/bench_toy.py --ablation``).
     advance_unvisited : carry texels no view of a step visited to the next level with a DDIM step
         on their latest x0 (Algorithm 1 leaves them a level behind).
     sync_steps : the first steps of round 1 as synchronized-x0 texture DDIM
@@ -123,7 +128,7 @@ class RoundsConfig:
     renoise: Renoise = "shared"
     resolution: int | None = None
     sampler: Sampler = "sims"
-    round2_from: Literal["last", "latest"] = "last"
+    round2_from: Literal["last", "latest", "views"] = "last"
     advance_unvisited: bool = False
     sync_steps: int = 0
     sync_fixed: bool = True

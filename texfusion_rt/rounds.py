@@ -41,6 +41,7 @@ from .config import RoundsConfig
 from .errors import ConfigError
 from .gbuffer import ViewBuffers
 from .guidance import guidance_for  # noqa: F401 (re-exported: rounds.guidance_for)
+from .projection import inverse_render_mean, plan_view
 from .schedule import Schedule, ddim_coefficients, ddim_schedule, ddim_step, forward_diffuse
 from .sims import Denoiser, SimsEvent, SimsResult, sims, view_prompt
 
@@ -66,6 +67,33 @@ def upsample_nearest(texture: np.ndarray, tex_shape: tuple[int, int]) -> np.ndar
     rows = np.minimum(((np.arange(H2) + 0.5) * H1 / H2).astype(np.int64), H1 - 1)
     cols = np.minimum(((np.arange(W2) + 0.5) * W1 / W2).astype(np.int64), W1 - 1)
     return texture[rows[:, None], cols[None, :]]
+
+
+def project_views(x0_views: np.ndarray, cameras: Sequence[Camera], raycaster, tex_shape: tuple[int, int],
+                  resolution: int, supersample: int = 5) -> tuple[np.ndarray, np.ndarray]:
+    """Dense inverse render of latent views into a texture: every texel some view sees gets a value.
+
+    x0_views : (N, C, h, w) with h = w = ``resolution``; cameras : their N cameras. Each view is
+    upsampled ``supersample`` times (nearest: a latent pixel covers its footprint) and inverse
+    rendered through the camera's buffers at ``resolution * supersample``, so a texel smaller
+    than a latent pixel still takes the value of the pixel that covers it (an odd factor keeps
+    each pixel's own center ray, so every texel the view reads is among them); where views overlap,
+    the one with the best view quality wins (Eq. 4's rule). Returns (H, W, C) float32, 0 where no
+    view sees the texel, and the (H, W) bool mask of the texels some view sees.
+    """
+    H, W = tex_shape
+    C = x0_views.shape[1]
+    out = np.zeros((H * W, C), np.float32)
+    best = np.full(H * W, -np.inf, np.float32)
+    s = int(supersample)
+    for x0, cam in zip(x0_views, cameras):
+        plan = plan_view(raycaster.buffers(cam, tex_shape, resolution * s))
+        up = np.repeat(np.repeat(np.asarray(x0, np.float32), s, axis=1), s, axis=2).reshape(C, -1)
+        mean = inverse_render_mean(plan, up)
+        win = plan.quality > best[plan.texels]
+        out[plan.texels[win]] = mean[win]
+        best[plan.texels[win]] = plan.quality[win]
+    return out.reshape(H, W, C), np.isfinite(best).reshape(H, W)
 
 
 @dataclass(frozen=True, eq=False)
@@ -171,16 +199,20 @@ def texfusion_rounds(
 
     # Round 2: carry the aggregated x0 texture, upsample (nearest), encode to t = round2_t.
     tex2 = tuple(layout.tex_shape2)
-    if cfg.round2_from == "latest":
-        seen1, x01 = r1.x0_any, r1.x0_latest
-        if sync is not None:
-            x01 = np.where(seen1[..., None], x01, sync[0])
-            seen1 = seen1 | sync[1]
+    if cfg.round2_from == "views":
+        z0_hr, seen2 = project_views(r1.x0_views, r1.cameras, raycaster, tex2, res)
+        from_zero = ~seen2
     else:
-        seen1, x01 = r1.x0_seen, r1.x0_texture
-    z0_lr = np.where(seen1[..., None], x01, np.float32(0.0))
-    z0_hr = upsample_nearest(z0_lr, tex2)
-    from_zero = upsample_nearest(~seen1[..., None], tex2)[..., 0]
+        if cfg.round2_from == "latest":
+            seen1, x01 = r1.x0_any, r1.x0_latest
+            if sync is not None:
+                x01 = np.where(seen1[..., None], x01, sync[0])
+                seen1 = seen1 | sync[1]
+        else:
+            seen1, x01 = r1.x0_seen, r1.x0_texture
+        z0_lr = np.where(seen1[..., None], x01, np.float32(0.0))
+        z0_hr = upsample_nearest(z0_lr, tex2)
+        from_zero = upsample_nearest(~seen1[..., None], tex2)[..., 0]
     noise = rng.standard_normal(tex2 + (channels,), dtype=np.float32)
     z_start = forward_diffuse(z0_hr, float(s2.abar[-1]), noise)
     base2 = preset_cameras(cfg.preset, layout.fov2_deg)

@@ -1,0 +1,47 @@
+"""Round 2's start texture: the dense projection of round 1's last x0 views (``rounds.round2_from
+= "views"``) leaves no texel a view sees at 0, where the paper's aggregated last-step texture
+("last") leaves every texel the sparse round-1 reads missed."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from conftest import FAST, MODEL, shared_mesh_path
+from texfusion_rt.cameras import preset_cameras
+from texfusion_rt.config import load_config
+from texfusion_rt.mesh import load_mesh
+from texfusion_rt.models import load_model
+from texfusion_rt.pipeline import texture_mesh
+from texfusion_rt.projection import plan_view
+from texfusion_rt.raycast import RayCaster
+from texfusion_rt.rounds import project_views
+from texfusion_rt.texsize import round_layout
+
+
+def test_projected_views_cover_every_texel_a_view_sees():
+    mesh = load_mesh(shared_mesh_path("suzanne.ply"))
+    layout = round_layout(mesh, "object", resolution=16)
+    caster = RayCaster.from_mesh(mesh)
+    cams = preset_cameras("object", layout.fov2_deg)
+    tex = tuple(layout.tex_shape2)
+    x0 = np.stack([np.full((4, 16, 16), n + 1, np.float32) for n in range(len(cams))])  # view n shows n + 1
+    z, seen = project_views(x0, cams, caster, tex, 16)
+    flat = z.reshape(-1, 4)
+    read = np.unique(np.concatenate([plan_view(caster.buffers(c, tex, 16)).texels for c in cams]))
+    assert seen.reshape(-1)[read].all()  # every texel a round-2 view reads has a value
+    assert not flat[~seen.reshape(-1)].any()  # the unseen ones stay 0
+    vals = flat[seen.reshape(-1)]
+    assert np.all(vals == vals[:, :1]) and set(np.unique(vals)) <= set(range(1, len(cams) + 1))
+    assert len(np.unique(vals)) == len(cams)  # each view wins somewhere (best quality)
+
+
+def test_round2_from_views_starts_fewer_texels_from_zero():
+    model = load_model(MODEL)
+    mesh = load_mesh(shared_mesh_path("suzanne.ply"))
+    fractions = {}
+    for mode in ("last", "views"):
+        cfg = load_config(None, FAST + [f"rounds.round2_from={mode}"])
+        a = texture_mesh(mesh, "a toy", model, config=cfg, seed=2)
+        fractions[mode] = a.report["round2_start_from_zero"]
+        assert a.report["config"]["rounds"]["round2_from"] == mode
+    assert fractions["views"] < 0.1 < fractions["last"], fractions
