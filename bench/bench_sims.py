@@ -1,9 +1,9 @@
-"""SIMS benchmarks and the instrument-2 table (python bench/bench_sims.py [--only NAME ...]).
+"""SIMS benchmarks and the re-noising marginals table (python bench/bench_sims.py [--only NAME ...]).
 
 Sections (all by default):
 
 - ``overhead``: SIMS critical-path time per camera-step with a null denoiser: 64x64 views,
-  bunny's round-1 latent texture size (the Foundation's rule), 18 jittered cameras per step,
+  bunny's round-1 latent texture size (the texture-size rule of texsize.py), 18 jittered cameras per step,
   50 steps. Critical path = the sampler's own work per camera-step (compose, render, DDIM,
   inverse-render, aggregate), i.e. without the denoiser call and without waiting for the geometry
   worker. Measured twice: buffers precomputed (pure critical path) and live prefetch (the worker

@@ -162,7 +162,7 @@ def _fast_config_from(items):
     return load_config(None, list(items))
 
 
-def test_independent_sampler_end_to_end_with_the_instruments(model, prepared):
+def test_independent_sampler_end_to_end_with_the_consistency_measures(model, prepared):
     """rounds.sampler = independent through the whole pipeline: one UNet call per step, the
     same outputs' shapes, and the consistency instruments read what the asset exposes."""
     from texfusion_rt.consistency import cross_view_disagreement, single_colour_fraction, two_tone_split
