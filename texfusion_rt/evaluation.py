@@ -17,8 +17,15 @@ from typing import Sequence
 
 import numpy as np
 
+from .cameras import orbit_camera
+from .config import load_config
 from .consistency import (COLOURFUL_CHROMA, NAMED_COLOURS, Disagreement, SingleColour, TwoTone,
                           cross_view_disagreement, single_colour_fraction, two_tone_split)
+from .pipeline import texture_mesh
+from .raycast import RayCaster
+from .schedule import alphas_cumprod, ddim_coefficients, ddim_schedule, ddim_step
+from .sims import view_prompt
+from .texsize import round_fovs
 
 # A single view is "one saturated colour" when this share of its object pixels lies within
 # Delta E 25 of their median and the median has chroma >= 30 (the baked-texture criterion of
@@ -44,9 +51,6 @@ class ViewSample:
 
 def front_camera(mesh, fov_deg: float | None = None):
     """The object preset's front camera (azimuth 0, elevation 30) at round 2's tight FOV."""
-    from .cameras import orbit_camera
-    from .texsize import round_fovs
-
     fov = round_fovs(mesh.vertices, "object")[1] if fov_deg is None else fov_deg
     return orbit_camera(0.0, 30.0, fov)
 
@@ -60,10 +64,6 @@ def single_view_samples(model, mesh, prompt: str, seeds: Sequence[int], *, steps
     ``joint``, as ``texture_mesh`` chooses for the object preset), the camera's SD2 depth and the
     view prompt;
     the last x0 prediction is decoded. ``batch`` seeds share a denoiser call."""
-    from .raycast import RayCaster
-    from .schedule import alphas_cumprod, ddim_coefficients, ddim_schedule, ddim_step
-    from .sims import view_prompt
-
     res = int(model.sample_size)
     cam = front_camera(mesh) if camera is None else camera
     caster = RayCaster.from_mesh(mesh)
@@ -118,10 +118,6 @@ def two_tone_colours(prompt: str) -> tuple[str, str] | None:
 
 def texture_figures(mesh, prompt: str, model, seed: int = 0, overrides: Sequence[str] = ()) -> TextureFigures:
     """Run ``texture_mesh`` with :data:`MEASURE_OVERRIDES` + ``overrides`` and measure it."""
-    from .config import load_config
-    from .pipeline import texture_mesh
-    from .raycast import RayCaster
-
     cfg = load_config(None, list(MEASURE_OVERRIDES) + list(overrides))
     asset = texture_mesh(mesh, prompt, model, config=cfg, seed=seed)
     colour = single_colour_fraction(asset.texture, asset.seen)

@@ -24,6 +24,7 @@ from typing import Sequence
 
 import numpy as np
 
+from .cameras import orbit_camera
 from .gbuffer import ViewBuffers, texel_centers_uv
 
 
@@ -149,8 +150,6 @@ class FieldOracle:
 # Synthetic geometry for tests and benchmarks (no mesh, no ray caster).
 
 def _dummy_camera(index: int = 0):
-    from .cameras import orbit_camera
-
     return orbit_camera(45.0 * index, 30.0, 40.0)
 
 

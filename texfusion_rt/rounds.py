@@ -42,8 +42,10 @@ from .errors import ConfigError
 from .gbuffer import ViewBuffers
 from .guidance import guidance_for  # noqa: F401 (re-exported: rounds.guidance_for)
 from .projection import inverse_render_mean, plan_view
+from .raycast import RayCaster
 from .schedule import Schedule, ddim_coefficients, ddim_schedule, ddim_step, forward_diffuse
-from .sims import Denoiser, SimsEvent, SimsResult, sims, view_prompt
+from .sims import Denoiser, SimsEvent, SimsResult, sims, synchronized_steps, view_prompt
+from .texsize import round_layout
 
 
 def round_schedules(abar_train: np.ndarray, cfg: RoundsConfig) -> tuple[Schedule, Schedule]:
@@ -150,12 +152,8 @@ def texfusion_rounds(
     channels : latent channels C (4 for SD2). callback : per (round, step, view) progress.
     """
     if raycaster is None:
-        from .raycast import RayCaster
-
         raycaster = RayCaster.from_mesh(mesh)
     if layout is None:
-        from .texsize import round_layout
-
         layout = round_layout(mesh, cfg.preset, resolution=cfg.latent_resolution)
     s1, s2 = round_schedules(abar_train, cfg)
     jitter = cfg.jitter if cfg.jitter is not None else cfg.preset == "object"
@@ -179,9 +177,6 @@ def texfusion_rounds(
     k = min(int(cfg.sync_steps), s1.steps - 1)
     sync = None
     if k > 0:
-        from .schedule import Schedule
-        from .sims import synchronized_steps
-
         head = Schedule(timesteps=s1.timesteps[s1.steps - k:], abar=s1.abar[s1.steps - k:])
         cams = [base1] * k if cfg.sync_fixed else plan1[:k]
         z_T, x0_sync, any_sync, _ = synchronized_steps(
@@ -362,12 +357,8 @@ def independent_rounds(
     ``x_start`` -> x_{t=round2_t} = sqrt(alpha) hat x_0 + sqrt(1 - alpha) e.
     """
     if raycaster is None:
-        from .raycast import RayCaster
-
         raycaster = RayCaster.from_mesh(mesh)
     if layout is None:
-        from .texsize import round_layout
-
         layout = round_layout(mesh, cfg.preset, resolution=cfg.latent_resolution)
     s1, s2 = round_schedules(abar_train, cfg)
     res = cfg.latent_resolution
