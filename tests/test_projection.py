@@ -9,7 +9,7 @@ import pytest
 import texfusion_rt.sims as sims_mod
 from texfusion_rt.cameras import object_cameras
 from texfusion_rt.oracle import NullDenoiser, random_view_buffers
-from texfusion_rt.projection import inverse_render_mean, plan_view, render
+from texfusion_rt.projection import hit_pixels, inverse_render_mean, plan_view, render, texel_mean
 from texfusion_rt.raycast import RayCaster
 from texfusion_rt.schedule import alphas_cumprod, ddim_schedule
 from texfusion_rt.texsize import round_layout
@@ -102,9 +102,19 @@ def test_render_needs_a_background_when_pixels_miss(bunny_plans):
         render(plan, np.zeros((plan.texels.size, C), np.float32), None)
 
 
+def test_inverse_render_is_gather_then_texel_mean(bunny_plans):
+    rng = np.random.default_rng(5)
+    for plan in bunny_plans[:3]:
+        x = rng.standard_normal((C, plan.buf.height * plan.buf.width)).astype(np.float32)
+        hits = hit_pixels(plan, x)
+        assert hits.shape == (C, plan.buf.pix.size)
+        np.testing.assert_array_equal(texel_mean(plan, hits), inverse_render_mean(plan, x))
+
+
 def test_sims_runs_these_functions(monkeypatch):
     """One R and one R^-1: every camera-step of SIMS renders once through
-    :func:`projection.render` and inverse-renders through :func:`projection.inverse_render_mean`."""
+    :func:`projection.render` and inverse-renders through :func:`projection.inverse_render_mean`'s
+    two halves (:func:`projection.hit_pixels`, then :func:`projection.texel_mean`)."""
     calls = {"render": 0, "inverse": 0}
 
     def spy(name, fn):
@@ -114,7 +124,7 @@ def test_sims_runs_these_functions(monkeypatch):
         return wrapped
 
     monkeypatch.setattr(sims_mod, "render", spy("render", render))
-    monkeypatch.setattr(sims_mod, "inverse_render_mean", spy("inverse", inverse_render_mean))
+    monkeypatch.setattr(sims_mod, "texel_mean", spy("inverse", texel_mean))
     ab = alphas_cumprod({"num_train_timesteps": 1000, "beta_start": 0.00085, "beta_end": 0.012,
                          "beta_schedule": "scaled_linear"})
     sched = ddim_schedule(ab, steps=3)

@@ -88,7 +88,12 @@ def _injected_noise(seed, schedule):
     n = SIZE[0] * SIZE[1]
     draws = [draw_view_noise(base, s, 0, plan, texels=n, channels=C, renoise="shared", ddim=True)
              for s in range(schedule.steps)]
-    return [d.ddim.reshape((C,) + SIZE) for d in draws]
+    images = []
+    for d in draws:  # varepsilon on the image: the quad's hit pixels are all of its pixels
+        image = np.zeros((C, SIZE[0] * SIZE[1]), np.float32)
+        image[:, plan.pix_sorted] = d.ddim
+        images.append(image.reshape((C,) + SIZE))
+    return images
 
 
 def _scheduler():

@@ -95,6 +95,18 @@ def inverse_render_mean(plan: ViewPlan, x: np.ndarray) -> np.ndarray:
 
     x : (C, h*w) float32 image. Returns (m, C) float32, row j the mean over the
     ``plan.count[j]`` pixels of texel ``plan.texels[j]`` (summed in ``plan.pix_sorted`` order).
-    Background pixels of x are never read.
+    Background pixels of x are never read. Equals ``texel_mean(plan, hit_pixels(plan, x))``.
     """
-    return np.add.reduceat(np.take(x, plan.pix_sorted, axis=1), plan.starts, axis=1).T / plan.count
+    return texel_mean(plan, hit_pixels(plan, x))
+
+
+def hit_pixels(plan: ViewPlan, x: np.ndarray) -> np.ndarray:
+    """The hit pixels of a (C, h*w) image as (C, k), grouped by texel (``plan.pix_sorted`` order):
+    R^-1's gather, so that per-pixel work before the per-texel mean (SIMS's DDIM step) touches
+    the k hit pixels only."""
+    return np.take(x, plan.pix_sorted, axis=1)
+
+
+def texel_mean(plan: ViewPlan, hits: np.ndarray) -> np.ndarray:
+    """R^-1's reduction: (C, k) hit-pixel values in ``plan.pix_sorted`` order -> (m, C) per-texel means."""
+    return np.add.reduceat(hits, plan.starts, axis=1).T / plan.count

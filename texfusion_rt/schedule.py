@@ -223,13 +223,18 @@ def ddim_step(
     ``coef.prev_noise > 0``, ignored otherwise.
     Returns (x_prev, x0), both of x's shape and dtype.
     """
-    x0 = coef.x0_x * x + coef.x0_eps * eps
+    x0 = x0_prediction(x, eps, coef)
     x_prev = coef.prev_x0 * x0 + coef.prev_eps * eps
     if coef.prev_noise > 0.0:
         if noise is None:
             raise ValueError("ddim_step: tau * sigma > 0 needs a noise array")
         x_prev += coef.prev_noise * noise
     return x_prev, x0
+
+
+def x0_prediction(x: np.ndarray, eps: np.ndarray, coef: DDIMCoefficients) -> np.ndarray:
+    """hat x_0 = (x - sqrt(1 - alpha_i) eps) / sqrt(alpha_i), as ``coef.x0_x x + coef.x0_eps eps``."""
+    return coef.x0_x * x + coef.x0_eps * eps
 
 
 def renoise_coefficients(abar_i: float, abar_prev: float) -> tuple[float, float]:

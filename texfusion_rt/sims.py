@@ -2,7 +2,9 @@
 
 Paper: TexFusion (Cao et al., ICCV 2023), Section 4.1 (Eq. 3), Section 4.2.2 (Eq. 4, aggregation)
 and Algorithm 1 of the appendix. :func:`sims` is Algorithm 1, top to bottom; R and R^-1 are
-:func:`~texfusion_rt.projection.render` and :func:`~texfusion_rt.projection.inverse_render_mean`;
+:func:`~texfusion_rt.projection.render` and :func:`~texfusion_rt.projection.inverse_render_mean`
+(whose gather, ``hit_pixels``, comes before the per-pixel DDIM step so that it touches the hit
+pixels only, and whose reduction, ``texel_mean``, after it);
 the two-round driver of Section 4.2.3 is :mod:`texfusion_rt.rounds`.
 
 Layouts: a latent texture is (H, W, C) float32 at the API and a flat (H*W, C) float32 array
@@ -28,8 +30,9 @@ import numpy as np
 from .cameras import Camera
 from .config import Renoise
 from .gbuffer import ViewBuffers
-from .projection import ViewPlan, inverse_render_mean, plan_view, render
-from .schedule import DDIMCoefficients, Schedule, ddim_coefficients, ddim_step, renoise_coefficients
+from .projection import ViewPlan, hit_pixels, plan_view, render, texel_mean
+from .schedule import (DDIMCoefficients, Schedule, ddim_coefficients, ddim_step, renoise_coefficients,
+                       x0_prediction)
 
 Background = Literal["carry", "unit", "sigma", "latent"]
 BufferSource = Callable[[Camera], ViewBuffers]
@@ -77,8 +80,8 @@ class ViewNoise:
     fresh : (m, C) float32 noise for the view's texels (``renoise="fresh"``; rows of the texels
         it re-noises are used), else None.
     background : (b, C) float32 N(0, 1) for the background pixels, or None when b = 0.
-    ddim : (C, h*w) float32 varepsilon_{i,n} on the view's image when tau * sigma_i > 0, else
-        None; zero on the background pixels (x_{i-1,n} is never read there).
+    ddim : (C, k) float32 varepsilon_{i,n} of the k hit pixels in ``plan.pix_sorted`` order
+        when tau * sigma_i > 0, else None (:meth:`ddim_image` lays it out on the view's image).
     """
 
     step_eps: np.ndarray | None
@@ -99,8 +102,7 @@ def draw_view_noise(
     sees (ascending, ``plan.texels``; the rows of the texels it re-noises are used); when b > 0
     pixels miss, the background (b, C) float32 in ascending pixel order (``plan.background``);
     when ``ddim`` (tau * sigma_i > 0), varepsilon_{i,n} as (k, C) float32 for the k hit pixels in
-    ``plan.pix_sorted`` order (grouped by texel, texels ascending), returned laid out on the
-    (C, h*w) image. The draws depend on (seed, step, view) and the plan only, so they can be made
+    ``plan.pix_sorted`` order (grouped by texel, texels ascending), returned as (C, k). The draws depend on (seed, step, view) and the plan only, so they can be made
     on any thread, ahead of need.
     """
     C = channels
@@ -111,12 +113,8 @@ def draw_view_noise(
     fresh = g.standard_normal((plan.texels.size, C), dtype=np.float32) if renoise == "fresh" else None
     nb = plan.background.size
     bg = g.standard_normal((nb, C), dtype=np.float32) if nb else None
-    image = None
-    if ddim:
-        hit = g.standard_normal((plan.pix_sorted.size, C), dtype=np.float32)
-        image = np.zeros((C, plan.buf.height * plan.buf.width), np.float32)
-        image[:, plan.pix_sorted] = hit.T
-    return ViewNoise(step_eps=step_eps, fresh=fresh, background=bg, ddim=image)
+    hits = g.standard_normal((plan.pix_sorted.size, C), dtype=np.float32).T if ddim else None
+    return ViewNoise(step_eps=step_eps, fresh=fresh, background=bg, ddim=hits)
 
 
 # ---------------------------------------------------------------- work ahead of the sampler
@@ -540,12 +538,13 @@ def sims(
                                 [view_prompt(prompt, cam) if view_prompts else prompt])
                     eps = np.asarray(eps, np.float32).reshape(C, h * w)
 
-                    # 4. DDIM step with eta and temperature tau ("Perform denoising") and x0 prediction.
-                    x_prev, x0 = ddim_step(x, eps, coef, draws.ddim)
+                    # 4. DDIM step with eta and temperature tau ("Perform denoising") and x0 prediction,
+                    #    on the hit pixels (R^-1's gather; the per-pixel step commutes with it).
+                    x_prev, x0_hit = ddim_step(hit_pixels(plan, x), hit_pixels(plan, eps), coef, draws.ddim)
 
                     # 5. Inverse render: z'_{i-1,n} = R^-1(x_{i-1,n}; C_n), the per-texel mean.
-                    z_new = inverse_render_mean(plan, x_prev)
-                    x0_mean = inverse_render_mean(plan, x0) if track or last else None
+                    z_new = texel_mean(plan, x_prev)
+                    x0_mean = texel_mean(plan, x0_hit) if track or last else None
 
                     # 6. Aggregate (Eq. 4): U = M_{i,n} > 0 and Q_{i,n} > Q_i; then M_i, Q_i.
                     q_old = Q[tx]
@@ -557,6 +556,8 @@ def sims(
                     visited[tx] = True
                     Q[tx] = np.maximum(q_old, plan.quality)
 
+                    # The whole image's x0 prediction: the outputs (last step) and the background's step.
+                    x0 = x0_prediction(x, eps, coef) if last or background == "carry" else None
                     if background == "carry" and not last:
                         backgrounds.carry_step(n, plan, draws, coef, x0, eps)
                     if last:  # x0 predictions are the outputs; aggregate them by the same rule.
