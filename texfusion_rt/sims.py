@@ -102,8 +102,9 @@ def draw_view_noise(
     sees (ascending, ``plan.texels``; the rows of the texels it re-noises are used); when b > 0
     pixels miss, the background (b, C) float32 in ascending pixel order (``plan.background``);
     when ``ddim`` (tau * sigma_i > 0), varepsilon_{i,n} as (k, C) float32 for the k hit pixels in
-    ``plan.pix_sorted`` order (grouped by texel, texels ascending), returned as (C, k). The draws depend on (seed, step, view) and the plan only, so they can be made
-    on any thread, ahead of need.
+    ``plan.pix_sorted`` order (grouped by texel, texels ascending), returned as (C, k). The draws
+    depend on (seed, step, view) and the plan only, so they can be made on any thread, ahead of
+    need.
     """
     C = channels
     step_eps = None
