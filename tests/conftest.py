@@ -11,10 +11,12 @@ cannot pass by skipping its real-mesh tests.
 
 from __future__ import annotations
 
+import ast
 import json
 import os
 import shutil
 import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -41,6 +43,22 @@ FAST = [
 # Stable Diffusion 2's training noise schedule (diffusers' scheduler_config.json keys).
 SD2_SCHEDULER = {"num_train_timesteps": 1000, "beta_start": 0.00085, "beta_end": 0.012,
                  "beta_schedule": "scaled_linear"}
+
+
+def modules_loaded_by(module: str, after: str | None = None) -> list[str]:
+    """Top-level packages outside the standard library (ours as dotted names) that importing
+    ``module`` loads in a fresh interpreter; with ``after``, those it adds to what importing
+    ``after`` already loaded."""
+    code = ("import sys\n"
+            + (f"import {after}\n" if after else "")
+            + "before = set(sys.modules)\n"
+            + f"import {module}\n"
+            + "new = set(sys.modules) - before\n"
+            + "print(sorted({m if m.startswith('texfusion_rt') else m.split('.')[0] for m in new "
+            + "if m.split('.')[0] not in sys.stdlib_module_names}))")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    return ast.literal_eval(res.stdout.strip())
 
 
 def _missing(what: str) -> None:

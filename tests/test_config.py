@@ -6,6 +6,7 @@ import dataclasses
 
 import pytest
 
+from conftest import modules_loaded_by
 from texfusion_rt.config import TextureConfig, load_config, parse_value
 from texfusion_rt.errors import ConfigError
 
@@ -49,6 +50,16 @@ def test_parse_value():
         ("output.formats=fbx", "expected one of"),
         ("rounds.sampler=parallel", "expected one of"),
         ("rounds.resolution=big", "expected an integer"),
+        # each section checks its own values at load, naming the key
+        ("bake.texture_size=5", "bake.texture_size = 5; expected 16..4096"),
+        ("bake.pad_texels=-1", "bake.pad_texels = -1; expected >= 0"),
+        ("bake.round2_fov_scale=0.1", "bake.round2_fov_scale = 0.1; expected 0.2..1"),
+        ("rounds.steps=0", "rounds.steps = 0; expected at least 1"),
+        ("rounds.t_min=1000", "rounds.t_min, t_max = 1000, 1000"),
+        ("rounds.tau1=2", "rounds.tau1, tau2 in [0, 1]"),
+        ("rounds.resolution=12", "rounds.resolution = 12; expected a multiple of 8"),
+        ("output.formats=[]", "output.formats is empty"),
+        ("runtime.threads=0", "runtime.threads = 0"),
     ],
 )
 def test_bad_overrides(item, needle):
@@ -75,26 +86,6 @@ def test_latent_resolution_and_sampler_settings():
     assert load_config(None, ["rounds.resolution=none"]).rounds.resolution is None
 
 
-@pytest.mark.parametrize(
-    "item,needle",
-    [
-        ("bake.texture_size=5", "bake.texture_size = 5; expected 16..4096"),
-        ("bake.pad_texels=-1", "bake.pad_texels = -1; expected >= 0"),
-        ("bake.round2_fov_scale=0.1", "bake.round2_fov_scale = 0.1; expected 0.2..1"),
-        ("rounds.steps=0", "rounds.steps = 0; expected at least 1"),
-        ("rounds.t_min=1000", "rounds.t_min, t_max = 1000, 1000"),
-        ("rounds.tau1=2", "rounds.tau1, tau2 in [0, 1]"),
-        ("rounds.resolution=12", "rounds.resolution = 12; expected a multiple of 8"),
-        ("output.formats=[]", "output.formats is empty"),
-        ("runtime.threads=0", "runtime.threads = 0"),
-    ],
-)
-def test_a_section_checks_its_values_at_load(item, needle):
-    with pytest.raises(ConfigError) as exc:
-        load_config(None, [item])
-    assert needle in str(exc.value) and "\n" not in str(exc.value)
-
-
 def test_sections_check_themselves_when_built_in_python():
     from texfusion_rt.config import BakeConfig, RoundsConfig
 
@@ -105,15 +96,9 @@ def test_sections_check_themselves_when_built_in_python():
 
 
 def test_config_imports_with_the_standard_library_alone():
-    import subprocess
-    import sys
-
-    script = ("import sys, texfusion_rt; before = set(sys.modules); import texfusion_rt.config; "
-              "print(sorted(m for m in set(sys.modules) - before if m.split('.')[0] not in sys.stdlib_module_names "
-              "and m.split('.')[0] != 'texfusion_rt'))")
-    r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60)
-    assert r.returncode == 0, r.stderr
-    assert r.stdout.strip() == "[]"
+    """Importing config after the package loads nothing outside the standard library."""
+    loaded = modules_loaded_by("texfusion_rt.config", after="texfusion_rt")
+    assert [m for m in loaded if not m.startswith("texfusion_rt")] == [], loaded
 
 
 def test_rounds_config_is_the_one_from_config():

@@ -16,7 +16,7 @@ try:
 except ModuleNotFoundError:  # Python 3.10
     import tomli as tomllib
 
-from conftest import REPO
+from conftest import REPO, modules_loaded_by
 
 from texfusion_rt.cameras import (
     fit_fov,
@@ -298,9 +298,5 @@ def test_pyproject_installs_without_embreex_where_no_wheel_exists():
 
 
 def test_geometry_module_imports_numpy_only():
-    code = ("import sys, texfusion_rt.geometry; "
-            "print(sorted(k for k in sys.modules if k.split('.')[0] in "
-            "('texfusion_rt', 'scipy', 'trimesh', 'embreex', 'onnxruntime', 'xatlas')))")
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
-    assert r.returncode == 0, r.stderr
-    assert r.stdout.strip() == "['texfusion_rt', 'texfusion_rt.errors', 'texfusion_rt.geometry']"
+    """Importing the geometry module loads numpy and nothing else outside the standard library."""
+    assert [m for m in modules_loaded_by("texfusion_rt.geometry") if not m.startswith("texfusion_rt")] == ["numpy"]
