@@ -33,7 +33,8 @@ from texfusion_rt.cameras import jitter_cameras, object_cameras  # noqa: E402
 from texfusion_rt.mesh import load_mesh  # noqa: E402
 from texfusion_rt.oracle import NullDenoiser, OracleDenoiser, WriteTracker, smooth_field  # noqa: E402
 from texfusion_rt.raycast import RayCaster  # noqa: E402
-from texfusion_rt.rounds import RoundsConfig, guidance_for, round_schedules, texfusion_rounds  # noqa: E402
+from texfusion_rt.guidance import guidance_for  # noqa: E402
+from texfusion_rt.rounds import RoundsConfig, round_schedules, texfusion_rounds  # noqa: E402
 from texfusion_rt.schedule import alphas_cumprod, ddim_schedule  # noqa: E402
 from texfusion_rt.sims import sims  # noqa: E402
 from texfusion_rt.texsize import round_layout  # noqa: E402

@@ -78,7 +78,7 @@ def gate(model, mesh, seeds: int = 16) -> None:
     samples = single_view_samples(model, mesh, "an object", range(seeds))
     clean = [s for s in samples if s.clean]
     classes = sorted({s.colour.name for s in clean})
-    mode = getattr(model, "guidance", None) or "joint"
+    mode = model.guidance or "joint"
     print(f"model gate ({seeds} single views of 'an object', plain DDIM 50 steps, {mode} guidance 5): "
           f"clean {len(clean)}/{seeds}, {len(classes)} classes {classes} ({time.perf_counter() - t0:.0f} s)")
     print("  " + " ".join(f"{s.colour.name}:{s.colour.fraction:.2f}/{s.colour.chroma:.0f}" for s in samples))

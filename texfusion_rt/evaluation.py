@@ -73,7 +73,7 @@ def single_view_samples(model, mesh, prompt: str, seeds: Sequence[int], *, steps
     text = view_prompt(prompt, cam) if view_prompts else prompt
     abar = alphas_cumprod(model.scheduler_config)
     sched = ddim_schedule(abar, steps, 0, len(abar))
-    mode = guidance or getattr(model, "guidance", None) or "joint"
+    mode = guidance or model.guidance or "joint"
     denoiser = model.make_denoiser(guidance=mode, w_joint=w_joint)
     out: list[ViewSample] = []
     seeds = [int(s) for s in seeds]

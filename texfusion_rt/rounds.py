@@ -40,7 +40,6 @@ from .cameras import Camera, jitter_cameras, preset_cameras
 from .config import RoundsConfig
 from .errors import ConfigError
 from .gbuffer import ViewBuffers
-from .guidance import guidance_for  # noqa: F401 (re-exported: rounds.guidance_for)
 from .projection import inverse_render_mean, plan_view
 from .raycast import RayCaster
 from .schedule import Schedule, ddim_coefficients, ddim_schedule, ddim_step, forward_diffuse
@@ -143,7 +142,7 @@ def texfusion_rounds(
     """Run both rounds of SIMS on a prepared mesh (paper 4.2.3; module doc for the choices).
     This is ``rounds.sampler = "sims"``; :func:`run_rounds` dispatches on the sampler.
 
-    denoiser : guided denoiser for the preset (see :func:`guidance_for`).
+    denoiser : guided denoiser for the preset (see :func:`~texfusion_rt.guidance.guidance_for`).
     mesh : :class:`~texfusion_rt.mesh.PreparedMesh`. prompt : the text prompt.
     abar_train : (N,) float64 ``alphas_cumprod`` of the model's scheduler settings.
     rng : the run's generator (draw order in the module doc).

@@ -36,7 +36,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from .config import DEFAULT_STEPS, DEFAULT_T_MAX, DEFAULT_T_MIN  # noqa: F401  (the paper's 50 steps in (300, 1000))
+from .config import DEFAULT_STEPS, DEFAULT_T_MAX, DEFAULT_T_MIN  # the paper's 50 steps in (300, 1000)
 from .errors import ConfigError
 
 # The scheduler settings the runtime reads, with diffusers' defaults (DDIMScheduler and

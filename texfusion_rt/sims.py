@@ -81,7 +81,8 @@ class ViewNoise:
         it re-noises are used), else None.
     background : (b, C) float32 N(0, 1) for the background pixels, or None when b = 0.
     ddim : (C, k) float32 varepsilon_{i,n} of the k hit pixels in ``plan.pix_sorted`` order
-        when tau * sigma_i > 0, else None (:meth:`ddim_image` lays it out on the view's image).
+        when tau * sigma_i > 0, else None (background pixels take no DDIM noise: SIMS never reads
+        them from x_{i-1,n}).
     """
 
     step_eps: np.ndarray | None
@@ -493,7 +494,8 @@ def sims(
     # - (a, b) -> re-noising coefficients (sqrt(alpha_i/alpha_{i-1}), sqrt(1 - alpha_i/alpha_{i-1}))
     # - eps_i -> eps_i; draws.ddim -> varepsilon_{i,n}; coef -> the DDIM scalars of step i
     # - z_in -> z_{i,n} at the view's texels; x -> x'_{i,n} = R(z_{i,n}; C_n), (C, h*w)
-    # - eps -> eps_theta^{t_i}(x_{i,n}); x_prev -> x_{i-1,n}; x0 -> hat x_{0,n}, (C, h*w)
+    # - eps -> eps_theta^{t_i}(x_{i,n}); x_prev, x0_hit -> x_{i-1,n}, hat x_{0,n} at the hit pixels
+    #   (C, k, grouped by texel); x0 -> hat x_{0,n} on the whole view (C, h*w), where needed
     # - z_new -> z'_{i-1,n} = R^-1(x_{i-1,n}; C_n) at the view's texels; upd -> update area U
     try:
         for step in range(schedule.steps):
