@@ -168,13 +168,14 @@ def test_cancel_from_another_thread(model):
     from texfusion_rt.errors import Cancelled
     from texfusion_rt.pipeline import texture_mesh
 
+    mesh = shared_mesh_path("suzanne.ply")  # here, not in the thread: a missing mesh skips the test
     cancel = threading.Event()
     started = threading.Event()
     outcome = []
 
     def run():
         try:
-            texture_mesh(shared_mesh_path("suzanne.ply"), "a toy", model, config=_config(["rounds.steps=200"]),
+            texture_mesh(mesh, "a toy", model, config=_config(["rounds.steps=200"]),
                          progress=lambda ev: started.set() if "view" in ev else None, cancel=cancel)
             outcome.append("finished")
         except Cancelled:
