@@ -108,7 +108,7 @@ class RoundsConfig:
     advance_unvisited : carry texels no view of a step visited to the next level with a DDIM step
         on their latest x0 (Algorithm 1 leaves them a level behind).
     sync_steps : the first steps of round 1 as synchronized-x0 texture DDIM
-        (:func:`~texfusion_rt.sims.synchronized_steps`) over the 9 fixed cameras
+        (:func:`~texfusion_rt.sims.synchronized_steps_requests`) over the 9 fixed cameras
         (``sync_fixed``) or the step's jittered ones, before the sequential SIMS steps.
     view_prompts : append ", <front|side|rear|top> view" to the prompt per view.
     """

@@ -43,7 +43,8 @@ from .gbuffer import ViewBuffers
 from .projection import inverse_render_mean, plan_view
 from .raycast import RayCaster
 from .schedule import Schedule, ddim_coefficients, ddim_schedule, ddim_step, forward_diffuse
-from .sims import Denoiser, SimsEvent, SimsResult, sims, synchronized_steps, view_prompt
+from .sims import (DenoiseRequest, Denoiser, Requests, SimsEvent, SimsResult, drive, sims_requests,
+                   synchronized_steps_requests, view_prompt)
 from .texsize import round_layout
 
 
@@ -124,8 +125,14 @@ class TwoRounds:
         return self.round2.views
 
 
-def texfusion_rounds(
-    denoiser: Denoiser,
+def texfusion_rounds(denoiser: Denoiser, mesh, prompt: str, abar_train: np.ndarray, rng: np.random.Generator,
+                     cfg: RoundsConfig = RoundsConfig(), **options) -> TwoRounds:
+    """Both rounds of SIMS answered by ``denoiser`` (:func:`~texfusion_rt.sims.drive` over
+    :func:`texfusion_rounds_requests`, which documents the arguments)."""
+    return drive(texfusion_rounds_requests(mesh, prompt, abar_train, rng, cfg, **options), denoiser)
+
+
+def texfusion_rounds_requests(
     mesh,
     prompt: str,
     abar_train: np.ndarray,
@@ -138,11 +145,14 @@ def texfusion_rounds(
     callback: Callable[[SimsEvent], None] | None = None,
     prefetch: int = 24,
     background_latent: np.ndarray | None = None,
-) -> TwoRounds:
-    """Run both rounds of SIMS on a prepared mesh (paper 4.2.3; module doc for the choices).
-    This is ``rounds.sampler = "sims"``; :func:`run_rounds` dispatches on the sampler.
+) -> Requests[TwoRounds]:
+    """Run both rounds of SIMS on a prepared mesh (paper 4.2.3; module doc for the choices) as a
+    generator of denoiser requests (:class:`~texfusion_rt.sims.DenoiseRequest`: V = 1 per SIMS
+    camera-step, V = N (the preset's cameras) per synchronized step of the ``sync_steps`` head), answered through
+    ``send`` with eps from the guided denoiser of the preset (see
+    :func:`~texfusion_rt.guidance.guidance_for`); returns :class:`TwoRounds`.
+    This is ``rounds.sampler = "sims"``; :func:`rounds_requests` dispatches on the sampler.
 
-    denoiser : guided denoiser for the preset (see :func:`~texfusion_rt.guidance.guidance_for`).
     mesh : :class:`~texfusion_rt.mesh.PreparedMesh`. prompt : the text prompt.
     abar_train : (N,) float64 ``alphas_cumprod`` of the model's scheduler settings.
     rng : the run's generator (draw order in the module doc).
@@ -178,14 +188,14 @@ def texfusion_rounds(
     if k > 0:
         head = Schedule(timesteps=s1.timesteps[s1.steps - k:], abar=s1.abar[s1.steps - k:])
         cams = [base1] * k if cfg.sync_fixed else plan1[:k]
-        z_T, x0_sync, any_sync, _ = synchronized_steps(
-            denoiser, z_T, cams, buffers1, head, rng, prompt, eta=cfg.eta, tau=cfg.tau1,
+        z_T, x0_sync, any_sync, _ = yield from synchronized_steps_requests(
+            z_T, cams, buffers1, head, rng, prompt, eta=cfg.eta, tau=cfg.tau1,
             view_prompts=cfg.view_prompts, background_latent=bg.get("background_latent"))
         sync = (x0_sync, any_sync)
         s1 = Schedule(timesteps=s1.timesteps[: s1.steps - k + 1], abar=s1.abar[: s1.steps - k + 1])
         plan1 = plan1[k:]
-    r1 = sims(
-        denoiser, z_T, plan1, buffers1, s1, rng, prompt,
+    r1 = yield from sims_requests(
+        z_T, plan1, buffers1, s1, rng, prompt,
         eta=cfg.eta, tau=cfg.tau1, renoise=cfg.renoise, callback=callback, round_label=1, prefetch=prefetch,
         advance_unvisited=cfg.advance_unvisited, view_prompts=cfg.view_prompts, **bg,
         keep_latest=cfg.round2_from == "latest",
@@ -212,8 +222,8 @@ def texfusion_rounds(
     base2 = preset_cameras(cfg.preset, layout.fov2_deg)
     if cfg.background == "carry" and r1.background_x0 is not None:
         bg = {"background": "carry", "background_latent": r1.background_x0}  # round 1's background
-    r2 = sims(
-        denoiser, z_start, [base2] * s2.steps, lambda cam: raycaster.buffers(cam, tex2, res), s2, rng, prompt,
+    r2 = yield from sims_requests(
+        z_start, [base2] * s2.steps, lambda cam: raycaster.buffers(cam, tex2, res), s2, rng, prompt,
         eta=cfg.eta, tau=cfg.tau2, renoise=cfg.renoise, callback=callback, round_label=2, prefetch=prefetch,
         advance_unvisited=cfg.advance_unvisited, view_prompts=cfg.view_prompts, **bg,
     )
@@ -266,23 +276,7 @@ class IndependentViews:
     steps: int
 
 
-def _denoise_views(
-    denoiser: Denoiser, x: np.ndarray, t: int, depth: np.ndarray, prompts: Sequence[str], bufs: Sequence[ViewBuffers]
-) -> np.ndarray:
-    """eps (V, C, h, w) float32 for all views in one denoiser call; a denoiser with
-    ``observe_view`` (an oracle, which takes V = 1) is called once per view after observing it."""
-    observe = getattr(denoiser, "observe_view", None)
-    if observe is None:
-        return np.asarray(denoiser(x, t, depth, list(prompts)), np.float32).reshape(x.shape)
-    eps = np.empty_like(x)
-    for n, buf in enumerate(bufs):
-        observe(buf)
-        eps[n] = np.asarray(denoiser(x[n : n + 1], t, depth[n : n + 1], [prompts[n]]), np.float32)[0]
-    return eps
-
-
 def _ddim_views(
-    denoiser: Denoiser,
     x: np.ndarray,
     schedule: Schedule,
     depth: np.ndarray,
@@ -293,10 +287,10 @@ def _ddim_views(
     tau: float,
     callback: Callable[[IndependentEvent], None] | None,
     round_label: int,
-) -> np.ndarray:
-    """Plain DDIM (with eta and temperature tau) on every view at once, from level T to level 0;
-    returns the last step's x0 predictions (V, C, h, w) float32. Draws (V, C, h, w) float32 from
-    ``rng`` at each step where tau * sigma_i > 0.
+) -> Requests[np.ndarray]:
+    """Plain DDIM (with eta and temperature tau) on every view at once, from level T to level 0,
+    one request with all V views per step; returns the last step's x0 predictions (V, C, h, w)
+    float32. Draws (V, C, h, w) float32 from ``rng`` at each step where tau * sigma_i > 0.
 
     Notation (code -> paper): ``x`` -> x_i of every view, ``coef`` -> the DDIM scalars of step
     i -> i-1 (alpha_i, alpha_{i-1}, sigma_i, tau), ``x0`` -> hat x_0.
@@ -306,7 +300,8 @@ def _ddim_views(
         i = schedule.steps - step
         t, t_prev = int(schedule.timesteps[i]), int(schedule.timesteps[i - 1])
         coef = ddim_coefficients(float(schedule.abar[i]), float(schedule.abar[i - 1]), eta=eta, tau=tau)
-        eps = _denoise_views(denoiser, x, t, depth, prompts, bufs)
+        eps = yield DenoiseRequest(x, t, depth, tuple(prompts), tuple(bufs))
+        eps = np.asarray(eps, np.float32).reshape(x.shape)
         noise = rng.standard_normal(x.shape, dtype=np.float32) if coef.prev_noise > 0 else None
         x, x0 = ddim_step(x, eps, coef, noise)
         if callback is not None:
@@ -315,8 +310,14 @@ def _ddim_views(
     return x0
 
 
-def independent_rounds(
-    denoiser: Denoiser,
+def independent_rounds(denoiser: Denoiser, mesh, prompt: str, abar_train: np.ndarray, rng: np.random.Generator,
+                       cfg: RoundsConfig = RoundsConfig(), **options) -> IndependentViews:
+    """Independent per-view sampling answered by ``denoiser`` (:func:`~texfusion_rt.sims.drive`
+    over :func:`independent_rounds_requests`, which documents the arguments)."""
+    return drive(independent_rounds_requests(mesh, prompt, abar_train, rng, cfg, **options), denoiser)
+
+
+def independent_rounds_requests(
     mesh,
     prompt: str,
     abar_train: np.ndarray,
@@ -328,9 +329,10 @@ def independent_rounds(
     channels: int = 4,
     callback: Callable[[IndependentEvent], None] | None = None,
     background_latent: np.ndarray | None = None,
-) -> IndependentViews:
+) -> Requests[IndependentViews]:
     """Independent per-view sampling: each camera runs its own DDIM trajectory on its own latent
-    image, with no shared latent texture, no interlacing and no aggregation.
+    image, with no shared latent texture, no interlacing and no aggregation. A generator of
+    denoiser requests as :func:`texfusion_rounds_requests`, one with all N views per step.
 
     This is the baseline the paper argues against (TexFusion, Cao et al., ICCV 2023, opening of
     Section 4: "image diffusion models in each view have no information about the generated
@@ -341,11 +343,12 @@ def independent_rounds(
     fixed views of ``object``), their depth (``raycaster.buffers(cam, tex2, res).depth``) and view
     prompts, the same guided denoiser, round 1's levels with tau1, then round 1's last x0
     predictions encoded to t = round2_t with q(z_t | z_0) and round 2's levels with tau2, the
-    same eta (:func:`round_schedules`). One denoiser call per step carries all N views: steps1 +
-    steps2 calls of N views each (a denoiser with ``observe_view``, i.e. an oracle, is called per
-    view instead).
+    same eta (:func:`round_schedules`). One request per step carries all N views: steps1 +
+    steps2 requests of N views each (:func:`~texfusion_rt.sims.answer` calls a denoiser with
+    ``observe_view``, i.e. an oracle, per view instead).
 
-    Arguments as :func:`texfusion_rounds` (``prefetch`` aside). Returns :class:`IndependentViews`.
+    Arguments as :func:`texfusion_rounds_requests` (``prefetch`` aside). Returns
+    :class:`IndependentViews`.
 
     Randomness, in order from ``rng``: x_T (N, C, h, w) float32 ~ N(0, I) (each view's own noise
     over the whole latent image); at each round-1 step with tau1 * sigma_i > 0 the DDIM noise
@@ -370,17 +373,31 @@ def independent_rounds(
     N = len(cams)
 
     x_T = rng.standard_normal((N, channels, res, res), dtype=np.float32)  # x_T ~ N(0, I), per view
-    x0_lr = _ddim_views(denoiser, x_T, s1, depth, prompts, bufs, rng, cfg.eta, cfg.tau1, callback, 1)
+    x0_lr = yield from _ddim_views(x_T, s1, depth, prompts, bufs, rng, cfg.eta, cfg.tau1, callback, 1)
     noise = rng.standard_normal(x0_lr.shape, dtype=np.float32)
     x_start = forward_diffuse(x0_lr, float(s2.abar[-1]), noise)  # q(x_{round2_t} | x0)
-    x0 = _ddim_views(denoiser, x_start, s2, depth, prompts, bufs, rng, cfg.eta, cfg.tau2, callback, 2)
+    x0 = yield from _ddim_views(x_start, s2, depth, prompts, bufs, rng, cfg.eta, cfg.tau2, callback, 2)
     return IndependentViews(
         x0_views=np.ascontiguousarray(x0, np.float32), views=bufs, cameras=list(cams), layout=layout,
         schedules=(s1, s2), x0_round1=x0_lr, round2_start=x_start, steps=s1.steps + s2.steps,
     )
 
 
-SAMPLERS = {"sims": texfusion_rounds, "independent": independent_rounds}
+SAMPLERS = {"sims": texfusion_rounds_requests, "independent": independent_rounds_requests}
+
+
+def rounds_requests(
+    mesh, prompt: str, abar_train: np.ndarray, rng: np.random.Generator, cfg: RoundsConfig = RoundsConfig(),
+    **options,
+) -> Requests[TwoRounds | IndependentViews]:
+    """The request generator of the sampler ``cfg.sampler`` names: :func:`texfusion_rounds_requests`
+    ("sims") or :func:`independent_rounds_requests` ("independent"); ``options`` go to it
+    (raycaster, layout, channels, callback). Both results have ``x0_views`` (N, C, h, w) and
+    ``views``. An unknown sampler raises :class:`ConfigError` here, before anything runs."""
+    fn = SAMPLERS.get(cfg.sampler)
+    if fn is None:
+        raise ConfigError(f"rounds.sampler = {cfg.sampler!r}; expected one of {', '.join(map(repr, SAMPLERS))}")
+    return fn(mesh, prompt, abar_train, rng, cfg, **options)
 
 
 def run_rounds(
@@ -392,10 +409,5 @@ def run_rounds(
     cfg: RoundsConfig = RoundsConfig(),
     **options,
 ) -> TwoRounds | IndependentViews:
-    """The sampler ``cfg.sampler`` names: :func:`texfusion_rounds` ("sims") or
-    :func:`independent_rounds` ("independent"); ``options`` go to it (raycaster, layout,
-    channels, callback). Both results have ``x0_views`` (N, C, h, w) and ``views``."""
-    fn = SAMPLERS.get(cfg.sampler)
-    if fn is None:
-        raise ConfigError(f"rounds.sampler = {cfg.sampler!r}; expected one of {', '.join(map(repr, SAMPLERS))}")
-    return fn(denoiser, mesh, prompt, abar_train, rng, cfg, **options)
+    """:func:`rounds_requests` answered by ``denoiser`` (:func:`~texfusion_rt.sims.drive`)."""
+    return drive(rounds_requests(mesh, prompt, abar_train, rng, cfg, **options), denoiser)

@@ -1,7 +1,10 @@
 """The Sequential Interlaced Multiview Sampler (SIMS), numpy only.
 
 Paper: TexFusion (Cao et al., ICCV 2023), Section 4.1 (Eq. 3), Section 4.2.2 (Eq. 4, aggregation)
-and Algorithm 1 of the appendix. :func:`sims` is Algorithm 1, top to bottom; R and R^-1 are
+and Algorithm 1 of the appendix. :func:`sims_requests` is Algorithm 1, top to bottom, as a
+generator that hands out its denoiser calls (:class:`DenoiseRequest`) instead of making them;
+:func:`sims` answers them with one denoiser (:func:`drive`), a lockstep driver
+(:mod:`texfusion_rt.lockstep`) with one call for several meshes. R and R^-1 are
 :func:`~texfusion_rt.projection.render` and :func:`~texfusion_rt.projection.inverse_render_mean`
 (whose gather, ``hit_pixels``, comes before the per-pixel DDIM step so that it touches the hit
 pixels only, and whose reduction, ``texel_mean``, after it);
@@ -22,8 +25,9 @@ from __future__ import annotations
 
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
+from contextlib import closing
 from dataclasses import dataclass, field
-from typing import Callable, Generic, Literal, Protocol, Sequence, TypeVar, runtime_checkable
+from typing import Callable, Generator, Generic, Literal, Protocol, Sequence, TypeVar, runtime_checkable
 
 import numpy as np
 
@@ -37,6 +41,7 @@ from .schedule import (DDIMCoefficients, Schedule, ddim_coefficients, ddim_step,
 Background = Literal["carry", "unit", "sigma", "latent"]
 BufferSource = Callable[[Camera], ViewBuffers]
 _Job = TypeVar("_Job")
+_Result = TypeVar("_Result")
 
 
 @runtime_checkable
@@ -48,12 +53,66 @@ class Denoiser(Protocol):
     (V, C, h, w) float32. The model's guided UNet, :class:`texfusion_rt.oracle.OracleDenoiser`
     and :class:`texfusion_rt.oracle.NullDenoiser` are implementations.
 
-    Optional: a method ``observe_view(buf: ViewBuffers)``; when present, :func:`sims` calls it
-    with the view's buffers right before each call (oracles need to know which texel a pixel
-    shows; a real UNet does not).
+    Optional: a method ``observe_view(buf: ViewBuffers)``; when present, the driver
+    (:func:`answer`) calls it with the view's buffers right before each call, one view per call
+    (oracles need to know which texel a pixel shows; a real UNet does not).
     """
 
     def __call__(self, x: np.ndarray, t: int, depth: np.ndarray, prompts: Sequence[str]) -> np.ndarray: ...
+
+
+@dataclass(frozen=True, eq=False)
+class DenoiseRequest:
+    """One denoiser call a sampler asks for (the samplers are generators of these: they yield a
+    request, receive its eps through ``send`` and return their result; :func:`drive` answers them
+    with one denoiser, :func:`texfusion_rt.lockstep.texture_mesh_group` with one call for many
+    meshes' requests).
+
+    x : (V, C, h, w) float32 noisy latents at training timestep ``t`` (int); V = 1 for a SIMS
+        camera-step, V = N for a step of the independent or synchronized samplers.
+    depth : (V, 1, h, w) float32 in [-1, 1], or (V, 1, s h, s w) at image resolution (ControlNet).
+    prompts : V strings. views : the V views' :class:`ViewBuffers`, for a denoiser's
+        ``observe_view``. The answer is eps (V, C, h, w) float32.
+    """
+
+    x: np.ndarray
+    t: int
+    depth: np.ndarray
+    prompts: tuple[str, ...]
+    views: tuple[ViewBuffers, ...]
+
+
+Requests = Generator[DenoiseRequest, np.ndarray, _Result]
+
+
+def answer(denoiser: Denoiser, request: DenoiseRequest) -> np.ndarray:
+    """eps (V, C, h, w) float32 for ``request``: one call with all V views; a denoiser with
+    ``observe_view`` (an oracle, which takes V = 1) is instead called once per view, right after
+    observing that view's buffers."""
+    x = request.x
+    observe = getattr(denoiser, "observe_view", None)
+    if observe is None:
+        return np.asarray(denoiser(x, request.t, request.depth, list(request.prompts)), np.float32).reshape(x.shape)
+    eps = np.empty(x.shape, np.float32)
+    for n, buf in enumerate(request.views):
+        observe(buf)
+        eps[n] = np.asarray(denoiser(x[n:n + 1], request.t, request.depth[n:n + 1], [request.prompts[n]]),
+                            np.float32)[0]
+    return eps
+
+
+def drive(requests: Requests[_Result], denoiser: Denoiser) -> _Result:
+    """Run a request generator (:func:`sims_requests`, the rounds' generators, a pipeline's) to
+    its end, answering every request with ``denoiser`` (:func:`answer`), and return what the
+    generator returns. The generator is closed on the way out, so an error of the denoiser's
+    leaves no worker thread behind."""
+    with closing(requests):
+        try:
+            request = next(requests)
+            while True:
+                request = requests.send(answer(denoiser, request))
+        except StopIteration as done:
+            return done.value
 
 
 # ---------------------------------------------------------------- random draws
@@ -217,8 +276,10 @@ class SimsEvent:
 
 @dataclass
 class SimsStats:
-    """Timings of one run (seconds) and counts. ``critical_s = total_s - denoise_s - wait_s`` is
-    the sampler's own work; divide by ``camera_steps`` for the per-camera-step overhead."""
+    """Timings of one run (seconds) and counts. ``denoise_s`` is the time the run waited for its
+    requests' answers (the denoiser's time when :func:`drive` answers them alone);
+    ``critical_s = total_s - denoise_s - wait_s`` is the sampler's own work; divide by
+    ``camera_steps`` for the per-camera-step overhead."""
 
     camera_steps: int = 0
     denoiser_calls: int = 0
@@ -232,47 +293,46 @@ class SimsStats:
         return self.total_s - self.denoise_s - self.wait_s
 
 
-class TimedDenoiser:
-    """A :class:`Denoiser` behind a stopwatch (a model wrapper, as k-diffusion wraps its models):
-    ``calls`` and ``seconds`` count the calls and the time spent inside them; ``observe_view`` is
-    the wrapped denoiser's, or None.
+class _RequestClock:
+    """The stopwatch of a request generator: ``yield from clock.ask(request)`` hands the request
+    out and returns its eps; ``calls`` counts the requests answered and ``seconds`` the time spent
+    suspended waiting for them (the denoiser's time under :func:`drive`; under a lockstep driver
+    also the other jobs' work between their calls).
 
-    ``with timed.camera_step(stats):`` around one camera-step appends its critical time (wall time
-    less the denoiser's) to ``stats.camera_step_s`` and counts it in ``stats.camera_steps``."""
+    ``with clock.camera_step(stats):`` around one camera-step appends its critical time (wall time
+    less the waiting) to ``stats.camera_step_s`` and counts it in ``stats.camera_steps``."""
 
-    def __init__(self, denoiser: Denoiser):
-        self._denoiser = denoiser
-        self.observe_view = getattr(denoiser, "observe_view", None)
+    def __init__(self) -> None:
         self.calls = 0
         self.seconds = 0.0
 
-    def __call__(self, x: np.ndarray, t: int, depth: np.ndarray, prompts: Sequence[str]) -> np.ndarray:
+    def ask(self, request: "DenoiseRequest") -> Generator["DenoiseRequest", np.ndarray, np.ndarray]:
         t0 = time.perf_counter()
-        eps = self._denoiser(x, t, depth, prompts)
+        eps = yield request
         self.seconds += time.perf_counter() - t0
         self.calls += 1
-        return eps
+        return np.asarray(eps, np.float32)
 
     def camera_step(self, stats: SimsStats) -> "_CameraStepClock":
         return _CameraStepClock(self, stats)
 
 
 class _CameraStepClock:
-    """Context manager of :meth:`TimedDenoiser.camera_step`."""
+    """Context manager of :meth:`_RequestClock.camera_step`."""
 
-    def __init__(self, timed: TimedDenoiser, stats: SimsStats):
-        self._timed = timed
+    def __init__(self, clock: _RequestClock, stats: SimsStats):
+        self._clock = clock
         self._stats = stats
 
     def __enter__(self) -> None:
         self._t0 = time.perf_counter()
-        self._denoise0 = self._timed.seconds
+        self._waited0 = self._clock.seconds
 
     def __exit__(self, exc_type, exc, tb) -> None:
         if exc_type is None:
-            denoise = self._timed.seconds - self._denoise0
+            waited = self._clock.seconds - self._waited0
             self._stats.camera_steps += 1
-            self._stats.camera_step_s.append(time.perf_counter() - self._t0 - denoise)
+            self._stats.camera_step_s.append(time.perf_counter() - self._t0 - waited)
 
 
 @dataclass(frozen=True, eq=False)
@@ -380,8 +440,15 @@ def view_prompt(prompt: str, camera: Camera) -> str:
 # ---------------------------------------------------------------- the sampler
 
 
-def sims(
-    denoiser: Denoiser,
+def sims(denoiser: Denoiser, z_T: np.ndarray, cameras: Sequence[Sequence[Camera]], buffers: BufferSource,
+         schedule: Schedule, rng: np.random.Generator, prompt: str = "", **options) -> SimsResult:
+    """SIMS (TexFusion Algorithm 1) with every camera-step's denoiser call answered by
+    ``denoiser`` (:func:`drive` over :func:`sims_requests`, which documents the arguments;
+    ``options`` are its keyword arguments). Returns a :class:`SimsResult`."""
+    return drive(sims_requests(z_T, cameras, buffers, schedule, rng, prompt, **options), denoiser)
+
+
+def sims_requests(
     z_T: np.ndarray,
     cameras: Sequence[Sequence[Camera]],
     buffers: BufferSource,
@@ -400,12 +467,16 @@ def sims(
     background: Background = "unit",
     background_latent: np.ndarray | None = None,
     keep_latest: bool = False,
-) -> SimsResult:
-    """Sequential Interlaced Multiview Sampler: TexFusion Algorithm 1 (appendix), Eq. 3 and 4.
+) -> Requests[SimsResult]:
+    """Sequential Interlaced Multiview Sampler: TexFusion Algorithm 1 (appendix), Eq. 3 and 4, as a
+    generator of denoiser requests: each camera-step yields one :class:`DenoiseRequest` with
+    V = 1 (the view's rendered x'_{i,n}, t_i, its depth, prompt and buffers) and receives that
+    view's eps (1, C, h, w) float32 through ``send``; the generator returns the
+    :class:`SimsResult`. :func:`sims` answers it with one denoiser; a lockstep driver answers
+    several meshes' requests with one call. Closing the generator early stops the worker thread.
 
     Parameters
     ----------
-    denoiser : :class:`Denoiser`, called once per camera-step with V = 1.
     z_T : (H, W, C) float32, the latent texture at level T (t = ``schedule.timesteps[-1]``):
         N(0, I) for round 1, the stochastically encoded round-1 texture for round 2.
     cameras : one sequence of N cameras per step, noisiest step first (``len == schedule.steps``);
@@ -439,8 +510,8 @@ def sims(
     advance_unvisited : carry texels no view of a step visited to the next level
         (:func:`_advance_unvisited`). keep_latest : also return each texel's latest x0.
 
-    Returns a :class:`SimsResult`. The notation (code -> paper) is the block above the loop.
-    Contract violations (inconsistent arguments from the calling code) raise ValueError.
+    Returns a :class:`SimsResult`; its ``stats.denoise_s`` is the time spent waiting for answers.
+    The notation (code -> paper) is the block above the loop. Contract violations (inconsistent arguments from the calling code) raise ValueError.
     """
     if renoise not in ("shared", "fresh"):
         raise ValueError(f"sims: renoise must be 'shared' or 'fresh', got {renoise!r}")
@@ -454,7 +525,7 @@ def sims(
         raise ValueError("sims: every step needs at least one camera")
     stats = SimsStats()
     t_start = time.perf_counter()
-    timed = TimedDenoiser(denoiser)
+    clock = _RequestClock()
     flat_cams = [cam for step_cams in cameras for cam in step_cams]
     flat_step = np.repeat(np.arange(len(cameras)), [len(c) for c in cameras])
     flat_view = np.concatenate([np.arange(len(c)) for c in cameras])
@@ -514,7 +585,7 @@ def sims(
             for n, cam in enumerate(cameras[step]):
                 plan, draws = fetch.get(pos)
                 pos += 1
-                with timed.camera_step(stats):
+                with clock.camera_step(stats):
                     buf, tx = plan.buf, plan.texels
                     h, w = buf.height, buf.width
                     if buf.tex_shape != (H, W):
@@ -535,11 +606,10 @@ def sims(
                     x = render(plan, z_in, backgrounds.values(step, n, plan, draws))
 
                     # 3. Denoise with guidance, the view's prompt and depth: eps_theta^{t_i}(x_{i,n}).
-                    if timed.observe_view is not None:
-                        timed.observe_view(buf)
-                    eps = timed(x.reshape(1, C, h, w), t, plan.depth,
-                                [view_prompt(prompt, cam) if view_prompts else prompt])
-                    eps = np.asarray(eps, np.float32).reshape(C, h * w)
+                    eps = yield from clock.ask(DenoiseRequest(
+                        x.reshape(1, C, h, w), t, plan.depth, (view_prompt(prompt, cam) if view_prompts else prompt,),
+                        (buf,)))
+                    eps = eps.reshape(C, h * w)
 
                     # 4. DDIM step with eta and temperature tau ("Perform denoising") and x0 prediction,
                     #    on the hit pixels (R^-1's gather; the per-pixel step commutes with it).
@@ -586,8 +656,8 @@ def sims(
     finally:
         stats.wait_s = fetch.wait_s
         fetch.close()
-    stats.denoise_s = timed.seconds
-    stats.denoiser_calls = timed.calls
+    stats.denoise_s = clock.seconds
+    stats.denoiser_calls = clock.calls
     stats.total_s = time.perf_counter() - t_start
     return SimsResult(
         texture=z.reshape(H, W, C),
@@ -603,8 +673,7 @@ def sims(
     )
 
 
-def synchronized_steps(
-    denoiser: Denoiser,
+def synchronized_steps_requests(
     z_T: np.ndarray,
     cameras: Sequence[Sequence[Camera]],
     buffers: BufferSource,
@@ -617,11 +686,12 @@ def synchronized_steps(
     view_prompts: bool = True,
     weight_power: float = 2.0,
     background_latent: np.ndarray | None = None,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+) -> Requests[tuple[np.ndarray, np.ndarray, np.ndarray, int]]:
     """Texture-space DDIM with x0 predictions synchronized across views (after SyncMVD): at each
     step every view renders the texture at level i (background N(0, 1)), all views are denoised
-    in one call, their x0 predictions are averaged per texel (pixel weight cos^p of the viewing
-    angle) and the texture takes one DDIM step with that shared x0:
+    in one request (this is a generator of :class:`DenoiseRequest` with V = N, as
+    :func:`sims_requests` is with V = 1), their x0 predictions are averaged per texel (pixel
+    weight cos^p of the viewing angle) and the texture takes one DDIM step with that shared x0:
     z_{i-1} = sqrt(alpha_{i-1}) x0 + sqrt(1 - alpha_{i-1} - sigma_i^2) eps + tau sigma_i n, with
     eps = (z_i - sqrt(alpha_i) x0) / sqrt(1 - alpha_i) implied by the texel and its x0. Texels no
     view sees keep their value.
@@ -654,7 +724,8 @@ def synchronized_steps(
         depth = np.stack([np.asarray(b.depth if b.depth_image is None else b.depth_image, np.float32)[None]
                           for b in bufs])
         prompts = [view_prompt(prompt, b.camera) if view_prompts else prompt for b in bufs]
-        eps = np.asarray(denoiser(xs.reshape(len(bufs), C, h, w), t, depth, prompts), np.float32)
+        eps = yield DenoiseRequest(xs.reshape(len(bufs), C, h, w), t, depth, tuple(prompts), tuple(bufs))
+        eps = np.asarray(eps, np.float32)
         calls += 1
         x0 = coef.x0_x * xs + coef.x0_eps * eps.reshape(len(bufs), C, h * w)
         num = np.zeros((HW, C), np.float64)
