@@ -6,7 +6,9 @@
 
 ``texture_mesh`` returns a :class:`TexturedAsset` (mesh, texture array, decoded views, report)
 whose ``save(path)`` writes every output atomically. The CLI's ``texfusion-rt texture`` is a thin
-wrapper around it.
+wrapper around it. Its stages are :func:`start_job` (1 and the model's settings) and
+:func:`texture_steps` (the rest, a generator of the samplers' denoiser requests), which
+:mod:`texfusion_rt.lockstep` also runs, for several meshes sharing each denoiser call.
 """
 
 from __future__ import annotations
@@ -17,10 +19,10 @@ import os
 import platform
 import threading
 import time
-from contextlib import contextmanager
+from contextlib import closing, contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import Callable, TypeVar
 
 import numpy as np
 
@@ -33,13 +35,15 @@ from .guidance import guidance_for
 from .mesh import PreparedMesh, is_trimesh, load_mesh
 from .models import Model, load_model
 from .raycast import RayCaster
-from .rounds import run_rounds
+from .rounds import rounds_requests
 from .schedule import alphas_cumprod
+from .sims import Requests, drive
 from .texsize import round_layout
 
 log = logging.getLogger(__name__)
 
 ProgressFn = Callable[[dict], None]
+_R = TypeVar("_R")
 
 
 @dataclass(eq=False)
@@ -200,7 +204,59 @@ def texture_mesh(
     cancel : a :class:`threading.Event`; once set (from any thread), the run raises
     :class:`~texfusion_rt.errors.Cancelled` after the current camera-step (or before the next
     stage). Nothing is written either way: writing is :meth:`TexturedAsset.save`.
+
+    The stages are :func:`start_job` (prepare mesh, load model) and :func:`texture_steps` (the
+    rest, a generator of denoiser requests), answered here by the model's guided denoiser
+    (:func:`~texfusion_rt.sims.drive`); :func:`texfusion_rt.lockstep.texture_mesh_group` runs
+    the same stages for several meshes with shared denoiser calls.
     """
+    job = start_job(mesh, prompt, model, config, seed, progress, cancel)
+    return drive(texture_steps(job), job.make_denoiser())
+
+
+@dataclass(frozen=True, eq=False)
+class Job:
+    """One texturing run after its first two stages (:func:`start_job`): what
+    :func:`texture_steps` needs.
+
+    mesh : the :class:`~texfusion_rt.mesh.PreparedMesh`; caster : its RayCaster (pixel
+    surface points, bake), sims_caster : the same at the model's depth resolution (SIMS views).
+    prompt, seed : as given. model : the loaded :class:`~texfusion_rt.models.Model`. config : the config with the
+    effective latent resolution. guidance : the effective guidance mode. abar : (N,) float64
+    ``alphas_cumprod`` of the model's scheduler. rng : the run's generator. timer : the run's
+    stage timer (progress, cancel). t_start : ``time.perf_counter()`` when the run began.
+    """
+
+    mesh: PreparedMesh
+    caster: RayCaster
+    sims_caster: RayCaster
+    prompt: str
+    seed: int
+    model: Model
+    config: TextureConfig
+    guidance: str
+    abar: np.ndarray
+    rng: np.random.Generator
+    timer: "_Timer"
+    t_start: float
+
+    def denoiser_settings(self) -> dict:
+        """Keyword arguments of ``Model.make_denoiser`` for this run's guidance."""
+        g = self.config.guidance
+        return {"guidance": self.guidance, "w_joint": g.w_joint, "w_text": g.w_text,
+                "negative_prompt": g.negative_prompt, "controlnet_scale": g.controlnet_scale}
+
+    def make_denoiser(self):
+        """The model's guided denoiser (:class:`~texfusion_rt.models.model.Denoiser`) for this run."""
+        return self.model.make_denoiser(**self.denoiser_settings())
+
+
+def start_job(mesh, prompt: str, model, config: TextureConfig | None = None, seed: int = 0,
+              progress: ProgressFn | None = None, cancel: threading.Event | None = None) -> Job:
+    """Stages 1 (prepare mesh) and the model's settings ("load model": loads ``model`` when it is
+    a folder path) of :func:`texture_mesh`, whose docstring says what the arguments may be.
+    Raises :class:`~texfusion_rt.errors.ConfigError` (prompt, seed, mesh argument),
+    :class:`~texfusion_rt.errors.MeshError` (the mesh file), Cancelled."""
     cfg = config or TextureConfig()  # every section checked its values when it was built
     if not isinstance(prompt, str) or not prompt.strip():
         raise ConfigError("the prompt is empty; say what the texture should look like")
@@ -226,16 +282,25 @@ def texture_mesh(
             model, provider=cfg.runtime.provider, threads=cfg.runtime.threads)
         # rounds.resolution None: the latent side the model was trained at (its sample_size)
         cfg = dataclasses.replace(cfg, rounds=cfg.rounds.with_default_resolution(mdl.sample_size))
-        g = cfg.guidance
-        preset_g = guidance_for(cfg.rounds.preset)
         # guidance.mode None: the model's own mode (manifest sampling.guidance), else the preset's
-        mode = g.mode or mdl.guidance or preset_g["guidance"]
-        denoiser = mdl.make_denoiser(guidance=mode, w_joint=g.w_joint, w_text=g.w_text,
-                                     negative_prompt=g.negative_prompt, controlnet_scale=g.controlnet_scale)
+        mode = cfg.guidance.mode or mdl.guidance or guidance_for(cfg.rounds.preset)["guidance"]
         # SIMS's views carry depth at the resolution the model reads it (image resolution for a
         # ControlNet), cast by the worker thread that computes buffers ahead
         sims_caster = caster.with_depth_scale(mdl.depth_scale)
         abar = alphas_cumprod(mdl.scheduler_config, source=f"{mdl.folder}/manifest.json")
+    return Job(mesh=prepared, caster=caster, sims_caster=sims_caster, prompt=prompt, seed=int(seed), model=mdl,
+               config=cfg, guidance=mode, abar=abar, rng=rng, timer=timer, t_start=t_start)
+
+
+def texture_steps(job: Job) -> Requests[TexturedAsset]:
+    """Stages 6-10 of one run (SIMS rounds, decode, colour field, bake, report) as a generator of
+    the rounds' denoiser requests (:func:`~texfusion_rt.rounds.rounds_requests`): send each
+    request's eps (the guided denoiser's, :class:`~texfusion_rt.sims.DenoiseRequest`); returns
+    the :class:`TexturedAsset`. The report's ``unet_calls`` counts the requests, i.e. the UNet
+    calls that carried this run's views (one per request for the model's denoiser, alone or in
+    a lockstep group). Closing the generator stops the SIMS worker thread."""
+    cfg, mdl, prepared, caster, timer, rng = job.config, job.model, job.mesh, job.caster, job.timer, job.rng
+    progress = timer.progress
 
     def on_event(ev) -> None:  # after every camera-step
         timer.check_cancel()
@@ -246,9 +311,10 @@ def texture_mesh(
     with timer.stage("sims"):
         layout = round_layout(prepared, cfg.rounds.preset, cfg.rounds.resolution, cfg.bake.round2_fov_scale)
         bg_latent = mdl.background_latent(1.0) if cfg.rounds.background == "white" else None
-        two = run_rounds(denoiser, prepared, prompt, abar, rng, cfg.rounds, raycaster=sims_caster,
-                         layout=layout, channels=mdl.latent_channels, callback=on_event,
-                         background_latent=bg_latent)
+        calls = _RequestCount()
+        two = yield from calls.through(rounds_requests(
+            prepared, job.prompt, job.abar, rng, cfg.rounds, raycaster=job.sims_caster, layout=layout,
+            channels=mdl.latent_channels, callback=on_event, background_latent=bg_latent))
 
     with timer.stage("decode"):
         x0 = np.ascontiguousarray(two.x0_views, np.float32)
@@ -282,13 +348,13 @@ def texture_mesh(
         "texfusion_rt": __version__,
         "mesh": {"source": prepared.source, "faces": prepared.n_faces, "vertices": prepared.n_vertices,
                  "uv": prepared.uv_source, "atlas_utilization": round(prepared.atlas_utilization, 4)},
-        "prompt": prompt,
-        "seed": int(seed),
+        "prompt": job.prompt,
+        "seed": job.seed,
         "model": {"folder": str(mdl.folder), "manifest_sha256": mdl.manifest_sha256,
                   "backbone": mdl.manifest.backbone, "provider": mdl.active_provider},
-        "config": _effective(cfg, mode, mdl.active_provider).to_dict(),
+        "config": _effective(cfg, job.guidance, mdl.active_provider).to_dict(),
         "layout": dataclasses.asdict(layout),
-        "unet_calls": int(denoiser.unet_calls),
+        "unet_calls": calls.n,
         # share of the texels round 2's last views see that start round 2 from 0 (no round-1 x0)
         "round2_start_from_zero": (round(float(two.round2_from_zero), 4)
                                    if hasattr(two, "round2_from_zero") else None),
@@ -296,12 +362,31 @@ def texture_mesh(
         "texture_size": S,
         "texture_coverage": round(float(seen.mean()) if seen.size else 0.0, 4),
         "atlas_texels": int(raster.n_covered),
-        "timings_s": dict(timer.times, total=round(time.perf_counter() - t_start, 3)),
+        "timings_s": dict(timer.times, total=round(time.perf_counter() - job.t_start, 3)),
         "versions": _versions(),
     }
     return TexturedAsset(mesh=prepared, texture=texture, views=views, report=report,
                          seen=seen_img.reshape(S, S), texel_xyz=texel_xyz.reshape(S, S, 3),
                          cameras=[buf.camera for buf in two.views])
+
+
+class _RequestCount:
+    """Counts the requests a generator hands out: ``yield from count.through(requests)`` passes
+    them on (and their answers back) unchanged and returns what ``requests`` returns; ``n`` is
+    the number handed out. Closing it closes ``requests``."""
+
+    def __init__(self) -> None:
+        self.n = 0
+
+    def through(self, requests: Requests[_R]) -> Requests[_R]:
+        with closing(requests):
+            try:
+                request = next(requests)
+                while True:
+                    self.n += 1
+                    request = requests.send((yield request))
+            except StopIteration as done:
+                return done.value
 
 
 def _effective(cfg: TextureConfig, guidance_mode: str, provider: str) -> TextureConfig:
