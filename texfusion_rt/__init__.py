@@ -19,6 +19,8 @@ from .errors import Cancelled, ConfigError, MeshError, ModelError, OutputError, 
 _LAZY = {
     "texture_mesh": ("texfusion_rt.pipeline", "texture_mesh"),
     "TexturedAsset": ("texfusion_rt.pipeline", "TexturedAsset"),
+    "texture_mesh_group": ("texfusion_rt.lockstep", "texture_mesh_group"),
+    "GroupJob": ("texfusion_rt.lockstep", "GroupJob"),
     "load_mesh": ("texfusion_rt.mesh", "load_mesh"),
     "load_model": ("texfusion_rt.models", "load_model"),
     "load_config": ("texfusion_rt.config", "load_config"),

@@ -215,8 +215,10 @@ class Denoiser:
         ``x``: ``(V, 4, h, w)`` float32 noisy latents x_{i,n}; ``t``: the integer training
         timestep t_i; ``depth``: ``(V, 1, h, w)`` float32 in [-1, 1] (near high), or with the
         ControlNet backbone also ``(V, 1, s h, s w)`` at image resolution (s = vae_scale_factor);
-        ``prompts``: V prompts (one per view; repeats are encoded once). Returns ``(V, 4, h, w)``
-        float32 epsilon.
+        ``prompts``: V prompts (one per view, views of different meshes in a lockstep group;
+        repeats are encoded once). Returns ``(V, 4, h, w)`` float32 epsilon; each view's eps
+        depends on its own inputs only (``tests/test_lockstep.py`` checks V views in one call
+        against V calls, every guidance mode, both backbones).
         """
         x = np.asarray(x, dtype=np.float32)
         depth = np.asarray(depth, dtype=np.float32)
