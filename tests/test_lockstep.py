@@ -46,15 +46,16 @@ def _sampler_threads() -> list[threading.Thread]:
     return [t for t in threading.enumerate() if t.name.startswith("sims-ahead")]
 
 
-@pytest.mark.parametrize("sampler", ["sims", "independent"])
-def test_group_gives_each_job_its_texture_mesh_bytes(model, sampler):
+@pytest.mark.parametrize("settings", [[], ["rounds.sync_steps=1"], ["rounds.sampler=independent"]])
+def test_group_gives_each_job_its_texture_mesh_bytes(model, settings):
     """Three meshes, prompts and seeds in one group against each through texture_mesh, the group
     on a freshly loaded model (its own text-embedding cache, so prompts are encoded in a batch).
     Measured with the tiny model on the CPU provider (onnxruntime 1.x): byte-identical textures
     and decoded views (max abs difference 0.0), so this asserts equality; a provider whose batched
     kernels round differently would show here first. ``unet_calls`` is the same per job: every
-    call of the group carried one request of each job."""
-    cfg = _cfg([f"rounds.sampler={sampler}"])
+    call of the group carried one request of each job. SIMS camera-steps (V = 1 per job), a
+    synchronized head and the independent sampler (V = 9 per job)."""
+    cfg = _cfg(settings)
     jobs = _jobs(cfg)
     alone = [texture_mesh(j.mesh, j.prompt, model, config=j.config, seed=j.seed) for j in jobs]
     together = texture_mesh_group(jobs, load_model(MODEL))
