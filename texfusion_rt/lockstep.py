@@ -107,7 +107,8 @@ def texture_mesh_group(
             except Exception as exc:  # noqa: BLE001 -- the job's failure is its result
                 group.fail(k, exc)
                 continue
-            denoiser = denoiser or started.make_denoiser()
+            if denoiser is None:  # one for the group: equal keys, equal guidance settings
+                denoiser = started.make_denoiser()
             group.start(k, texture_steps(started))
         while group.pending:
             for batch in _batches(group.pending):

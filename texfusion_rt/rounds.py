@@ -148,8 +148,8 @@ def texfusion_rounds_requests(
 ) -> Requests[TwoRounds]:
     """Run both rounds of SIMS on a prepared mesh (paper 4.2.3; module doc for the choices) as a
     generator of denoiser requests (:class:`~texfusion_rt.sims.DenoiseRequest`: V = 1 per SIMS
-    camera-step, V = N (the preset's cameras) per synchronized step of the ``sync_steps`` head), answered through
-    ``send`` with eps from the guided denoiser of the preset (see
+    camera-step, V = N, the preset's cameras, per synchronized step of the ``sync_steps`` head),
+    answered through ``send`` with eps from the guided denoiser of the preset (see
     :func:`~texfusion_rt.guidance.guidance_for`); returns :class:`TwoRounds`.
     This is ``rounds.sampler = "sims"``; :func:`rounds_requests` dispatches on the sampler.
 

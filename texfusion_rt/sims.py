@@ -511,7 +511,8 @@ def sims_requests(
         (:func:`_advance_unvisited`). keep_latest : also return each texel's latest x0.
 
     Returns a :class:`SimsResult`; its ``stats.denoise_s`` is the time spent waiting for answers.
-    The notation (code -> paper) is the block above the loop. Contract violations (inconsistent arguments from the calling code) raise ValueError.
+    The notation (code -> paper) is the block above the loop. Contract violations (inconsistent
+    arguments from the calling code) raise ValueError.
     """
     if renoise not in ("shared", "fresh"):
         raise ValueError(f"sims: renoise must be 'shared' or 'fresh', got {renoise!r}")
@@ -605,7 +606,8 @@ def sims_requests(
                     # 2. Render x'_{i,n} = R(z_{i,n}; C_n) by nearest texel, background per ``background``.
                     x = render(plan, z_in, backgrounds.values(step, n, plan, draws))
 
-                    # 3. Denoise with guidance, the view's prompt and depth: eps_theta^{t_i}(x_{i,n}).
+                    # 3. Denoise with guidance, the view's prompt and depth: eps_theta^{t_i}(x_{i,n}),
+                    #    asked of whoever drives this generator.
                     eps = yield from clock.ask(DenoiseRequest(
                         x.reshape(1, C, h, w), t, plan.depth, (view_prompt(prompt, cam) if view_prompts else prompt,),
                         (buf,)))
