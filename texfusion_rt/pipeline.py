@@ -224,13 +224,10 @@ def texture_mesh(
     with timer.stage("load model"):
         mdl = model if isinstance(model, Model) else load_model(
             model, provider=cfg.runtime.provider, threads=cfg.runtime.threads)
-        # rounds.resolution None: the latent side the model was trained at (its sample_size)
-        cfg = dataclasses.replace(cfg, rounds=cfg.rounds.with_default_resolution(mdl.sample_size))
+        # rounds.resolution and guidance.mode None: the model's (or the preset's) values
+        cfg = effective_config(cfg, mdl)
         g = cfg.guidance
-        preset_g = guidance_for(cfg.rounds.preset)
-        # guidance.mode None: the model's own mode (manifest sampling.guidance), else the preset's
-        mode = g.mode or mdl.guidance or preset_g["guidance"]
-        denoiser = mdl.make_denoiser(guidance=mode, w_joint=g.w_joint, w_text=g.w_text,
+        denoiser = mdl.make_denoiser(guidance=g.mode, w_joint=g.w_joint, w_text=g.w_text,
                                      negative_prompt=g.negative_prompt, controlnet_scale=g.controlnet_scale)
         # SIMS's views carry depth at the resolution the model reads it (image resolution for a
         # ControlNet), cast by the worker thread that computes buffers ahead
@@ -286,7 +283,8 @@ def texture_mesh(
         "seed": int(seed),
         "model": {"folder": str(mdl.folder), "manifest_sha256": mdl.manifest_sha256,
                   "backbone": mdl.manifest.backbone, "provider": mdl.active_provider},
-        "config": _effective(cfg, mode, mdl.active_provider).to_dict(),
+        "config": dataclasses.replace(cfg, runtime=dataclasses.replace(
+            cfg.runtime, provider=mdl.active_provider)).to_dict(),
         "layout": dataclasses.asdict(layout),
         "unet_calls": int(denoiser.unet_calls),
         # share of the texels round 2's last views see that start round 2 from 0 (no round-1 x0)
@@ -304,12 +302,16 @@ def texture_mesh(
                          cameras=[buf.camera for buf in two.views])
 
 
-def _effective(cfg: TextureConfig, guidance_mode: str, provider: str) -> TextureConfig:
-    """``cfg`` with the values a None stood for: the preset's guidance mode and the execution
-    provider the model's sessions run on."""
-    return dataclasses.replace(
-        cfg, guidance=dataclasses.replace(cfg.guidance, mode=guidance_mode),
-        runtime=dataclasses.replace(cfg.runtime, provider=provider))
+def effective_config(cfg: TextureConfig, model) -> TextureConfig:
+    """``cfg`` with the values a None stands for under ``model`` (a loaded
+    :class:`~texfusion_rt.models.Model` or its :class:`~texfusion_rt.models.manifest.Manifest`:
+    anything with ``sample_size`` and ``guidance``): ``rounds.resolution`` the latent side the
+    model was trained at, ``guidance.mode`` the model's own mode (manifest
+    ``sampling.guidance``), else the preset's. The run report records this config, with
+    ``runtime.provider`` the execution provider the model's sessions ran on."""
+    cfg = dataclasses.replace(cfg, rounds=cfg.rounds.with_default_resolution(model.sample_size))
+    mode = cfg.guidance.mode or model.guidance or guidance_for(cfg.rounds.preset)["guidance"]
+    return dataclasses.replace(cfg, guidance=dataclasses.replace(cfg.guidance, mode=mode))
 
 
 def _versions() -> dict:
