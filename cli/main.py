@@ -31,6 +31,7 @@ previews and a JSON report."""
 EPILOG = """\
 example:
   texfusion-rt texture chair.glb -p "a red leather armchair" -o chair
+  texfusion-rt batch jobs.tsv -o out --workers 2
 
 texfusion-rt COMMAND --help shows a command's options. Bad input: one line on stderr, exit 2."""
 
@@ -38,6 +39,7 @@ texfusion-rt COMMAND --help shows a command's options. Bad input: one line on st
 COMMANDS = {
     "inspect": "inspect_cmd",
     "texture": "texture_cmd",
+    "batch": "batch_cmd",
     "preview": "preview_cmd",
     "model": "model_cmd",
     "doctor": "doctor_cmd",

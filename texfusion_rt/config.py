@@ -457,6 +457,11 @@ def load_config(path: str | Path | None = None, overrides: typing.Iterable[Overr
         except tomllib.TOMLDecodeError as exc:
             raise ConfigError(f"{p.name}: invalid TOML: {exc}") from None
         cfg = _merge(cfg, data)
+    return apply_settings(cfg, overrides)
+
+
+def apply_settings(cfg: TextureConfig, overrides: typing.Iterable[Override]) -> TextureConfig:
+    """``cfg`` with the overrides applied in order (as :func:`load_config` takes them)."""
     for item in overrides:
         cfg = apply_override(cfg, item) if isinstance(item, str) else apply_setting(cfg, *item)
     return cfg
