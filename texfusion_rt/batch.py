@@ -280,6 +280,7 @@ def read_jobs(path: str | os.PathLike, config: TextureConfig | None = None) -> l
     folder = path.resolve().parent
     base = config or TextureConfig()
     parsed: list[tuple[int, str | None, Job]] = []
+    first: dict[str, str] = {}  # explicit id -> where it is first used
     for n, row in rows:
         where = f"{name}:{n}"
 
@@ -333,6 +334,10 @@ def read_jobs(path: str | os.PathLike, config: TextureConfig | None = None) -> l
             problems.append(f"{where}: id {job_id!r} must be 1-100 letters, digits, '.', '_' or '-', starting "
                             f"with a letter or digit{', and not ' + job_id if job_id in RESERVED_IDS else ''}")
             job_id = None
+        elif job_id is not None and job_id in first:
+            problems.append(f"{where}: id {job_id!r} is already used at {first[job_id]}")
+        elif job_id is not None:
+            first[job_id] = where
         job = Job(id=job_id or "", mesh=mesh or Path(), prompt=prompt or "",
                   seed=seed if isinstance(seed, int) else 0, settings=tuple(settings), where=where)
         try:
@@ -340,20 +345,11 @@ def read_jobs(path: str | os.PathLike, config: TextureConfig | None = None) -> l
         except ConfigError as exc:
             problems.append(f"{where}: {exc}")
         parsed.append((n, job_id, job))
-    # ids: explicit ones unique; the others from mesh stem and prompt, around them
-    first: dict[str, str] = {}
-    for n, job_id, job in parsed:
-        if job_id is None:
-            continue
-        if job_id in first:
-            problems.append(f"{job.where}: id {job_id!r} is already used at {first[job_id]}")
-        else:
-            first[job_id] = job.where
     if problems:
         raise JobsError(problems)
     if not parsed:
         raise JobsError([f"{name}: no jobs (expected a header row and one row per job)"])
-    taken = set(first)
+    taken = set(first)  # ids from mesh stem and prompt go around the explicit ones
     jobs = []
     for n, job_id, job in parsed:
         if job_id is None:
