@@ -47,7 +47,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--config", help="TOML settings file for every job (sections as for texture)")
     p.add_argument("--set", action=Setting, metavar="KEY=VALUE",
                    help="override one setting for every job, e.g. --set rounds.steps=20 (repeatable)")
-    p.add_argument("-q", "--quiet", action="store_true", help="no progress and no summary table")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress and no summary table (a failed job still gets its line)")
     p.set_defaults(func=run)
 
 

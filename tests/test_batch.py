@@ -196,14 +196,6 @@ def test_rerunning_a_finished_batch_skips_every_done_job_and_rewrites_nothing(ba
     assert len(_log(baseline)) == n + 4
 
 
-def test_two_worker_processes_give_the_same_bytes_as_one(baseline, four_jobs, tmp_path):
-    out = tmp_path / "out"
-    records = run_batch(four_jobs, out, model=MODEL, workers=2, overrides=SMALL)
-    assert [r.status for r in records] == ["ok", "ok", "failed", "ok"]
-    assert {r.worker for r in records} <= {"process 1", "process 2"}
-    assert _outputs(out) == _outputs(baseline)
-
-
 def test_lockstep_groups_of_two_give_the_same_bytes_as_single_jobs(baseline, four_jobs, tmp_path):
     out = tmp_path / "out"
     records = run_batch(four_jobs, out, model=MODEL, batch=2, overrides=SMALL)
@@ -211,8 +203,9 @@ def test_lockstep_groups_of_two_give_the_same_bytes_as_single_jobs(baseline, fou
     assert _outputs(out) == _outputs(baseline)
 
 
-def test_a_worker_process_that_dies_is_replaced_and_its_job_retried(baseline, four_jobs, tmp_path, monkeypatch):
-    monkeypatch.setenv(CRASH_HOOK_ENV, "duck")
+def test_two_worker_processes_give_the_same_bytes_as_one_and_a_dead_one_is_replaced_and_its_job_retried(
+        baseline, four_jobs, tmp_path, monkeypatch):
+    monkeypatch.setenv(CRASH_HOOK_ENV, "duck")  # the worker running duck's first attempt exits mid-job
     out = tmp_path / "out"
     records = run_batch(four_jobs, out, model=MODEL, workers=2, overrides=SMALL)
     assert [(r.id, r.status, r.attempt) for r in records] == [
@@ -220,7 +213,9 @@ def test_a_worker_process_that_dies_is_replaced_and_its_job_retried(baseline, fo
     duck = [r for r in _log(out) if r["id"] == "duck"]
     assert [(r["status"], r["attempt"], r["retry"]) for r in duck] == [("failed", 1, True), ("ok", 2, False)]
     assert "worker process died (exit code 70)" in duck[0]["error"]
+    assert {r.worker for r in records} <= {"process 1", "process 2", "process 3"}
     assert _outputs(out) == _outputs(baseline)
+    _no_partial_set(out)
 
 
 def test_ray_actor_killed_mid_job_is_replaced_and_the_batch_matches_a_local_run(
@@ -365,3 +360,59 @@ def test_ctrl_c_half_way_through_worker_processes_exits_130_and_a_rerun_finishes
     assert r.returncode == 0, r.stderr
     assert sorted(p.name for p in out.iterdir()) == ["batch.jsonl", "box0", "box1", "box2"]
     _no_partial_set(out)
+
+
+# ----------------------------------------------------------------------------- progress
+
+
+class _Stream:
+    def __init__(self, tty: bool):
+        self.tty, self.text = tty, ""
+
+    def isatty(self) -> bool:
+        return self.tty
+
+    def write(self, s: str) -> None:
+        self.text += s
+
+    def flush(self) -> None:
+        pass
+
+
+def _events():
+    from texfusion_rt.batch import JobRecord
+
+    yield {"event": "start", "total": 3, "skipped": 1}
+    yield {"event": "job", "record": JobRecord(id="a", status="skipped", attempt=0), "done": 0, "failed": 0,
+           "skipped": 1, "total": 3, "running": 0}
+    yield {"event": "job", "record": JobRecord(id="b", status="ok", timings_s={"wall": 2.0}), "done": 1,
+           "failed": 0, "skipped": 1, "total": 3, "running": 1}
+    yield {"event": "job", "record": JobRecord(id="c", status="failed", error="c.ply: no faces",
+                                                timings_s={"wall": 1.0}), "done": 1, "failed": 1, "skipped": 1,
+           "total": 3, "running": 0}
+
+
+@pytest.mark.parametrize("tty", [True, False])
+def test_progress_is_a_bar_on_a_terminal_and_lines_otherwise_and_quiet_shows_only_failures(tty):
+    from texfusion_rt.cli.batch_cmd import BatchProgress, summary
+
+    stream = _Stream(tty)
+    progress = BatchProgress(False, stream)
+    for ev in _events():
+        progress(ev)
+    progress.close()
+    if tty:
+        assert "batch [" in stream.text and "ok 1  failed 1  skipped 1" in stream.text
+    else:
+        lines = stream.text.splitlines()
+        assert lines[0] == "texfusion-rt: 3 jobs, 1 already done"
+        assert lines[1].startswith("texfusion-rt: [2/3] b ok (2.0 s), ETA")
+        assert lines[2] == "texfusion-rt: [3/3] c failed: c.ply: no faces (1.0 s)"
+    assert "c: failed: c.ply: no faces" in stream.text or "c failed: c.ply" in stream.text
+    quiet = _Stream(tty)
+    progress = BatchProgress(True, quiet)
+    for ev in _events():
+        progress(ev)
+    assert quiet.text.strip().splitlines()[-1].endswith("texfusion-rt: c: failed: c.ply: no faces")
+    table = summary([ev["record"] for ev in _events() if "record" in ev], "out")
+    assert table.splitlines()[-1] == "3 jobs: 1 done, 1 failed, 1 skipped; outputs in out, log out/batch.jsonl"

@@ -555,8 +555,6 @@ def _worker_main(conn, folder: str, provider: str | None, threads: int | None, g
 class _Local:
     """Jobs run in the driver's process."""
 
-    name = "driver"
-
     def __init__(self, model: Model, grouped: bool):
         self.model, self.grouped = model, grouped
         self.slots = [0]
@@ -579,9 +577,51 @@ class _Local:
         pass
 
 
-class _Processes:
+class _Pool:
+    """Slots that each hold one worker (a process, an actor) with its own loaded model; workers
+    are numbered in the order they start, so a replaced one has a new number. Subclasses start,
+    await and stop one worker."""
+
+    kind = "worker"
+
+    def _open(self, n: int) -> None:
+        self.count = 0
+        self.serial: dict[int, int] = {}
+        self.slots = list(range(n))
+        for slot in self.slots:  # all start loading at once
+            self._launch(slot)
+        for slot in self.slots:
+            self._await_ready(slot)
+
+    def _launch(self, slot: int) -> None:
+        self._start(slot)
+        self.count += 1
+        self.serial[slot] = self.count
+
+    def replace(self, slot: int) -> None:
+        """A fresh worker in ``slot`` (whose worker died)."""
+        self._stop(slot)
+        self._launch(slot)
+        self._await_ready(slot)
+
+    def label(self, slot: int) -> str:
+        return f"{self.kind} {self.serial[slot]}"
+
+    def _start(self, slot: int) -> None:
+        raise NotImplementedError
+
+    def _await_ready(self, slot: int) -> None:
+        raise NotImplementedError
+
+    def _stop(self, slot: int) -> None:
+        raise NotImplementedError
+
+
+class _Processes(_Pool):
     """N worker processes (``spawn``), each with its own pipe; a dead one is detected by its
     sentinel (or the pipe closing) and replaced on demand."""
+
+    kind = "process"
 
     def __init__(self, n: int, folder: str, provider: str | None, threads: int | None, grouped: bool):
         self.ctx = multiprocessing.get_context("spawn")
@@ -589,13 +629,7 @@ class _Processes:
         self.procs: dict[int, Any] = {}
         self.conns: dict[int, Any] = {}
         self.busy: set[int] = set()
-        self.count = 0
-        self.serial: dict[int, int] = {}
-        self.slots = list(range(n))
-        for slot in self.slots:
-            self._start(slot)
-        for slot in self.slots:
-            self._await_ready(slot)
+        self._open(n)
 
     def _start(self, slot: int) -> None:
         parent, child = self.ctx.Pipe()
@@ -609,8 +643,6 @@ class _Processes:
         finally:
             signal.pthread_sigmask(signal.SIG_SETMASK, old)
         child.close()
-        self.count += 1
-        self.serial[slot] = self.count
         self.procs[slot], self.conns[slot] = proc, parent
 
     def _await_ready(self, slot: int) -> None:
@@ -650,14 +682,6 @@ class _Processes:
             out.append((slot, msg))
         return out
 
-    def replace(self, slot: int) -> None:
-        self._stop(slot)
-        self._start(slot)
-        self._await_ready(slot)
-
-    def label(self, slot: int) -> str:
-        return f"process {self.serial[slot]}"
-
     def _stop(self, slot: int) -> None:
         proc, conn = self.procs.pop(slot, None), self.conns.pop(slot, None)
         if conn is not None:
@@ -681,8 +705,10 @@ def ray_module():
     return ray
 
 
-class _RayActors:
+class _RayActors(_Pool):
     """Ray actors, each a :class:`_Runner`; the mesh bytes go to them, assets come back."""
+
+    kind = "ray actor"
 
     def __init__(self, address, n_cpu_actors: int, folder: str, provider: str | None,
                  threads: int | None, grouped: bool):
@@ -709,18 +735,10 @@ class _RayActors:
         self.args = (folder, provider, threads, grouped)
         self.actors: dict[int, Any] = {}
         self.pending: dict[Any, int] = {}
-        self.count = 0
-        self.serial: dict[int, int] = {}
-        self.slots = list(range(n))
-        for slot in self.slots:
-            self._start(slot)
-        for slot in self.slots:
-            self._await_ready(slot)
+        self._open(n)
 
     def _start(self, slot: int) -> None:
         self.actors[slot] = self.actor_class.remote(*self.args)
-        self.count += 1
-        self.serial[slot] = self.count
 
     def _await_ready(self, slot: int) -> None:
         try:
@@ -742,20 +760,15 @@ class _RayActors:
                 out.append((slot, ("died", f"Ray actor died ({_error_line(exc)[:160]})")))
         return out
 
-    def replace(self, slot: int) -> None:
-        with contextlib.suppress(Exception):
-            self.ray.kill(self.actors[slot])
-        self._start(slot)
-        self._await_ready(slot)
-
-    def label(self, slot: int) -> str:
-        return f"ray actor {self.serial[slot]}"
+    def _stop(self, slot: int) -> None:
+        actor = self.actors.pop(slot, None)
+        if actor is not None:
+            with contextlib.suppress(Exception):  # dead already, most often
+                self.ray.kill(actor)
 
     def close(self) -> None:
-        for actor in self.actors.values():
-            with contextlib.suppress(Exception):
-                self.ray.kill(actor)
-        self.actors.clear()
+        for slot in list(self.actors):
+            self._stop(slot)
         if self.started:
             self.ray.shutdown()
 
@@ -863,11 +876,14 @@ def run_batch(
         try:
             refuse_inputs(output_files(stem, cfg), [*input_files(job.mesh), *model_files,
                                                     *([str(jobs_file)] if jobs_file else [])])
+            key = _resume_key(job, effective, manifest.sha256)
         except OutputError as exc:
             problems.append(f"{job.where or job.id}: {exc}")
             continue
-        plans.append(_Plan(job=job, config=cfg, key=_resume_key(job, effective, manifest.sha256), stem=stem,
-                           group=lockstep.group_key(effective)))
+        except OSError as exc:
+            problems.append(f"{job.where or job.id}: cannot read mesh {job.mesh}: {exc.strerror or exc}")
+            continue
+        plans.append(_Plan(job=job, config=cfg, key=key, stem=stem, group=lockstep.group_key(effective)))
     if problems:
         raise JobsError(problems)
     if jobs_file is not None and (out / LOG_NAME).exists() and jobs_file.exists() \
@@ -953,12 +969,23 @@ def _drive(todo: deque, out: Path, folder: Path, model, base: TextureConfig, wor
                         if plan.group == first.group:
                             group.append(plan)
                             todo.remove(plan)
-                slot = free.pop(0)
                 now = time.perf_counter()
-                for plan in group:
+                payloads = []
+                for plan in list(group):
                     plan.t_handed = now
+                    try:
+                        payloads.append(_payload(plan, remote))
+                    except OSError as exc:  # the mesh went away since the batch started
+                        group.remove(plan)
+                        rec = JobRecord(id=plan.job.id, status="failed", attempt=plan.attempt,
+                                        error=f"cannot read {plan.job.mesh}: {exc.strerror or exc}",
+                                        mesh=str(plan.job.mesh), prompt=plan.job.prompt, seed=plan.job.seed)
+                        _record(rec, journal, run, final, counts, total, running, progress, final_=True)
+                if not group:
+                    continue
+                slot = free.pop(0)
                 running[slot] = group
-                backend.submit(slot, [_payload(p, remote) for p in group])
+                backend.submit(slot, payloads)
             for slot, msg in backend.wait():
                 group = running.pop(slot)
                 label = backend.label(slot)
