@@ -280,10 +280,9 @@ def start_job(mesh, prompt: str, model, config: TextureConfig | None = None, see
     with timer.stage("load model"):
         mdl = model if isinstance(model, Model) else load_model(
             model, provider=cfg.runtime.provider, threads=cfg.runtime.threads)
-        # rounds.resolution None: the latent side the model was trained at (its sample_size)
-        cfg = dataclasses.replace(cfg, rounds=cfg.rounds.with_default_resolution(mdl.sample_size))
-        # guidance.mode None: the model's own mode (manifest sampling.guidance), else the preset's
-        mode = cfg.guidance.mode or mdl.guidance or guidance_for(cfg.rounds.preset)["guidance"]
+        # rounds.resolution and guidance.mode None: the model's (or the preset's) values
+        cfg = effective_config(cfg, mdl)
+        mode = cfg.guidance.mode
         # SIMS's views carry depth at the resolution the model reads it (image resolution for a
         # ControlNet), cast by the worker thread that computes buffers ahead
         sims_caster = caster.with_depth_scale(mdl.depth_scale)
@@ -352,7 +351,8 @@ def texture_steps(job: Job) -> Requests[TexturedAsset]:
         "seed": job.seed,
         "model": {"folder": str(mdl.folder), "manifest_sha256": mdl.manifest_sha256,
                   "backbone": mdl.manifest.backbone, "provider": mdl.active_provider},
-        "config": _effective(cfg, job.guidance, mdl.active_provider).to_dict(),
+        "config": dataclasses.replace(cfg, runtime=dataclasses.replace(
+            cfg.runtime, provider=mdl.active_provider)).to_dict(),
         "layout": dataclasses.asdict(layout),
         "unet_calls": calls.n,
         # share of the texels round 2's last views see that start round 2 from 0 (no round-1 x0)
@@ -389,12 +389,16 @@ class _RequestCount:
                 return done.value
 
 
-def _effective(cfg: TextureConfig, guidance_mode: str, provider: str) -> TextureConfig:
-    """``cfg`` with the values a None stood for: the preset's guidance mode and the execution
-    provider the model's sessions run on."""
-    return dataclasses.replace(
-        cfg, guidance=dataclasses.replace(cfg.guidance, mode=guidance_mode),
-        runtime=dataclasses.replace(cfg.runtime, provider=provider))
+def effective_config(cfg: TextureConfig, model) -> TextureConfig:
+    """``cfg`` with the values a None stands for under ``model`` (a loaded
+    :class:`~texfusion_rt.models.Model` or its :class:`~texfusion_rt.models.manifest.Manifest`:
+    anything with ``sample_size`` and ``guidance``): ``rounds.resolution`` the latent side the
+    model was trained at, ``guidance.mode`` the model's own mode (manifest
+    ``sampling.guidance``), else the preset's. The run report records this config, with
+    ``runtime.provider`` the execution provider the model's sessions ran on."""
+    cfg = dataclasses.replace(cfg, rounds=cfg.rounds.with_default_resolution(model.sample_size))
+    mode = cfg.guidance.mode or model.guidance or guidance_for(cfg.rounds.preset)["guidance"]
+    return dataclasses.replace(cfg, guidance=dataclasses.replace(cfg.guidance, mode=mode))
 
 
 def _versions() -> dict:
