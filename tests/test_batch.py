@@ -241,8 +241,10 @@ def test_ray_actor_killed_mid_job_is_replaced_and_the_batch_matches_a_local_run(
     assert all(r.worker.startswith("ray actor") for r in records)
     assert _outputs(out) == _outputs(baseline)
     _no_partial_set(out)
+    # the actor read a copy; the report names the driver's file, as the local run's report does
     report = json.loads((out / "fuze" / "fuze.json").read_text())
-    assert report["mesh"]["source"] == str(shared_mesh_path("fuze.obj").resolve())
+    local = json.loads((baseline / "fuze" / "fuze.json").read_text())
+    assert report["mesh"]["source"] == local["mesh"]["source"] == os.path.abspath(shared_mesh_path("fuze.obj"))
 
 
 # ----------------------------------------------------------------------------- resume keys
