@@ -10,10 +10,10 @@ timestep and of the same shapes are concatenated along V into one denoiser call 
 :func:`group_key` hand out requests that line up one to one (same t, same V, same shapes), so a
 group of K costs as many UNet calls as one run.
 
-What batching changes in the numbers: onnxruntime's kernels may round a batch of K differently
-from K batches of one, so a run in a group can differ from the same run alone in the last bits
-(``tests/test_lockstep.py`` measures it); the random draws do not change (each run has its own
-generator, drawn in the same order).
+What batching changes in the numbers: nothing measured. onnxruntime's kernels could round a
+batch of K differently from K batches of one, but on CPU (onnxruntime 1.32) every run of a group
+gives the bytes it gives alone, which ``tests/test_lockstep.py`` asserts; the random draws do not
+change (each run has its own generator, drawn in the same order).
 """
 
 from __future__ import annotations
