@@ -75,7 +75,7 @@ from .config import TextureConfig, apply_settings, load_config
 from .errors import ConfigError, OutputError, TexFusionError
 from .mesh import SUPPORTED_EXTENSIONS, input_files
 from .models import Model, default_model, load_model, read_manifest
-from .outputs import output_lock, refuse_inputs, sha256_file
+from .outputs import jsonable, output_lock, refuse_inputs, sha256_file
 from .pipeline import TexturedAsset, effective_config, output_files, texture_mesh
 
 log = logging.getLogger(__name__)
@@ -366,11 +366,6 @@ def read_jobs(path: str | os.PathLike, config: TextureConfig | None = None) -> l
 # ----------------------------------------------------------------------------------- resume
 
 
-def _jsonable(obj: Any) -> Any:
-    """``obj`` as it reads back from JSON (tuples become lists)."""
-    return json.loads(json.dumps(obj))
-
-
 def mesh_digests(mesh: Path) -> tuple[str, dict[str, str]]:
     """(sha256 of the mesh file, {name relative to its folder: sha256} of every file it names)."""
     files = input_files(mesh)
@@ -394,7 +389,7 @@ class _Plan:
 
 def _resume_key(job: Job, effective: TextureConfig, manifest_sha: str) -> dict:
     sha, others = mesh_digests(job.mesh)
-    cfg = _jsonable(effective.to_dict())
+    cfg = jsonable(effective.to_dict())  # as the saved report reads back
     cfg.pop("runtime", None)
     return {"mesh_sha256": sha, "mesh_files_sha256": others, "prompt": job.prompt, "seed": job.seed,
             "config": cfg, "manifest_sha256": manifest_sha}

@@ -412,15 +412,16 @@ def write_bytes(path: str | os.PathLike, data: bytes) -> Path:
 # JSON
 
 
-def _jsonable(obj: Any) -> Any:
-    """Plain JSON values: numpy scalars and arrays, paths, tuples, dataclass-like dicts; non-finite
-    floats become None (strict JSON has no NaN)."""
+def jsonable(obj: Any) -> Any:
+    """``obj`` as :func:`write_json` writes it and JSON reads it back: plain values for numpy
+    scalars and arrays, paths, tuples (lists) and dicts (string keys); non-finite floats become
+    None (strict JSON has no NaN)."""
     if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
+        return {str(k): jsonable(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
+        return [jsonable(v) for v in obj]
     if isinstance(obj, np.ndarray):
-        return _jsonable(obj.tolist())
+        return jsonable(obj.tolist())
     if isinstance(obj, (bool, np.bool_)):
         return bool(obj)
     if isinstance(obj, (int, np.integer)):
@@ -437,7 +438,7 @@ def _jsonable(obj: Any) -> Any:
 
 def write_json(path: str | os.PathLike, obj: Any, *, indent: int = 2) -> Path:
     """Write ``obj`` as UTF-8 JSON atomically (numpy values converted, NaN/inf -> null)."""
-    text = json.dumps(_jsonable(obj), indent=indent, ensure_ascii=False, allow_nan=False) + "\n"
+    text = json.dumps(jsonable(obj), indent=indent, ensure_ascii=False, allow_nan=False) + "\n"
     return write_bytes(path, text.encode("utf-8"))
 
 
