@@ -10,7 +10,7 @@ import threading
 import numpy as np
 import pytest
 
-from conftest import FAST, MODEL, REPO, shared_mesh_path
+from conftest import FAST, MODEL, REPO
 from texfusion_rt.config import load_config
 from texfusion_rt.errors import Cancelled, MeshError
 from texfusion_rt.lockstep import GroupJob, group_key, texture_mesh_group
@@ -36,10 +36,16 @@ def _cfg(extra=()):
     return load_config(None, [*FAST, "bake.texture_size=64", *extra])
 
 
-def _jobs(cfg):
-    return [GroupJob(shared_mesh_path("bunny.ply"), "a red bunny", cfg, seed=1),
-            GroupJob(shared_mesh_path("suzanne.ply"), "a blue monkey", cfg, seed=2),
-            GroupJob(VASE, "a green vase", cfg, seed=3)]
+@pytest.fixture(scope="module")
+def meshes(prepared):
+    """bunny and suzanne prepared once (bunny's atlas takes seconds), and the example vase's path."""
+    return prepared("bunny.ply"), prepared("suzanne.ply"), VASE
+
+
+def _jobs(cfg, meshes):
+    bunny, suzanne, vase = meshes
+    return [GroupJob(bunny, "a red bunny", cfg, seed=1), GroupJob(suzanne, "a blue monkey", cfg, seed=2),
+            GroupJob(vase, "a green vase", cfg, seed=3)]
 
 
 def _sampler_threads() -> list[threading.Thread]:
@@ -47,7 +53,7 @@ def _sampler_threads() -> list[threading.Thread]:
 
 
 @pytest.mark.parametrize("settings", [[], ["rounds.sync_steps=1"], ["rounds.sampler=independent"]])
-def test_group_gives_each_job_its_texture_mesh_bytes(model, settings):
+def test_group_gives_each_job_its_texture_mesh_bytes(model, meshes, settings):
     """Three meshes, prompts and seeds in one group against each through texture_mesh, the group
     on a freshly loaded model (its own text-embedding cache, so prompts are encoded in a batch).
     Measured with the tiny model on the CPU provider (onnxruntime 1.x): byte-identical textures
@@ -56,7 +62,7 @@ def test_group_gives_each_job_its_texture_mesh_bytes(model, settings):
     call of the group carried one request of each job. SIMS camera-steps (V = 1 per job), a
     synchronized head and the independent sampler (V = 9 per job)."""
     cfg = _cfg(settings)
-    jobs = _jobs(cfg)
+    jobs = _jobs(cfg, meshes)
     alone = [texture_mesh(j.mesh, j.prompt, model, config=j.config, seed=j.seed) for j in jobs]
     together = texture_mesh_group(jobs, load_model(MODEL))
     for a, g in zip(alone, together):
@@ -130,7 +136,7 @@ def test_different_group_keys_are_refused(model):
         texture_mesh_group([GroupJob(VASE, "a vase", a), GroupJob(VASE, "a vase", b)], model)
 
 
-def test_cancel_stops_the_group_after_the_current_camera_step(model):
+def test_cancel_stops_the_group_after_the_current_camera_step(model, meshes):
     cancel = threading.Event()
     seen = []
 
@@ -141,7 +147,7 @@ def test_cancel_stops_the_group_after_the_current_camera_step(model):
                 cancel.set()
 
     with pytest.raises(Cancelled):
-        texture_mesh_group(_jobs(_cfg()), model, progress=progress, cancel=cancel)
+        texture_mesh_group(_jobs(_cfg(), meshes), model, progress=progress, cancel=cancel)
     assert seen[:3] == [0, 1, 2] and len(seen) <= 6
     assert _sampler_threads() == []
 
