@@ -58,6 +58,7 @@ def test_parse_value():
         ("rounds.t_min=1000", "rounds.t_min, t_max = 1000, 1000"),
         ("rounds.tau1=2", "rounds.tau1, tau2 in [0, 1]"),
         ("rounds.resolution=12", "rounds.resolution = 12; expected a multiple of 8"),
+        ("rounds.lead_steps=-1", "rounds.lead_steps = -1; expected 0 or more"),
         ("output.formats=[]", "output.formats is empty"),
         ("runtime.threads=0", "runtime.threads = 0"),
     ],

@@ -185,6 +185,20 @@ def test_independent_sampler_end_to_end_with_the_consistency_measures(model, pre
     assert split.n_upper > 0 and split.n_lower > 0
 
 
+def test_lead_view_head_asks_one_view_per_lead_step(model, prepared):
+    """rounds.lead_steps = 1 at 2 round-1 steps: the first step denoises the lead (front) view
+    alone, the second all 18 jittered views, round 2 its 9; the views joining at step 2 start
+    from the lead view's carried background (tests/test_sims.py checks the values)."""
+    from texfusion_rt.pipeline import texture_mesh
+
+    mesh = prepared("suzanne.ply")
+    asset = texture_mesh(mesh, "a red toy", model, config=_fast_config(["rounds.lead_steps=1",
+                                                                        "rounds.background=carry"]), seed=5)
+    assert asset.report["unet_calls"] == 1 + 18 + 9
+    plain = texture_mesh(mesh, "a red toy", model, config=_fast_config(["rounds.background=carry"]), seed=5)
+    assert plain.report["unet_calls"] == 18 + 18 + 9
+
+
 def _cli(*args, cwd=None):
     return subprocess.run([sys.executable, "-m", "texfusion_rt.cli.main", *args], capture_output=True, text=True,
                           cwd=cwd, timeout=600)

@@ -199,6 +199,37 @@ def test_events_prompts_and_jittered_plans():
     assert st.total_s >= st.denoise_s + st.wait_s and st.critical_s >= sum(st.camera_step_s) * 0.999
 
 
+def test_a_view_that_joins_later_starts_from_the_lead_views_carried_background():
+    """background="carry": a view slot that first appears at step 1 renders the background view 0
+    carried into step 1 (the lead-view head, ``rounds.lead_steps``); where both views miss the
+    mesh they show the same values, which a view present from step 0 (its own fresh background)
+    does not."""
+    cams, bufs = _views(n=2, coverage=0.4)
+    sched = ddim_schedule(AB, steps=2)
+
+    class Record(NullDenoiser):
+        def __init__(self, abar):
+            super().__init__(abar)
+            self.xs = []
+
+        def __call__(self, x, t, depth, prompts):
+            self.xs.append(x[0].reshape(C, -1).copy())
+            return super().__call__(x, t, depth, prompts)
+
+    both_bg = (~bufs[cams[0]].hit.reshape(-1)) & (~bufs[cams[1]].hit.reshape(-1))
+    assert both_bg.sum() > 20
+
+    def step1_views(plan):
+        den = Record(AB)
+        sims(den, _z_T(), plan, bufs.__getitem__, sched, np.random.default_rng(3), background="carry")
+        return den.xs[-2], den.xs[-1]  # view 0 and view 1 of step 1
+
+    lead, joined = step1_views([cams[:1], cams])
+    np.testing.assert_array_equal(joined[:, both_bg], lead[:, both_bg])
+    own0, own1 = step1_views([cams, cams])
+    assert not np.allclose(own1[:, both_bg], own0[:, both_bg])
+
+
 def test_contract_errors():
     """Inconsistent arguments from the calling code are bugs (ValueError with a traceback); a
     project error raised by the buffer source passes through unchanged."""

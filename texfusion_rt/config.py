@@ -110,6 +110,10 @@ class RoundsConfig:
     sync_steps : the first steps of round 1 as synchronized-x0 texture DDIM
         (:func:`~texfusion_rt.sims.synchronized_steps_requests`) over the 9 fixed cameras
         (``sync_fixed``) or the step's jittered ones, before the sequential SIMS steps.
+    lead_steps : the first steps of round 1's SIMS run with the step's first camera alone (the
+        front view, jittered as the others), the lead view; a view that joins later starts its
+        carried background from the lead view's (``background = "carry"``). Beyond the paper, off by
+        default; why and what it measured: the :mod:`~texfusion_rt.rounds` module doc.
     view_prompts : append ", <front|side|rear|top> view" to the prompt per view.
     """
 
@@ -132,6 +136,7 @@ class RoundsConfig:
     advance_unvisited: bool = False
     sync_steps: int = 0
     sync_fixed: bool = True
+    lead_steps: int = 0
     view_prompts: bool = True
     background: Literal["carry", "unit", "sigma", "white"] = "carry"
 
@@ -142,6 +147,8 @@ class RoundsConfig:
             raise ConfigError(f"rounds.t_min, t_max = {self.t_min}, {self.t_max}; expected 0 <= t_min < t_max <= 1000")
         if not (self.eta >= 0 and 0 <= self.tau1 <= 1 and 0 <= self.tau2 <= 1):
             raise ConfigError("rounds.eta must be >= 0 and rounds.tau1, tau2 in [0, 1]")
+        if self.lead_steps < 0:
+            raise ConfigError(f"rounds.lead_steps = {self.lead_steps}; expected 0 or more")
         if self.resolution is not None and (self.resolution < 8 or self.resolution % 8):
             raise ConfigError(f"rounds.resolution = {self.resolution}; expected a multiple of 8, at least 8 "
                               "(or none: the model's sample_size)")

@@ -24,6 +24,21 @@ Randomness, in order from the one generator: round-1 camera jitter for all steps
 float32, round 1's SIMS draws (see :func:`~texfusion_rt.sims.sims`), the round-2 encoding noise
 (H2, W2, C) float32, round 2's SIMS draws.
 
+``rounds.lead_steps = K`` (beyond the paper, default 0) runs round 1's first K steps with the
+step's first camera alone, the lead view (the front camera, jittered as the rest), and every view
+that joins after it starts its carried background from the lead view's: one view makes the
+colour decision of the high-noise steps, and the others inherit it through the texels and the
+background. The reason to try it: on the toy model the colour of a colour-free prompt is read from
+the background (pinned to a white picture's own noised trajectory, even one view comes out pink on
+every seed), so views with their own carried backgrounds decide on their own colours, and
+backgrounds shared by all views collapse every seed onto one colour. Measured with the toy model
+("an object", 20 steps, 4 seeds, with tau1 = tau2 = 1 and ``round2_from = "views"``; bench/bench_toy.py
+``--ablation``): bunny yellow, yellow, green, red (one colour per texture, fraction 0.96, Delta E
+between views 12.4 against 27.2 for the independent sampler at tau1 = 1), suzanne yellow on all 4
+(10.5 against 30.3 for the independent sampler at the same settings). Not the default: it
+neither keeps the seeds' diversity on every mesh nor brings the views' disagreement down to 0.3
+of the independent sampler's.
+
 ``rounds.sampler = "independent"`` replaces both rounds by :func:`independent_rounds`: every view
 denoised on its own with the same schedules, the baseline the paper argues against, kept to
 measure what SIMS buys (:mod:`texfusion_rt.consistency`).
@@ -194,6 +209,8 @@ def texfusion_rounds_requests(
         sync = (x0_sync, any_sync)
         s1 = Schedule(timesteps=s1.timesteps[: s1.steps - k + 1], abar=s1.abar[: s1.steps - k + 1])
         plan1 = plan1[k:]
+    lead = min(int(cfg.lead_steps), len(plan1) - 1)
+    plan1 = [cams[:1] for cams in plan1[:lead]] + list(plan1[lead:])
     r1 = yield from sims_requests(
         z_T, plan1, buffers1, s1, rng, prompt,
         eta=cfg.eta, tau=cfg.tau1, renoise=cfg.renoise, callback=callback, round_label=1, prefetch=prefetch,

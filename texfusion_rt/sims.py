@@ -393,10 +393,16 @@ class _Backgrounds:
             c = np.asarray(latent, np.float32).reshape(channels, 1)
             self.mean = [np.float32(np.sqrt(float(schedule.abar[i]))) * c for i in levels]
         self._carry: dict[int, np.ndarray] = {}  # view slot n -> its x_{i-1} (C, h*w) for the next step
+        self._step = -1
+        self._lead: np.ndarray | None = None  # slot 0's background at the level of the current step
 
     def values(self, step: int, n: int, plan: ViewPlan, draws: ViewNoise) -> np.ndarray | None:
-        """(C, b) float32 background of view n at ``step``, or None when b = 0."""
-        carried = self._carry.get(n) if self.mode == "carry" else None
+        """(C, b) float32 background of view n at ``step``, or None when b = 0. Under "carry", a
+        view slot without a background of its own yet (one that joins after the first step) starts
+        from the background view 0 carried into this step."""
+        if step != self._step:
+            self._step, self._lead = step, self._carry.get(0)
+        carried = self._carry.get(n, self._lead) if self.mode == "carry" else None
         if carried is not None and carried.shape[1] == plan.buf.height * plan.buf.width:
             return carried[:, plan.background]
         if draws.background is None:
