@@ -52,12 +52,10 @@ ABLATION = {
     "synchronized x0, first 20 steps": ["rounds.sync_steps=20"],
     "the paper's joint guidance": ["guidance.mode=joint"],
     "the paper's N(0, 1) background": ["rounds.background=unit"],
-    "background carried per view": ["rounds.background=carry"],
     "eta 0 (deterministic DDIM)": ["rounds.eta=0"],
     "tau1 1, tau2 1, round 2 from the views": ["rounds.tau1=1", "rounds.tau2=1", "rounds.round2_from=views"],
-    "lead view for 10 steps, carried backgrounds, tau 1, round 2 from the views": [
-        "rounds.background=carry", "rounds.lead_steps=10", "rounds.tau1=1", "rounds.tau2=1",
-        "rounds.round2_from=views"],
+    "lead view for 10 steps, tau 1, round 2 from the views": [
+        "rounds.lead_steps=10", "rounds.tau1=1", "rounds.tau2=1", "rounds.round2_from=views"],
 }
 GRID_PROMPTS = ("a red object", "a green object", "a blue object", "a red and blue object", "an object")
 

@@ -192,10 +192,9 @@ def test_lead_view_head_asks_one_view_per_lead_step(model, prepared):
     from texfusion_rt.pipeline import texture_mesh
 
     mesh = prepared("suzanne.ply")
-    asset = texture_mesh(mesh, "a red toy", model, config=_fast_config(["rounds.lead_steps=1",
-                                                                        "rounds.background=carry"]), seed=5)
+    asset = texture_mesh(mesh, "a red toy", model, config=_fast_config(["rounds.lead_steps=1"]), seed=5)
     assert asset.report["unet_calls"] == 1 + 18 + 9
-    plain = texture_mesh(mesh, "a red toy", model, config=_fast_config(["rounds.background=carry"]), seed=5)
+    plain = texture_mesh(mesh, "a red toy", model, config=_fast_config(), seed=5)
     assert plain.report["unet_calls"] == 18 + 18 + 9
 
 
