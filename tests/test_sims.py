@@ -199,6 +199,18 @@ def test_events_prompts_and_jittered_plans():
     assert st.total_s >= st.denoise_s + st.wait_s and st.critical_s >= sum(st.camera_step_s) * 0.999
 
 
+class Record(NullDenoiser):
+    """A null denoiser that keeps each view's input latent image, (C, h*w), in call order."""
+
+    def __init__(self, abar):
+        super().__init__(abar)
+        self.xs = []
+
+    def __call__(self, x, t, depth, prompts):
+        self.xs.append(x[0].reshape(C, -1).copy())
+        return super().__call__(x, t, depth, prompts)
+
+
 def test_a_view_that_joins_later_starts_from_the_lead_views_carried_background():
     """background="carry": a view slot that first appears at step 1 renders the background view 0
     carried into step 1 (the lead-view head, ``rounds.lead_steps``); where both views miss the
@@ -206,16 +218,6 @@ def test_a_view_that_joins_later_starts_from_the_lead_views_carried_background()
     does not."""
     cams, bufs = _views(n=2, coverage=0.4)
     sched = ddim_schedule(AB, steps=2)
-
-    class Record(NullDenoiser):
-        def __init__(self, abar):
-            super().__init__(abar)
-            self.xs = []
-
-        def __call__(self, x, t, depth, prompts):
-            self.xs.append(x[0].reshape(C, -1).copy())
-            return super().__call__(x, t, depth, prompts)
-
     both_bg = (~bufs[cams[0]].hit.reshape(-1)) & (~bufs[cams[1]].hit.reshape(-1))
     assert both_bg.sum() > 20
 
@@ -228,6 +230,33 @@ def test_a_view_that_joins_later_starts_from_the_lead_views_carried_background()
     np.testing.assert_array_equal(joined[:, both_bg], lead[:, both_bg])
     own0, own1 = step1_views([cams, cams])
     assert not np.allclose(own1[:, both_bg], own0[:, both_bg])
+
+
+def test_lead_background_every_view_renders_the_lead_views_carried_image():
+    """background="lead": from step 1 on, every view shows at its background pixels the image view
+    0 carried into the step, so where two views both miss the mesh they show the same values at
+    every step after the first; under "carry" each view shows its own carried image there."""
+    cams, bufs = _views(n=3, coverage=0.4)
+    steps = 3
+    sched = ddim_schedule(AB, steps=steps)
+    bg = [~bufs[c].hit.reshape(-1) for c in cams]
+
+    def inputs(mode):
+        den = Record(AB)
+        sims(den, _z_T(), [cams] * steps, bufs.__getitem__, sched, np.random.default_rng(3), background=mode)
+        assert len(den.xs) == steps * len(cams)
+        return [den.xs[s * len(cams):(s + 1) * len(cams)] for s in range(steps)]
+
+    lead, carry = inputs("lead"), inputs("carry")
+    for n in (1, 2):
+        shared = bg[0] & bg[n]
+        assert shared.sum() > 20
+        assert not np.allclose(lead[0][n][:, shared], lead[0][0][:, shared])  # first step: own draws
+        for s in range(1, steps):
+            np.testing.assert_array_equal(lead[s][n][:, shared], lead[s][0][:, shared])
+            assert not np.allclose(carry[s][n][:, shared], carry[s][0][:, shared])
+        # The lead's image moves from step to step (its own DDIM steps), the others follow it.
+        assert not np.allclose(lead[2][n][:, shared], lead[1][n][:, shared])
 
 
 def test_contract_errors():

@@ -38,7 +38,7 @@ from .projection import ViewPlan, hit_pixels, plan_view, render, texel_mean
 from .schedule import (DDIMCoefficients, Schedule, ddim_coefficients, ddim_step, renoise_coefficients,
                        x0_prediction)
 
-Background = Literal["carry", "unit", "sigma", "latent"]
+Background = Literal["carry", "lead", "unit", "sigma", "latent"]
 BufferSource = Callable[[Camera], ViewBuffers]
 _Job = TypeVar("_Job")
 _Result = TypeVar("_Result")
@@ -373,20 +373,23 @@ class SimsResult:
 class _Backgrounds:
     """What the pixels that miss the mesh show the denoiser (``background`` of :func:`sims`).
 
-    "unit": N(0, 1); "sigma": N(0, 1 - alpha_i); "latent" (and the first step of "carry" when
-    ``latent`` is given): N(sqrt(alpha_i) c, 1 - alpha_i), c = ``latent`` (C,); "carry": the
-    view's own background after a DDIM step (:meth:`carry_step`), rendered by view n of the next
-    step. Scales and means are float32, one per step (noisiest first)."""
+    "unit": N(0, 1); "sigma": N(0, 1 - alpha_i); "latent" (and the first step of "carry" and
+    "lead" when ``latent`` is given): N(sqrt(alpha_i) c, 1 - alpha_i), c = ``latent`` (C,);
+    "carry": the view's own background after a DDIM step (:meth:`carry_step`), rendered by view n
+    of the next step; "lead": only view 0 (the lead view) carries its image, and every view of the
+    next step renders the lead's carried image at its own background pixels. Scales and means are
+    float32, one per step (noisiest first)."""
 
     def __init__(self, mode: Background, schedule: Schedule, channels: int, latent: np.ndarray | None):
-        if mode not in ("carry", "unit", "sigma", "latent"):
-            raise ValueError(f"sims: background must be 'carry', 'unit', 'sigma' or 'latent', got {mode!r}")
+        if mode not in ("carry", "lead", "unit", "sigma", "latent"):
+            raise ValueError(f"sims: background must be 'carry', 'lead', 'unit', 'sigma' or 'latent', got {mode!r}")
         if mode == "latent" and latent is None:
             raise ValueError("sims: background='latent' needs background_latent")
         levels = range(schedule.steps, 0, -1)
-        with_mean = latent is not None and mode in ("latent", "carry")
+        with_mean = latent is not None and mode in ("latent", "carry", "lead")
         self.mode = mode
-        self.scale = None if mode == "unit" or (mode == "carry" and not with_mean) else [
+        self.carries = mode in ("carry", "lead")
+        self.scale = None if mode == "unit" or (self.carries and not with_mean) else [
             np.float32(np.sqrt(1.0 - float(schedule.abar[i]))) for i in levels]
         self.mean = None
         if with_mean:
@@ -399,10 +402,14 @@ class _Backgrounds:
     def values(self, step: int, n: int, plan: ViewPlan, draws: ViewNoise) -> np.ndarray | None:
         """(C, b) float32 background of view n at ``step``, or None when b = 0. Under "carry", a
         view slot without a background of its own yet (one that joins after the first step) starts
-        from the background view 0 carried into this step."""
+        from the background view 0 carried into this step; under "lead" every view renders that
+        one (the lead's image at the level of the step, taken before the lead steps it)."""
         if step != self._step:
             self._step, self._lead = step, self._carry.get(0)
-        carried = self._carry.get(n, self._lead) if self.mode == "carry" else None
+        if self.mode == "carry":
+            carried = self._carry.get(n, self._lead)
+        else:
+            carried = self._lead if self.mode == "lead" else None
         if carried is not None and carried.shape[1] == plan.buf.height * plan.buf.width:
             return carried[:, plan.background]
         if draws.background is None:
@@ -412,9 +419,13 @@ class _Backgrounds:
             bg = bg + self.mean[step]
         return bg
 
+    def carries_view(self, n: int) -> bool:
+        """Whether view slot n's image is stepped and kept (:meth:`carry_step`)."""
+        return self.mode == "carry" or (self.mode == "lead" and n == 0)
+
     def carry_step(self, n: int, plan: ViewPlan, draws: ViewNoise, coef: DDIMCoefficients,
                    x0: np.ndarray, eps: np.ndarray) -> None:
-        """"carry": view n's whole image takes its own DDIM step from its x0 prediction, (C, h*w);
+        """"carry", "lead": view n's whole image takes its own DDIM step from its x0 prediction, (C, h*w);
         the view's background draw, unused for rendering after the first step, is the
         background's DDIM noise (hit pixels take none)."""
         x_next = coef.prev_x0 * x0 + coef.prev_eps * eps
@@ -513,6 +524,8 @@ def sims_requests(
         VAE latent of a white picture, :meth:`~texfusion_rt.models.Model.background_latent`).
         "carry": each view's background takes its own DDIM step and view n of the next step
         renders it (its first step as "latent" when ``background_latent`` is given, else "unit").
+        "lead": as "carry" for view 0 (the lead view), whose carried image every view of the next
+        step renders at its own background pixels (a view's first step as under "carry").
     advance_unvisited : carry texels no view of a step visited to the next level
         (:func:`_advance_unvisited`). keep_latest : also return each texel's latest x0.
 
@@ -638,8 +651,9 @@ def sims_requests(
                     Q[tx] = np.maximum(q_old, plan.quality)
 
                     # The whole image's x0 prediction: the outputs (last step) and the background's step.
-                    x0 = x0_prediction(x, eps, coef) if last or background == "carry" else None
-                    if background == "carry" and not last:
+                    carried = backgrounds.carries_view(n) and not last
+                    x0 = x0_prediction(x, eps, coef) if last or carried else None
+                    if carried:
                         backgrounds.carry_step(n, plan, draws, coef, x0, eps)
                     if last:  # x0 predictions are the outputs; aggregate them by the same rule.
                         x0_views.append(x0.reshape(C, h, w))
