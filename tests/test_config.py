@@ -12,9 +12,13 @@ from texfusion_rt.errors import ConfigError
 
 
 def test_defaults_follow_the_paper():
+    """The paper's appendix, except the sampler settings its measurements moved beyond it
+    (RoundsConfig's docstring and the rounds module doc say why)."""
     c = TextureConfig()
     assert c.rounds.steps == 50 and (c.rounds.t_min, c.rounds.t_max) == (300, 1000)
-    assert c.rounds.eta == 1.0 and c.rounds.tau1 == 0.5 and c.rounds.tau2 == 0.0
+    assert c.rounds.eta == 1.0 and c.rounds.tau2 == 0.0
+    assert c.rounds.tau1 == 1.0 and c.rounds.background == "lead"  # beyond the paper (tau1 0.5)
+    assert c.rounds.round2_from == "views" and c.rounds.advance_unvisited is True
     assert c.rounds.round2_t == 500 and c.rounds.resolution is None  # None: the model's sample_size
     assert c.rounds.latent_resolution == 64 and c.rounds.sampler == "sims"
     assert c.guidance.w_joint == 5.0 and c.guidance.w_text == 3.0

@@ -21,7 +21,7 @@ from texfusion_rt.mesh import load_mesh
 from texfusion_rt.oracle import FieldOracle, NullDenoiser, OracleDenoiser, PlaneWaveField, WriteTracker, smooth_field
 from texfusion_rt.raycast import RayCaster
 from texfusion_rt.guidance import guidance_for
-from texfusion_rt.rounds import RoundsConfig, round_schedules, texfusion_rounds, upsample_nearest
+from texfusion_rt.rounds import RoundsConfig, project_views, round_schedules, texfusion_rounds, upsample_nearest
 from texfusion_rt.schedule import alphas_cumprod, ddim_schedule
 from texfusion_rt.sims import sims
 from texfusion_rt.texsize import round_layout
@@ -52,7 +52,7 @@ def _scene(name):
     return _CACHE[name]
 
 
-def run_oracle(name, s, renoise, steps, jitter, tau=1.0, seed=0):
+def run_oracle(name, s, renoise, steps, jitter, tau=1.0, seed=0, **options):
     m, lay, rc = _scene(name)
     tex = lay.tex_shape1
     base = object_cameras(lay.fov1_deg)
@@ -63,7 +63,7 @@ def run_oracle(name, s, renoise, steps, jitter, tau=1.0, seed=0):
     track = WriteTracker(tex[0] * tex[1])
     z_T = np.random.default_rng(seed + 2).standard_normal(tex + (C,)).astype(np.float32)
     res = sims(OracleDenoiser(mu, s, AB), z_T, plan, lambda cam: rc.buffers(cam, tex, 64), sched,
-               np.random.default_rng(seed + 3), eta=1.0, tau=tau, renoise=renoise, callback=track)
+               np.random.default_rng(seed + 3), eta=1.0, tau=tau, renoise=renoise, callback=track, **options)
     a0 = sched.abar[0]
     zs = (res.texture.reshape(-1, C) - np.sqrt(a0) * mu.reshape(-1, C)) / np.sqrt(a0 * s * s + 1 - a0)
     return res, mu, zs, track
@@ -90,6 +90,24 @@ def test_point_mass_oracle_recovers_mu_with_jitter(name):
     multi = shared >= 2
     assert multi.sum() > 100  # views do overlap
     assert np.max(hi[multi] - lo[multi]) <= 1e-3
+
+
+@pytest.mark.parametrize("name", ["bunny.ply", "suzanne.ply"])
+def test_advanced_texels_stay_on_the_level_of_the_texture(name):
+    """``advance_unvisited`` (the default of the rounds): under the point-mass oracle, 18
+    jittered views per step and 20 steps, every texel some view has seen ends at t = 300 as
+    N(sqrt(alpha) mu, 1 - alpha): standardized std within 5 % of 1, the texels the last step's
+    views missed included. Algorithm 1 as printed leaves those a level or more behind (std 1.46
+    on bunny, 1.55 on suzanne, measured), which this check catches."""
+    groups = {}
+    for advance in (False, True):
+        res, _, zs, _ = run_oracle(name, 0.0, "fresh", steps=20, jitter=True, advance_unvisited=advance,
+                                   keep_latest=True)
+        ever, last = res.x0_any.reshape(-1), res.x0_seen.reshape(-1)
+        assert (ever & ~last).sum() > 3000
+        groups[advance] = (float(zs[ever].std()), float(zs[ever & ~last].std()))
+    assert abs(groups[True][0] - 1) < 0.05 and abs(groups[True][1] - 1) < 0.05, groups
+    assert groups[False][1] > 1.2, groups
 
 
 @pytest.mark.parametrize("name", ["bunny.ply", "suzanne.ply"])
@@ -149,7 +167,7 @@ def test_two_rounds_with_field_oracle():
     field = PlaneWaveField(C, np.random.default_rng(5))
     oracle = FieldOracle(field, 0.0, AB)
     events = []
-    cfg = RoundsConfig(steps=10)
+    cfg = RoundsConfig(steps=10, round2_from="last")  # the paper's round-2 start, checked below
     out = texfusion_rounds(oracle, m, "a monkey", AB, np.random.default_rng(6), cfg, raycaster=rc, layout=lay,
                            callback=lambda ev: events.append((ev.round, ev.step, ev.view)))
     s1, s2 = out.schedules
@@ -173,6 +191,33 @@ def test_two_rounds_with_field_oracle():
     # Default configuration: 50 x 18 + 14 x 9 = 1026 denoiser calls.
     d1, d2 = round_schedules(AB, RoundsConfig())
     assert (d1.steps, d2.steps) == (50, 14)
+
+
+def test_round2_start_from_the_views_with_field_oracle():
+    """The default round-2 start (``round2_from = "views"``): round 1's last x0 views projected
+    densely onto round 2's texture, encoded with q(z_500 | z_0); under the field oracle those views
+    show the field, so the start's signal is the field sampled at round 1's texels, and round 2's
+    outputs are still the field at round 2's texels in every view."""
+    m, lay, rc = _scene("suzanne.ply")
+    field = PlaneWaveField(C, np.random.default_rng(5))
+    cfg = RoundsConfig(steps=6)
+    assert cfg.round2_from == "views"
+    out = texfusion_rounds(FieldOracle(field, 0.0, AB), m, "a monkey", AB, np.random.default_rng(6), cfg,
+                           raycaster=rc, layout=lay)
+    r1, (_, s2) = out.round1, out.schedules
+    mu1 = field.texture(lay.tex_shape1).reshape(-1, C)
+    for n, buf in enumerate(r1.views):
+        got = r1.x0_views[n].reshape(C, -1)[:, buf.pix].T
+        assert np.abs(got - mu1[buf.pix_texel]).max() <= 1e-3
+    z0, seen = project_views(r1.x0_views, r1.cameras, rc, tuple(lay.tex_shape2), cfg.latent_resolution)
+    a = s2.abar[-1]
+    std = (out.round2_start - np.sqrt(a) * z0) / np.sqrt(1 - a)
+    assert abs(std.mean()) < 0.02 and abs(std.std() - 1) < 0.02
+    assert seen.mean() > 0.3 and out.round2_from_zero < 0.05
+    mu2 = field.texture(lay.tex_shape2).reshape(-1, C)
+    for n, buf in enumerate(out.views):
+        got = out.x0_views[n].reshape(C, -1)[:, buf.pix].T
+        assert np.abs(got - mu2[buf.pix_texel]).max() <= 1e-3
 
 
 def test_human_preset_rounds():

@@ -77,7 +77,8 @@ class RoundsConfig:
     steps, t_min, t_max : round 1's DDIM levels (50 inside (300, 1000)).
     round2_t : the level round 2 starts from (500). round2_steps : its steps down to t_min; None
         keeps round 1's spacing (14 for the defaults).
-    eta : DDIM noise scale (1); tau1, tau2 : temperatures of the rounds (0.5, 0).
+    eta : DDIM noise scale (1); tau1, tau2 : temperatures of the rounds (1, 0; the paper's tau1
+        is 0.5, which narrows a colour-free prompt's colours: the rounds module doc).
     jitter : round-1 jitter and duplication; None means the preset's default (object: yes,
         2 copies x 9 = 18 views per step; human: the 24 fixed cameras in both rounds).
     jitter_copies, jitter_deg : 2 draws per camera, up to 10 degrees on azimuth and elevation.
@@ -87,33 +88,37 @@ class RoundsConfig:
         :data:`DEFAULT_RESOLUTION` when it is still None.
     sampler : "sims" (both rounds of SIMS, :func:`texfusion_rounds`) or "independent" (every view
         on its own, :func:`independent_rounds`: the ablation baseline).
-    background : what the pixels that miss the mesh show the denoiser. "carry" (default): each
-        view's background takes its own DDIM step and view n of the next step (the same base
-        camera, re-jittered in round 1) renders it; round 2 starts it from round 1's background
-        x0. "unit": fresh N(0, 1) every camera-step; "sigma": fresh N(0, 1 - alpha_i) (the
-        paper's "Gaussian noise of standard deviation sigma_i"); "white": fresh samples of the
-        level-i marginal of a white picture's latent. Beyond the paper, measured with the toy
-        model on bunny (20 steps, bench/bench_toy.py): any fresh background, even the exact
-        marginal of the white training background, drags the object's colour (one full-frame
-        view: "a red object" comes out pink or purple where plain DDIM on the same view gives
-        red; two rounds: named colours 2/8 with "unit", 8/8 with "carry").
+    background : what the pixels that miss the mesh show the denoiser. "lead" (default): the
+        step's first view (the lead, the front camera) carries its whole image from step to step
+        with its own DDIM steps, and every view of the next step renders that image at its own
+        background pixels, so all views follow one colour decision; round 2 starts it from round
+        1's background x0. "carry": each view carries its own image, rendered by view n of the
+        next step (the same base camera, re-jittered in round 1). "unit": fresh N(0, 1) every
+        camera-step; "sigma": fresh N(0, 1 - alpha_i) (the paper's "Gaussian noise of standard
+        deviation sigma_i"); "white": fresh samples of the level-i marginal of a white picture's
+        latent. Beyond the paper, measured with the toy model on bunny (20 steps,
+        bench/bench_toy.py): any fresh background, even the exact marginal of the white training
+        background, drags the object's colour (one full-frame view: "a red object" comes out pink
+        or purple where plain DDIM on the same view gives red; two rounds: named colours 2/8 with
+        "unit", 8/8 with "carry" and "lead"); "carry" lets each view decide a colour of its own
+        on a colour-free prompt, "lead" one for all (the :mod:`~texfusion_rt.rounds` module doc).
     round2_from : "last" (the paper's z_{0,lr}: the last step's aggregated x0), "latest"
         (each texel's most recent x0 prediction over round 1, so texels the last step's views
-        missed do not start round 2 from 0) or "views" (the last step's x0 views projected
+        missed do not start round 2 from 0) or "views" (default: the last step's x0 views projected
         densely onto round 2's texture, :func:`~texfusion_rt.rounds.project_views`: a view reads
         about one of every four round-1 texels it covers, so "last" leaves half of the texels
         round 2 reads at 0; measured with the toy model at 20 steps, the share of round 2's read
         texels that start from 0 is 0.49-0.59 with "last", 0.04-0.09 "latest", 0.02-0.03
         "views" (4x supersampled) on bunny and suzanne, ``bench/bench_toy.py --ablation``).
     advance_unvisited : carry texels no view of a step visited to the next level with a DDIM step
-        on their latest x0 (Algorithm 1 leaves them a level behind).
+        on their latest x0 (default; Algorithm 1 leaves them a level behind).
     sync_steps : the first steps of round 1 as synchronized-x0 texture DDIM
         (:func:`~texfusion_rt.sims.synchronized_steps_requests`) over the 9 fixed cameras
         (``sync_fixed``) or the step's jittered ones, before the sequential SIMS steps.
     lead_steps : the first steps of round 1's SIMS run with the step's first camera alone (the
-        front view, jittered as the others), the lead view; a view that joins later starts its
-        carried background from the lead view's (``background = "carry"``). Beyond the paper, off by
-        default; why and what it measured: the :mod:`~texfusion_rt.rounds` module doc.
+        front view, jittered as the others), the lead view; under ``background = "carry"`` a view
+        that joins later starts its carried background from the lead view's. Beyond the paper, off
+        by default; what it measured: the :mod:`~texfusion_rt.rounds` module doc.
     view_prompts : append ", <front|side|rear|top> view" to the prompt per view.
     """
 
@@ -124,7 +129,7 @@ class RoundsConfig:
     round2_t: int = 500
     round2_steps: int | None = None
     eta: float = 1.0
-    tau1: float = 0.5
+    tau1: float = 1.0
     tau2: float = 0.0
     jitter: bool | None = None
     jitter_copies: int = 2
@@ -132,13 +137,13 @@ class RoundsConfig:
     renoise: Renoise = "shared"
     resolution: int | None = None
     sampler: Sampler = "sims"
-    round2_from: Literal["last", "latest", "views"] = "last"
-    advance_unvisited: bool = False
+    round2_from: Literal["last", "latest", "views"] = "views"
+    advance_unvisited: bool = True
     sync_steps: int = 0
     sync_fixed: bool = True
     lead_steps: int = 0
     view_prompts: bool = True
-    background: Literal["carry", "unit", "sigma", "white"] = "carry"
+    background: Literal["carry", "lead", "unit", "sigma", "white"] = "lead"
 
     def __post_init__(self) -> None:
         if self.steps < 1:

@@ -2,11 +2,12 @@
 processing"), numpy only (the ray caster it is handed does the Embree work).
 
 Round 1: the preset's cameras at the round-1 FOV (whole object from any direction), a
-low-resolution latent texture, the full schedule (50 steps inside (300, 1000)), tau = 0.5; for the
-``object`` preset each of the 9 cameras is drawn twice with up to 10 degrees of jitter, anew at
-every step (18 views per step). Round 2: the round-1 result upsampled (nearest) to the round-2
-texture size, encoded stochastically to t = 500, then SIMS from there with the preset's fixed,
-narrower-FOV cameras and tau = 0; its per-view x0 predictions are the output for decoding.
+low-resolution latent texture, the full schedule (50 steps inside (300, 1000)), tau = 0.5 in the
+paper (1 by default here, below); for the ``object`` preset each of the 9 cameras is drawn twice
+with up to 10 degrees of jitter, anew at every step (18 views per step). Round 2: the round-1
+result upsampled (nearest) to the round-2 texture size, encoded stochastically to t = 500, then
+SIMS from there with the preset's fixed, narrower-FOV cameras and tau = 0; its per-view x0
+predictions are the output for decoding.
 
 Which round-1 result round 2 starts from: the **aggregated x0 predictions** of round 1's last
 step (``SimsResult.x0_texture``, the paper's z_{0,lr}), not the texture aggregated at t = 300.
@@ -17,27 +18,53 @@ signal and then adds fresh i.i.d. noise at the new resolution, whereas upsamplin
 texture would also replicate its noise (sqrt(1 - alpha_300) = 0.64 of it) into blocks: spatially
 correlated noise the denoiser never saw in training, the failure mode the paper warns about for
 several pixels per texel. Texels that no view of round 1's last step saw have no x0 prediction and
-start from 0 (the latent prior mean), so they are pure noise at t = 500.
+start from 0 (the latent prior mean), so they are pure noise at t = 500. That is
+``round2_from = "last"``; the default, ``"views"``, takes the same last step's x0 predictions as
+the views show them, projected densely onto round 2's texture (:func:`project_views`), because a
+round-1 view reads about one of every four texels it covers: "last" leaves 0.51-0.59 of the texels
+round 2 reads at 0, "views" 0.011-0.015 (toy model, "an object", 20 steps, bunny and suzanne, the
+other settings at their defaults; the run report's ``round2_start_from_zero``).
 
 Randomness, in order from the one generator: round-1 camera jitter for all steps (each step
 ``2 * copies * 9`` uniforms, see :func:`~texfusion_rt.cameras.jitter_cameras`), z_T (H1, W1, C)
 float32, round 1's SIMS draws (see :func:`~texfusion_rt.sims.sims`), the round-2 encoding noise
 (H2, W2, C) float32, round 2's SIMS draws.
 
-``rounds.lead_steps = K`` (beyond the paper, default 0) runs round 1's first K steps with the
-step's first camera alone, the lead view (the front camera, jittered as the rest), and every view
-that joins after it starts its carried background from the lead view's: one view makes the
-colour decision of the high-noise steps, and the others inherit it through the texels and the
-background. The reason to try it: on the toy model the colour of a colour-free prompt is read from
-the background (pinned to a white picture's own noised trajectory, even one view comes out pink on
-every seed), so views with their own carried backgrounds decide on their own colours, and
-backgrounds shared by all views collapse every seed onto one colour. Measured with the toy model
-("an object", 20 steps, 4 seeds, with tau1 = tau2 = 1 and ``round2_from = "views"``; bench/bench_toy.py
-``--ablation``): bunny yellow, yellow, green, red (one colour per texture, fraction 0.96, Delta E
-between views 12.4 against 27.2 for the independent sampler at tau1 = 1), suzanne yellow on all 4
-(10.5 against 30.3 for the independent sampler at the same settings). Not the default: it
-neither keeps the seeds' diversity on every mesh nor brings the views' disagreement down to 0.3
-of the independent sampler's.
+Sampler defaults beyond the paper, each measured with the toy model on "an object", the prompt
+whose colour nothing but the sampler keeps the same from every side (``bench/bench_toy.py``, 20
+steps, bunny | suzanne; Delta E: the cross-view disagreement of the decoded views,
+:mod:`~texfusion_rt.consistency`; ``--ablation`` prints one row per setting, 4 seeds):
+
+* ``background = "lead"``: every view shows, where it misses the mesh, the image the step's first
+  view (the lead, the front camera) carries from step to step. On the toy model the colour of a
+  colour-free prompt is read from the background: pinned to fresh noise (even the exact noised
+  trajectory of a white picture) one full-frame view of "a red object" comes out pink and named
+  colours fall to 2/8; with each view carrying a background of its own ("carry") each view is
+  pulled its own way (Delta E 10.0 | 10.5 against 8.8 | 7.7, the other defaults kept).
+  With the lead's background every view follows one trajectory's decision.
+* ``tau1 = 1`` (the paper: 0.5): a temperature below 1 shrinks the DDIM noise, and single front
+  views of "an object" on bunny (20 steps, 1000 -> 300, eta 1) come out yellow on 11 of 16
+  seeds at tau 0.5 against 6 colour classes at tau 1; in the rounds tau1 0.5 gives Delta E
+  9.5 | 8.4. Round 2 keeps the paper's tau2 = 0 (tau2 = 1: 9.8 | 8.1).
+* ``round2_from = "views"`` (above; "last": 9.1 | 7.7) and ``advance_unvisited = True``: texels no
+  view of a step visited take a DDIM step on their latest x0 instead of staying a level behind
+  (9.4 | 8.0 without; under the point-mass oracle the standardized std at t = 300 of the texels
+  the last step's views missed is 1.03 | 1.05 with it, 1.46 | 1.55 without,
+  ``tests/test_sims_oracle.py``).
+
+Together, over seeds 0-7: one colour per texture (single-colour fraction 0.97 | 0.97, chroma >=
+51 | 61), Delta E 8.7 | 8.2 against 32.6 | 32.2 for the independent sampler at the same settings
+(0.27 | 0.25; seeds 0-3 alone 0.32 | 0.28), named colours 8/8 on both meshes; the settings before
+(carried backgrounds, tau1 0.5, round 2 from the last x0, texels left behind) gave 9.6 | 8.1 with
+every seed yellow. What is left: the seeds keep fewer colours than single views do (bunny green
+x6, yellow, cyan; suzanne green x6, yellow x2; 16 single front views take 5-6 classes): every
+view's x0 prediction pulls the shared texture towards the model's mean colours at high noise.
+Settings that lower Delta E further collapse the seeds onto one colour (4 seeds each: one prompt
+for all views 5.7 | 5.4, green on all of seeds 0-7 too; synchronized x0 for the first 10 steps
+7.7 | 7.8; the N(0, 1) background 6.8 | 6.9: green on every seed); jitter off keeps more colours
+but mixes them within a texture (fraction 0.70 | 0.89); running the lead view alone for round
+1's first steps (``rounds.lead_steps = K``, off by default) does neither (6 or 14 steps: Delta E
+9.4-9.5 | 7.9-8.0, suzanne yellow on every seed at 14).
 
 ``rounds.sampler = "independent"`` replaces both rounds by :func:`independent_rounds`: every view
 denoised on its own with the same schedules, the baseline the paper argues against, kept to
@@ -237,8 +264,8 @@ def texfusion_rounds_requests(
     noise = rng.standard_normal(tex2 + (channels,), dtype=np.float32)
     z_start = forward_diffuse(z0_hr, float(s2.abar[-1]), noise)
     base2 = preset_cameras(cfg.preset, layout.fov2_deg)
-    if cfg.background == "carry" and r1.background_x0 is not None:
-        bg = {"background": "carry", "background_latent": r1.background_x0}  # round 1's background
+    if cfg.background in ("carry", "lead") and r1.background_x0 is not None:
+        bg = {"background": cfg.background, "background_latent": r1.background_x0}  # round 1's background
     r2 = yield from sims_requests(
         z_start, [base2] * s2.steps, lambda cam: raycaster.buffers(cam, tex2, res), s2, rng, prompt,
         eta=cfg.eta, tau=cfg.tau2, renoise=cfg.renoise, callback=callback, round_label=2, prefetch=prefetch,
