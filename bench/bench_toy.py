@@ -33,29 +33,28 @@ MESHES = REPO.parent / "shared" / "meshes"
 MODEL = REPO / "models" / "toy-sd2-depth"
 TWO_TONE = ("a red and blue object", "a yellow and purple object")
 # Candidate remedies for views that disagree on a colour-free prompt, each a row of the ablation
-# table (``--ablation``): the settings it changes from the defaults.
+# table (``--ablation``): the settings it changes from the defaults (which are the remedies kept:
+# the lead view's background, tau1 1, round 2 from the views, texels advanced; RoundsConfig).
 ABLATION = {
     "defaults": [],
-    "paper (round 2 from the last step's x0)": ["rounds.round2_from=last"],
+    "before: own backgrounds, tau1 0.5, round 2 from the last x0, texels left behind": [
+        "rounds.background=carry", "rounds.tau1=0.5", "rounds.round2_from=last", "rounds.advance_unvisited=false"],
+    "each view carries its own background": ["rounds.background=carry"],
+    "the paper's N(0, 1) background": ["rounds.background=unit"],
+    "tau1 0.5 (the paper)": ["rounds.tau1=0.5"],
+    "tau2 1": ["rounds.tau2=1"],
+    "round 2 from the last step's x0 (the paper)": ["rounds.round2_from=last"],
     "round 2 from each texel's latest x0": ["rounds.round2_from=latest"],
-    "round 2 from the last views, projected densely": ["rounds.round2_from=views"],
-    "advance texels no view visited": ["rounds.advance_unvisited=true"],
+    "texels no view visited left a level behind (Algorithm 1)": ["rounds.advance_unvisited=false"],
     "jitter off": ["rounds.jitter=false"],
     "renoise fresh": ["rounds.renoise=fresh"],
-    "tau1 0": ["rounds.tau1=0"],
-    "tau1 1 (no temperature)": ["rounds.tau1=1"],
-    "tau1 1, advance texels no view visited": ["rounds.tau1=1", "rounds.advance_unvisited=true"],
-    "tau1 1, tau2 1, advance texels no view visited": ["rounds.tau1=1", "rounds.tau2=1",
-                                                        "rounds.advance_unvisited=true"],
-    "one prompt for all views": ["rounds.view_prompts=false"],
-    "synchronized x0, first 10 steps": ["rounds.sync_steps=10"],
-    "synchronized x0, first 20 steps": ["rounds.sync_steps=20"],
-    "the paper's joint guidance": ["guidance.mode=joint"],
-    "the paper's N(0, 1) background": ["rounds.background=unit"],
     "eta 0 (deterministic DDIM)": ["rounds.eta=0"],
-    "tau1 1, tau2 1, round 2 from the views": ["rounds.tau1=1", "rounds.tau2=1", "rounds.round2_from=views"],
-    "lead view for 10 steps, tau 1, round 2 from the views": [
-        "rounds.lead_steps=10", "rounds.tau1=1", "rounds.tau2=1", "rounds.round2_from=views"],
+    "one prompt for all views": ["rounds.view_prompts=false"],
+    "the paper's joint guidance": ["guidance.mode=joint"],
+    "synchronized x0, first 10 steps": ["rounds.sync_steps=10"],
+    "lead view alone, first 6 steps": ["rounds.lead_steps=6"],
+    "lead view alone, first 14 steps": ["rounds.lead_steps=14"],
+    "lead view alone up to round 1's last step, jitter off": ["rounds.lead_steps=1000", "rounds.jitter=false"],
 }
 GRID_PROMPTS = ("a red object", "a green object", "a blue object", "a red and blue object", "an object")
 
@@ -153,7 +152,7 @@ def ablation(model, meshes, args) -> None:
             for mesh in meshes:
                 t0 = time.perf_counter()
                 r = measure(mesh, model, steps, "sims", args.seeds, {"free"}, args.overrides + over)
-                print(f"steps {steps:2d} {row:42s} {Path(mesh.source).name:12s} disagreement {r['disagreement']:5.1f} "
+                print(f"steps {steps:2d} {row:58s} {Path(mesh.source).name:12s} disagreement {r['disagreement']:5.1f} "
                       f"| {r['free']} ({time.perf_counter() - t0:.0f} s)", flush=True)
 
 

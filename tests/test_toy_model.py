@@ -8,7 +8,9 @@
   way up;
 * model gate: single views of the colour-free "an object" (plain DDIM, the runtime's guidance)
   are one saturated colour and cover several colour classes, so the model can judge a sampler's
-  3D consistency.
+  3D consistency;
+* colour-free consistency: "an object" bakes to one saturated colour, SIMS's decoded views agree
+  far better than independently denoised views, and the seeds keep several colours.
 
 The texture runs use the product's configuration at ``rounds.steps=20`` (the bench reports 10, 20
 and 50) and a 256 output texture (:data:`texfusion_rt.evaluation.MEASURE_OVERRIDES`).
@@ -55,9 +57,9 @@ def test_named_colours_land_on_their_colour(model, mesh):
 # Known shortfall of the bundled model, kept as a strict expected failure so that the suite says
 # when a better model fixes it (then drop the marker). Measured at 20 steps, SIMS, the model's
 # text guidance, share of seen texels above mid-height nearer the first colour / below nearer the
-# second: bunny red/blue 0.84/0.92, yellow/purple 0.97/0.71; suzanne 0.56/0.95, 0.71/0.72 (under
-# joint guidance 0.68/0.92, 0.60/0.90; 0.48/0.97, 0.77/0.61). The split is right way up, but one
-# colour spreads across mid-height.
+# second: bunny red/blue 0.87/0.97, yellow/purple 0.96/0.83; suzanne 0.49/0.99, 0.73/0.78 (the
+# sampler settings before the lead view's background: 0.84/0.92, 0.97/0.71; 0.56/0.95,
+# 0.71/0.72). The split is right way up, but one colour spreads across mid-height.
 TWO_TONE_SHORTFALL = pytest.mark.xfail(strict=True, reason="toy model: one colour spreads across mid-height")
 
 
@@ -89,3 +91,74 @@ def test_model_gate_single_views_cover_four_colour_classes(model, mesh):
     samples, summary = _gate_samples(model, mesh)
     classes = {s.colour.name for s in samples if s.clean}
     assert len(classes) >= 4, f"only {sorted(classes)} among the clean views: {summary}"
+
+
+# ---------------------------------------------------------------- colour-free prompt: 3D consistency
+
+FREE = "an object"
+_FREE_RUNS: dict = {}
+
+
+def _free_runs(model, mesh, sampler: str, seeds) -> list[tuple[str, float, float, float]]:
+    """(colour name, single-colour fraction, chroma, cross-view disagreement) of "an object" per
+    seed, each texture run once per session."""
+    from texfusion_rt.evaluation import texture_figures
+
+    runs = _FREE_RUNS.setdefault((mesh.source, sampler), {})
+    for seed in seeds:
+        if seed not in runs:
+            f = texture_figures(mesh, FREE, model, seed=seed, overrides=STEPS + [f"rounds.sampler={sampler}"])
+            runs[seed] = (f.colour.name, round(f.colour.fraction, 3), round(f.colour.chroma, 1),
+                          round(f.disagreement.mean, 2))
+    return [runs[s] for s in seeds]
+
+
+def _known_shortfall(request, mesh, shortfalls: dict) -> None:
+    """Mark this test a strict expected failure on the meshes ``shortfalls`` names."""
+    from pathlib import Path
+
+    reason = shortfalls.get(Path(mesh.source).name)
+    if reason:
+        request.applymarker(pytest.mark.xfail(strict=True, reason=reason))
+
+
+def test_colour_free_prompt_bakes_to_one_saturated_colour(model, mesh):
+    from texfusion_rt.consistency import COLOURFUL_CHROMA
+
+    runs = _free_runs(model, mesh, "sims", range(4))
+    mixed = [r for r in runs if not (r[1] >= 0.8 and r[2] >= COLOURFUL_CHROMA)]
+    assert not mixed, f"'{FREE}' over seeds 0-3 (colour, fraction, chroma, disagreement): {runs}"
+
+
+# Known shortfall, strict expected failure: on bunny, seeds 0-3, SIMS's views disagree by Delta E
+# 8.81 against 27.15 for the independent sampler (0.32; over seeds 0-7 8.7 against 32.6, 0.27):
+# the independent views of these four seeds happen to agree more than the others, and SIMS's views
+# keep a spread of hue (front views orange-yellow, rear views green-yellow on seed 3) above the
+# named colours' own spread (Delta E 6.2 for "a yellow object").
+AGREEMENT_SHORTFALL = {"bunny.ply": "SIMS / independent disagreement 0.32 on bunny, seeds 0-3"}
+
+
+def test_sims_views_agree_where_independent_views_do_not(model, mesh, request):
+    """The paper's claim, measured: the decoded views of SIMS disagree at most 0.3 x as much as
+    views denoised independently (same cameras, schedule, guidance and decoding)."""
+    _known_shortfall(request, mesh, AGREEMENT_SHORTFALL)
+    sims = _free_runs(model, mesh, "sims", range(4))
+    independent = _free_runs(model, mesh, "independent", range(4))
+    d_sims = sum(r[3] for r in sims) / len(sims)
+    d_ind = sum(r[3] for r in independent) / len(independent)
+    assert d_sims <= 0.3 * d_ind, f"disagreement SIMS {d_sims:.2f} vs independent {d_ind:.2f}: {sims} / {independent}"
+
+
+# Known shortfall of the sampler on this model, kept as a strict expected failure (the suite says
+# when it is fixed): measured at 20 steps, seeds 0-7, suzanne green x6, yellow x2 (bunny: green x6,
+# yellow, cyan); single front views of the same model (plain DDIM) take 5 classes over 16 seeds on
+# suzanne. SIMS's views pull the shared texture towards the model's mean colours
+# (texfusion_rt.rounds module doc).
+DIVERSITY_SHORTFALL = {"suzanne.ply": "SIMS keeps 2 colour classes over 8 seeds on suzanne"}
+
+
+def test_colour_free_seeds_keep_several_colours(model, mesh, request):
+    """Consistency by collapse does not count: 8 seeds of "an object" give 3 or more colour classes."""
+    _known_shortfall(request, mesh, DIVERSITY_SHORTFALL)
+    names = [r[0] for r in _free_runs(model, mesh, "sims", range(8))]
+    assert len(set(names)) >= 3, f"'{FREE}' over seeds 0-7: {names}"
