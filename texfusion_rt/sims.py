@@ -388,8 +388,8 @@ class _Backgrounds:
         levels = range(schedule.steps, 0, -1)
         with_mean = latent is not None and mode in ("latent", "carry", "lead")
         self.mode = mode
-        self.carries = mode in ("carry", "lead")
-        self.scale = None if mode == "unit" or (self.carries and not with_mean) else [
+        carries = mode in ("carry", "lead")
+        self.scale = None if mode == "unit" or (carries and not with_mean) else [
             np.float32(np.sqrt(1.0 - float(schedule.abar[i]))) for i in levels]
         self.mean = None
         if with_mean:
@@ -408,8 +408,10 @@ class _Backgrounds:
             self._step, self._lead = step, self._carry.get(0)
         if self.mode == "carry":
             carried = self._carry.get(n, self._lead)
+        elif self.mode == "lead":
+            carried = self._lead
         else:
-            carried = self._lead if self.mode == "lead" else None
+            carried = None
         if carried is not None and carried.shape[1] == plan.buf.height * plan.buf.width:
             return carried[:, plan.background]
         if draws.background is None:
