@@ -9,7 +9,8 @@ import pytest
 import texfusion_rt.sims as sims_mod
 from texfusion_rt.cameras import object_cameras
 from texfusion_rt.oracle import NullDenoiser, random_view_buffers
-from texfusion_rt.projection import hit_pixels, inverse_render_mean, plan_view, render, texel_mean
+from texfusion_rt.projection import (footprint_plan, footprint_values, hit_pixels, inverse_render_mean, plan_view, render,
+                                     texel_mean)
 from texfusion_rt.raycast import RayCaster
 from texfusion_rt.schedule import alphas_cumprod, ddim_schedule
 from texfusion_rt.texsize import round_layout
@@ -109,6 +110,94 @@ def test_inverse_render_is_gather_then_texel_mean(bunny_plans):
         hits = hit_pixels(plan, x)
         assert hits.shape == (C, plan.buf.pix.size)
         np.testing.assert_array_equal(texel_mean(plan, hits), inverse_render_mean(plan, x))
+
+
+@pytest.fixture(scope="module")
+def bunny_footprints(prepared):
+    """Three of bunny's round-1 views at 16 x 16 pixels (the toy model's latent size, several
+    texels per pixel) and, last, the first of them on a coarse 8 x 8 texture (several pixels per
+    texel), each as (plan, buffers at 1x, buffers at 3x the resolution)."""
+    m = prepared("bunny.ply")
+    layout = round_layout(m, resolution=16)
+    rc = RayCaster.from_mesh(m)
+    cams = object_cameras(layout.fov1_deg)
+    out = []
+    for cam, tex in [(cams[0], layout.tex_shape1), (cams[1], layout.tex_shape1), (cams[2], layout.tex_shape1),
+                     (cams[0], (8, 8))]:
+        plan = plan_view(rc.buffers(cam, tex, 16))
+        out.append((plan, rc.buffers(cam, tex, 16, depth=None), rc.buffers(cam, tex, 48, depth=None)))
+    return out
+
+
+def test_footprint_at_one_ray_per_pixel_is_the_nearest_texel_write(bunny_footprints):
+    """s = 1: the footprint plan writes the texels the pixel centers show, with the same quality;
+    a texel one pixel shows takes that pixel's value (texel_mean), one several pixels show takes
+    one of theirs."""
+    rng = np.random.default_rng(0)
+    for plan, same, _ in bunny_footprints:
+        fp = footprint_plan(plan, same)
+        assert np.array_equal(fp.texels, plan.texels)
+        np.testing.assert_array_equal(fp.pixels, plan.count[:, 0].astype(np.int64))
+        np.testing.assert_array_equal(fp.quality, plan.quality)
+        hits = rng.standard_normal((C, plan.pix_sorted.size)).astype(np.float32)
+        got, mean = footprint_values(fp, hits), texel_mean(plan, hits)
+        one = fp.pixels == 1
+        assert one.any()
+        np.testing.assert_allclose(got[one], mean[one], rtol=1e-6)
+        group = np.searchsorted(plan.starts, fp.source, side="right") - 1  # the texel group of the source
+        assert np.array_equal(group, np.arange(fp.texels.size))
+    assert (fp.pixels > 1).mean() > 0.3  # the coarse texture: many texels under several pixels
+
+
+def test_footprint_rays_inside_the_hit_pixels_give_the_same_plan(prepared, bunny_footprints):
+    """The rounds cast a footprint's rays inside the view's hit pixels only (``within``): the
+    buffers agree with the full cast on every ray cast, and the footprint plan is the same."""
+    m = prepared("bunny.ply")
+    rc = RayCaster.from_mesh(m)
+    for plan, _, fine in bunny_footprints:
+        within = np.repeat(np.repeat(plan.buf.hit, 3, axis=0), 3, axis=1)
+        part = rc.buffers(plan.buf.camera, plan.buf.tex_shape, 48, depth=None, within=within)
+        assert not part.hit[~within].any() and within.sum() < 0.5 * within.size
+        for name in ("hit", "texel", "jacobian", "xyz"):
+            np.testing.assert_array_equal(getattr(part, name)[within], getattr(fine, name)[within])
+        a, b = footprint_plan(plan, fine), footprint_plan(plan, part)
+        for name in ("texels", "source", "pixels", "quality"):
+            np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+    with pytest.raises(ValueError, match="within"):
+        rc.buffers(plan.buf.camera, plan.buf.tex_shape, 48, within=within)
+
+
+def test_footprint_covers_the_texels_between_pixel_centers(bunny_footprints):
+    """s = 3: every texel the view reads is written, with more than twice as many besides (at
+    this texel density a pixel center shows under half of the texels its pixel covers); each
+    texel takes the value of one pixel that covers it, the pixel's own center texel that pixel's
+    value when no other pixel shows it."""
+    rng = np.random.default_rng(1)
+    for plan, _, fine in bunny_footprints[:-1]:
+        fp = footprint_plan(plan, fine)
+        assert np.isin(plan.texels, fp.texels).all()
+        assert fp.texels.size > 2 * plan.texels.size
+        assert (fp.pixels >= 1).all() and (fp.pixels > 1).any()
+        hits = rng.standard_normal((C, plan.pix_sorted.size)).astype(np.float32)
+        got = footprint_values(fp, hits)
+        assert got.shape == (fp.texels.size, C)
+        # every value is one of the view's pixels, and the pixel covers the texel
+        cover = np.zeros((fp.texels.size, plan.pix_sorted.size), bool)
+        column = np.full(plan.buf.height * plan.buf.width, -1)
+        column[plan.pix_sorted] = np.arange(plan.pix_sorted.size)
+        r, c = np.divmod(fine.pix, fine.width)
+        src = column[(r // 3) * plan.buf.width + c // 3]
+        ok = src >= 0
+        cover[np.searchsorted(fp.texels, fine.pix_texel[ok]), src[ok]] = True
+        assert cover[np.arange(fp.texels.size), fp.source].all()
+        np.testing.assert_array_equal(cover.sum(axis=1), fp.pixels)
+        np.testing.assert_array_equal(got, hits[:, fp.source].T)
+        alone = np.isin(fp.texels, plan.texels[plan.count[:, 0] == 1]) & (fp.pixels == 1)
+        pos = np.searchsorted(plan.texels, fp.texels[alone])
+        np.testing.assert_array_equal(got[alone], texel_mean(plan, hits)[pos])
+    plan, _, _ = bunny_footprints[0]
+    with pytest.raises(ValueError, match="odd multiple"):
+        footprint_plan(plan, random_view_buffers(plan.buf.tex_shape, (32, 32), np.random.default_rng(2)))
 
 
 def test_sims_runs_these_functions(monkeypatch):

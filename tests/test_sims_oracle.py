@@ -52,14 +52,19 @@ def _scene(name):
     return _CACHE[name]
 
 
-def run_oracle(name, s, renoise, steps, jitter, tau=1.0, seed=0, **options):
+def run_oracle(name, s, renoise, steps, jitter, tau=1.0, seed=0, mu=None, footprint=1, **options):
+    """SIMS on round 1's cameras and texture under ``OracleDenoiser(mu, s)`` (mu: a smooth
+    field in texture space unless given); footprint s > 1 writes through s x s rays per pixel."""
     m, lay, rc = _scene(name)
     tex = lay.tex_shape1
     base = object_cameras(lay.fov1_deg)
     sched = ddim_schedule(AB, steps=steps)
     cam_rng = np.random.default_rng(seed)
     plan = [jitter_cameras(base, cam_rng) for _ in range(steps)] if jitter else [base] * steps
-    mu = smooth_field(tex, C, np.random.default_rng(seed + 1))
+    if footprint > 1:
+        options["footprint"] = lambda cam, buf: rc.buffers(cam, tex, 64 * footprint, depth=None)
+    if mu is None:
+        mu = smooth_field(tex, C, np.random.default_rng(seed + 1))
     track = WriteTracker(tex[0] * tex[1])
     z_T = np.random.default_rng(seed + 2).standard_normal(tex + (C,)).astype(np.float32)
     res = sims(OracleDenoiser(mu, s, AB), z_T, plan, lambda cam: rc.buffers(cam, tex, 64), sched,
@@ -135,6 +140,26 @@ def test_gaussian_oracle_shared_renoise_table(name):
              for k in range(1, 5) if (ok & (track.writes == k)).sum() >= 20}
     print(f"\n{name} shared renoise: writes -> (texels, std) {table}")
     assert abs(table[1][1] - 1) < 0.05
+
+
+@pytest.mark.parametrize("name", ["bunny.ply", "suzanne.ply"])
+def test_footprint_writes_keep_the_marginals(name):
+    """The rounds' footprint write-back (3 x 3 rays per pixel, a texel takes the x_{i-1} of the
+    pixel that covers it): under the Gaussian oracle with a constant mean (a texel and its
+    neighbours under one pixel share their prior, so the check measures the noise alone), the
+    texture at t = 300 is N(sqrt(alpha) mu, 1 - alpha + alpha s^2) on the texels written from one
+    pixel: mean within 0.05, std within 5 % of 1, with and without jitter; the footprint writes
+    more than twice the texels the pixel centers show. A texture-space field with chart seams
+    under one pixel would measure the seams instead (std 1.22 on bunny, measured)."""
+    mu = np.full(_scene(name)[1].tex_shape1 + (C,), 0.7, np.float32)
+    for jitter in (False, True):
+        res, _, zs, track = run_oracle(name, 0.5, "fresh", steps=50, jitter=jitter, mu=mu, footprint=3,
+                                       advance_unvisited=True, keep_latest=True)
+        near, _, _, _ = run_oracle(name, 0.5, "fresh", steps=2, jitter=jitter, mu=mu)
+        assert res.x0_seen.sum() > 1.5 * near.x0_seen.sum()
+        one = res.x0_any.reshape(-1) & track.single
+        assert one.sum() > 3000
+        assert abs(zs[one].mean()) < 0.05 and abs(zs[one].std() - 1) < 0.05, (jitter, zs[one].mean(), zs[one].std())
 
 
 def test_marginals_on_bunny():

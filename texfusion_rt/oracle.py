@@ -228,13 +228,13 @@ class WriteTracker:
         self.writes = np.zeros(n_texels, np.int64)
 
     def __call__(self, ev) -> None:
-        tx = ev.plan.texels
+        tx = ev.write_texels
         if ev.view == 0:
             self._w = np.zeros_like(self.writes)
             self._seen = np.zeros_like(self.clean)
         self._w[tx[ev.written]] += 1
         self._seen[tx] = True
-        multi = tx[ev.written & (ev.plan.count[:, 0] > 1)]
+        multi = tx[ev.written & (ev.write_pixels > 1)]
         self.clean[multi] = False
         self.single[multi] = False
         if ev.view == ev.views - 1:

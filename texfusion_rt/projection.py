@@ -110,3 +110,71 @@ def hit_pixels(plan: ViewPlan, x: np.ndarray) -> np.ndarray:
 def texel_mean(plan: ViewPlan, hits: np.ndarray) -> np.ndarray:
     """R^-1's reduction: (C, k) hit-pixel values in ``plan.pix_sorted`` order -> (m, C) per-texel means."""
     return np.add.reduceat(hits, plan.starts, axis=1).T / plan.count
+
+
+@dataclass(frozen=True, eq=False)
+class FootprintPlan:
+    """Where one view writes under a footprint write-back (:func:`footprint_plan`): every texel
+    inside the footprint of one of the view's hit pixels, not only the texels its pixel centers
+    show, each from one pixel.
+
+    texels : (m,) int64 distinct flat texel indices the view covers, ascending.
+    source : (m,) int64 per texel the column, in the view's hit-pixel order
+        (``ViewPlan.pix_sorted``, the order of :func:`hit_pixels`), of the pixel that covers most
+        of it (the lowest column on a tie).
+    pixels : (m,) int64 distinct pixels that cover each texel.
+    quality : (m,) float32, per texel the max of -J over the subpixels that cover it (Eq. 4's
+        Q_{i,n}, in units of the subpixel grid: comparable between footprint plans of one
+        supersampling factor).
+    """
+
+    texels: np.ndarray
+    source: np.ndarray
+    pixels: np.ndarray
+    quality: np.ndarray
+
+
+def footprint_plan(plan: ViewPlan, fine: ViewBuffers) -> FootprintPlan:
+    """The :class:`FootprintPlan` of ``plan``'s view from ``fine``, the same camera's buffers at
+    an odd integer s times the resolution. A subpixel counts where it hits the mesh and its pixel
+    does too (a subpixel past the silhouette of a pixel that misses would take a background
+    value); an odd s keeps each pixel's own center ray among its subpixels, so the texels the view
+    reads are among those it writes.
+
+    One pixel per texel, not a mean of the pixels that cover it: a texel on the border of two
+    pixels would otherwise take the mean of two independent DDIM samples, whose noise has half the
+    variance of either, and carry that deficit into every view that reads it later. At s = 1 this
+    is the nearest-texel write wherever one pixel shows a texel."""
+    buf = plan.buf
+    s = fine.height // buf.height
+    if fine.height != s * buf.height or fine.width != s * buf.width or s % 2 == 0:
+        raise ValueError(f"footprint_plan: fine buffers {fine.height}x{fine.width} are not an odd multiple "
+                         f"of {buf.height}x{buf.width}")
+    k = plan.pix_sorted.size
+    column = np.full(buf.height * buf.width, -1, np.int64)
+    column[plan.pix_sorted] = np.arange(k)
+    rows, cols = np.divmod(fine.pix, fine.width)
+    src = column[(rows // s) * buf.width + cols // s]
+    ok = src >= 0
+    src, tex = src[ok], fine.pix_texel[ok]
+    neg_j = -np.asarray(fine.jacobian, np.float32).reshape(-1)[fine.pix[ok]]
+    texels, inverse = np.unique(tex, return_inverse=True)
+    inverse = inverse.astype(np.int64).reshape(-1)
+    if not texels.size:
+        empty = np.zeros(0, np.int64)
+        return FootprintPlan(texels=empty, source=empty, pixels=empty, quality=np.zeros(0, np.float32))
+    pair, votes = np.unique(inverse * k + src, return_counts=True)  # (texel, pixel) pairs, ascending
+    pair_texel, pair_pixel = np.divmod(pair, k)
+    pick = np.lexsort((pair_pixel, -votes, pair_texel))  # per texel: most subpixels, then lowest column
+    first = np.ones(pick.size, bool)
+    first[1:] = pair_texel[pick][1:] != pair_texel[pick][:-1]
+    quality = np.full(texels.size, -np.inf, np.float32)
+    np.maximum.at(quality, inverse, neg_j)
+    return FootprintPlan(texels=texels.astype(np.int64), source=pair_pixel[pick][first],
+                         pixels=np.bincount(pair_texel, minlength=texels.size).astype(np.int64), quality=quality)
+
+
+def footprint_values(fp: FootprintPlan, hits: np.ndarray) -> np.ndarray:
+    """(C, k) hit-pixel values in ``ViewPlan.pix_sorted`` order -> (m, C), each covered texel the
+    value of its :attr:`FootprintPlan.source` pixel."""
+    return np.take(hits, fp.source, axis=1).T

@@ -247,17 +247,28 @@ class RayCaster:
         tex_shape: tuple[int, int],
         resolution: int | tuple[int, int] = 64,
         depth: DepthOptions | None = DepthOptions(),
+        within: np.ndarray | None = None,
     ) -> ViewBuffers:
         """All geometry buffers of ``camera`` at ``resolution`` for a ``tex_shape`` texture.
 
         depth None skips the depth map (zeros, and no ``depth_image``), e.g. for decoded-view ray
         casts. With ``depth_scale`` > 1 the depth map is also cast at that many times the
-        resolution (``depth_image``).
+        resolution (``depth_image``). within : (h, w) bool, cast only these pixels' rays (the
+        others are misses), e.g. a footprint write's subpixels inside the hit pixels; needs
+        depth None.
         """
         h, w = (resolution, resolution) if np.isscalar(resolution) else tuple(resolution)
         H, W = int(tex_shape[0]), int(tex_shape[1])
         eye, dirs = camera.pixel_rays(h, w)
-        face, t, bu, bv = self.intersect(eye, dirs)
+        if within is None:
+            face, t, bu, bv = self.intersect(eye, dirs)
+        else:
+            if depth is not None or np.shape(within) != (h, w):
+                raise ValueError(f"buffers: within must be ({h}, {w}) bool and depth None")
+            sel = np.flatnonzero(np.asarray(within, bool))
+            face, t = np.full(h * w, -1, np.int64), np.full(h * w, np.inf)
+            bu, bv = np.zeros(h * w), np.zeros(h * w)
+            face[sel], t[sel], bu[sel], bv[sel] = self.intersect(eye, dirs.reshape(-1, 3)[sel])
         hit_flat = face >= 0
         pix = np.flatnonzero(hit_flat)
         f = face[pix]

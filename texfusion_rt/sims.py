@@ -34,12 +34,14 @@ import numpy as np
 from .cameras import Camera
 from .config import Renoise
 from .gbuffer import ViewBuffers
-from .projection import ViewPlan, hit_pixels, plan_view, render, texel_mean
+from .projection import (FootprintPlan, ViewPlan, footprint_plan, footprint_values, hit_pixels, plan_view, render,
+                         texel_mean)
 from .schedule import (DDIMCoefficients, Schedule, ddim_coefficients, ddim_step, renoise_coefficients,
                        x0_prediction)
 
 Background = Literal["carry", "lead", "unit", "sigma", "latent"]
 BufferSource = Callable[[Camera], ViewBuffers]
+FootprintSource = Callable[[Camera, ViewBuffers], ViewBuffers]
 _Job = TypeVar("_Job")
 _Result = TypeVar("_Result")
 
@@ -219,20 +221,23 @@ class Prefetcher(Generic[_Job]):
 
 
 class _PlanCache:
-    """Plans of a flat camera sequence, each distinct camera computed once and dropped after its
-    last use (the 9 fixed cameras of round 2 are ray cast once per run). Used by one thread."""
+    """Plans of a flat camera sequence (with its :class:`FootprintPlan` when ``fine`` is given),
+    each distinct camera computed once and dropped after its last use (the 9 fixed cameras of
+    round 2 are ray cast once per run). Used by one thread."""
 
-    def __init__(self, source: BufferSource, cameras: Sequence[Camera]):
+    def __init__(self, source: BufferSource, cameras: Sequence[Camera], fine: FootprintSource | None = None):
         self._source = source
+        self._fine = fine
         self._last = {c: pos for pos, c in enumerate(cameras)}
-        self._memo: dict[Camera, ViewPlan] = {}
+        self._memo: dict[Camera, tuple[ViewPlan, FootprintPlan | None]] = {}
         self._cams = cameras
 
-    def __call__(self, pos: int) -> ViewPlan:
+    def __call__(self, pos: int) -> tuple[ViewPlan, FootprintPlan | None]:
         cam = self._cams[pos]
         plan = self._memo.get(cam)
         if plan is None:
-            plan = plan_view(self._source(cam))
+            base = plan_view(self._source(cam))
+            plan = (base, None if self._fine is None else footprint_plan(base, self._fine(cam, base.buf)))
         if self._last[cam] > pos:
             self._memo[cam] = plan
         else:
@@ -253,7 +258,11 @@ class SimsEvent:
     camera, plan : the view's camera and :class:`ViewPlan` (texels (m,), count, quality).
     z_in : (m, C) float32 composed values z_{i,n} at ``plan.texels`` (what the view rendered).
     renoised : (m,) bool, texels re-noised from level i-1 (visited earlier in this step).
-    written : (m,) bool, texels this view wrote (update area U of Eq. 4).
+    write_texels : (m',) int64 flat indices of the texels the view writes to: ``plan.texels``
+        (the paper's nearest-texel R^-1), or its footprint's texels (``footprint`` of
+        :func:`sims_requests`). write_pixels : (m',) int64 pixels whose mean each of them takes
+        (``plan.count``; 1 under a footprint write).
+    written : (m',) bool over ``write_texels``, those this view wrote (update area U of Eq. 4).
     x_in : (C, h, w) float32 rendered input including background noise; eps : (C, h, w) float32.
     """
 
@@ -269,6 +278,8 @@ class SimsEvent:
     plan: ViewPlan
     z_in: np.ndarray
     renoised: np.ndarray
+    write_texels: np.ndarray
+    write_pixels: np.ndarray
     written: np.ndarray
     x_in: np.ndarray
     eps: np.ndarray
@@ -486,6 +497,7 @@ def sims_requests(
     background: Background = "unit",
     background_latent: np.ndarray | None = None,
     keep_latest: bool = False,
+    footprint: FootprintSource | None = None,
 ) -> Requests[SimsResult]:
     """Sequential Interlaced Multiview Sampler: TexFusion Algorithm 1 (appendix), Eq. 3 and 4, as a
     generator of denoiser requests: each camera-step yields one :class:`DenoiseRequest` with
@@ -530,6 +542,15 @@ def sims_requests(
         step renders at its own background pixels (a view's first step as under "carry").
     advance_unvisited : carry texels no view of a step visited to the next level
         (:func:`_advance_unvisited`). keep_latest : also return each texel's latest x0.
+    footprint : None (Algorithm 1's R^-1: a view writes the texels its pixel centers show), or
+        (camera, its ``buffers``) -> the camera's buffers at an odd s times their resolution (rays
+        outside the hit pixels may be left uncast, ``RayCaster.buffers``' ``within``): a view writes
+        every texel inside its hit pixels' footprints (:func:`~texfusion_rt.projection.footprint_plan`),
+        each the x_{i-1,n} of the pixel that covers most of it, with Eq. 4's quality rule over
+        those texels. Where a texture has several texels per pixel (the texture-size rule makes at least
+        one), the nearest-texel write leaves most of the texels a view covers to other views, and
+        the next step's re-jittered views read a mixture of views' outputs; the footprint write
+        hands each view's area to one view's output. Computed on the worker thread with the plans.
 
     Returns a :class:`SimsResult`; its ``stats.denoise_s`` is the time spent waiting for answers.
     The notation (code -> paper) is the block above the loop. Contract violations (inconsistent
@@ -556,16 +577,16 @@ def sims_requests(
         for i in range(schedule.steps, 0, -1)
     ]
     seed = run_seed(rng)
-    plans = _PlanCache(buffers, flat_cams)
+    plans = _PlanCache(buffers, flat_cams, footprint)
     backgrounds = _Backgrounds(background, schedule, C, background_latent)
     track = keep_latest or advance_unvisited  # per-texel latest x0 (costs an R^-1 per camera-step)
 
-    def work(pos: int) -> tuple[ViewPlan, ViewNoise]:
+    def work(pos: int) -> tuple[ViewPlan, FootprintPlan | None, ViewNoise]:
         """Texture-independent part of camera-step ``pos`` (worker thread)."""
         step, view = int(flat_step[pos]), int(flat_view[pos])
-        plan = plans(pos)
-        return plan, draw_view_noise(seed, step, view, plan, texels=HW, channels=C, renoise=renoise,
-                                     ddim=coefs[step].prev_noise > 0)
+        plan, fp = plans(pos)
+        return plan, fp, draw_view_noise(seed, step, view, plan, texels=HW, channels=C, renoise=renoise,
+                                         ddim=coefs[step].prev_noise > 0)
 
     fetch = Prefetcher(work, len(flat_cams), ahead=prefetch)
     pos = 0
@@ -605,7 +626,7 @@ def sims_requests(
             eps_i = None
 
             for n, cam in enumerate(cameras[step]):
-                plan, draws = fetch.get(pos)
+                plan, fp, draws = fetch.get(pos)
                 pos += 1
                 with clock.camera_step(stats):
                     buf, tx = plan.buf, plan.texels
@@ -638,19 +659,24 @@ def sims_requests(
                     #    on the hit pixels (R^-1's gather; the per-pixel step commutes with it).
                     x_prev, x0_hit = ddim_step(hit_pixels(plan, x), hit_pixels(plan, eps), coef, draws.ddim)
 
-                    # 5. Inverse render: z'_{i-1,n} = R^-1(x_{i-1,n}; C_n), the per-texel mean.
-                    z_new = texel_mean(plan, x_prev)
-                    x0_mean = texel_mean(plan, x0_hit) if track or last else None
+                    # 5. Inverse render: z'_{i-1,n} = R^-1(x_{i-1,n}; C_n), the per-texel mean
+                    #    (over the texels the pixel centers show, or the pixels' footprints).
+                    if fp is None:
+                        wtx, quality, mean = tx, plan.quality, (lambda v: texel_mean(plan, v))
+                    else:
+                        wtx, quality, mean = fp.texels, fp.quality, (lambda v: footprint_values(fp, v))
+                    z_new = mean(x_prev)
+                    x0_mean = mean(x0_hit) if track or last else None
 
                     # 6. Aggregate (Eq. 4): U = M_{i,n} > 0 and Q_{i,n} > Q_i; then M_i, Q_i.
-                    q_old = Q[tx]
-                    upd = plan.quality > q_old
-                    z[tx[upd]] = z_new[upd]
+                    q_old = Q[wtx]
+                    upd = quality > q_old
+                    z[wtx[upd]] = z_new[upd]
                     if track:
-                        x0_latest[tx[upd]] = x0_mean[upd]
-                        x0_any[tx] = True
-                    visited[tx] = True
-                    Q[tx] = np.maximum(q_old, plan.quality)
+                        x0_latest[wtx[upd]] = x0_mean[upd]
+                        x0_any[wtx] = True
+                    visited[wtx] = True
+                    Q[wtx] = np.maximum(q_old, quality)
 
                     # The whole image's x0 prediction: the outputs (last step) and the background's step.
                     carried = backgrounds.carries_view(n) and not last
@@ -663,14 +689,16 @@ def sims_requests(
                             bg_x0 += x0[:, plan.background].sum(axis=1)
                             bg_x0_n += plan.background.size
                         last_bufs.append(buf)
-                        x0_tex[tx[upd]] = x0_mean[upd]
-                        x0_seen[tx] = True
+                        x0_tex[wtx[upd]] = x0_mean[upd]
+                        x0_seen[wtx] = True
                 if callback is not None:
                     callback(
                         SimsEvent(
                             round=round_label, step=step, steps=schedule.steps, level=i, t=t, t_prev=t_prev,
                             view=n, views=len(cameras[step]), camera=cam, plan=plan, z_in=z_in,
-                            renoised=seen_before, written=upd, x_in=x.reshape(C, h, w), eps=eps.reshape(C, h, w),
+                            renoised=seen_before, write_texels=wtx,
+                            write_pixels=plan.count[:, 0].astype(np.int64) if fp is None else np.ones(wtx.size, np.int64),
+                            written=upd, x_in=x.reshape(C, h, w), eps=eps.reshape(C, h, w),
                         )
                     )
             # z_{i-1} = z_{i-1,N}
