@@ -1,6 +1,7 @@
 """Round 2's start texture: the dense projection of round 1's last x0 views (``rounds.round2_from
 = "views"``) leaves no texel a view sees at 0, where the paper's aggregated last-step texture
-("last") leaves every texel the sparse round-1 reads missed."""
+("last") after Algorithm 1's nearest-texel write leaves every texel the sparse round-1 reads
+missed."""
 
 from __future__ import annotations
 
@@ -39,9 +40,13 @@ def test_round2_from_views_starts_fewer_texels_from_zero():
     model = load_model(MODEL)
     mesh = load_mesh(shared_mesh_path("suzanne.ply"))
     fractions = {}
-    for mode in ("last", "views"):
-        cfg = load_config(None, FAST + [f"rounds.round2_from={mode}"])
+    for mode, write in (("last", 1), ("last", 3), ("views", 1), ("views", 3)):
+        cfg = load_config(None, FAST + [f"rounds.round2_from={mode}", f"rounds.footprint1={write}"])
         a = texture_mesh(mesh, "a toy", model, config=cfg, seed=2)
-        fractions[mode] = a.report["round2_start_from_zero"]
+        fractions[mode, write] = a.report["round2_start_from_zero"]
         assert a.report["config"]["rounds"]["round2_from"] == mode
-    assert fractions["views"] < 0.1 < fractions["last"], fractions
+    # the paper's start after Algorithm 1's nearest-texel write leaves the texels between round 1's
+    # pixel centers at 0; round 1's footprint write (the default) fills most of them, the views all
+    assert fractions["views", 1] < 0.1 < fractions["last", 1], fractions
+    assert fractions["views", 3] < 0.1 and fractions["last", 3] < fractions["last", 1], fractions
+    print(fractions)

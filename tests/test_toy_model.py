@@ -54,20 +54,29 @@ def test_named_colours_land_on_their_colour(model, mesh):
     assert not wrong, f"named colours baked to another colour: {wrong} (all: {got})"
 
 
-# Known shortfall of the bundled model, kept as a strict expected failure so that the suite says
-# when a better model fixes it (then drop the marker). Measured at 20 steps, SIMS, the model's
-# text guidance, share of seen texels above mid-height nearer the first colour / below nearer the
-# second: bunny red/blue 0.87/0.97, yellow/purple 0.96/0.83; suzanne 0.49/0.99, 0.73/0.78 (the
-# sampler settings before the lead view's background: 0.84/0.92, 0.97/0.71; 0.56/0.95,
+# Known shortfalls of the bundled model, kept as strict expected failures so that the suite says
+# when a better model fixes one (then drop it). Measured at 20 steps, SIMS, the model's text
+# guidance, share of seen texels above mid-height nearer the first colour / below nearer the
+# second: bunny red/blue 0.91/0.93 (passes), yellow/purple 0.95/0.85; suzanne 0.53/0.98,
+# 0.73/0.86 (with Algorithm 1's nearest-texel write: 0.87/0.97, 0.96/0.83; 0.49/0.99, 0.73/0.78;
+# the sampler settings before the lead view's background: 0.84/0.92, 0.97/0.71; 0.56/0.95,
 # 0.71/0.72). The split is right way up, but one colour spreads across mid-height.
-TWO_TONE_SHORTFALL = pytest.mark.xfail(strict=True, reason="toy model: one colour spreads across mid-height")
+TWO_TONE_SHORTFALL = {
+    ("bunny.ply", "yellow"): "toy model: purple climbs above mid-height on bunny (0.85 below)",
+    ("suzanne.ply", "red"): "toy model: blue climbs above mid-height on suzanne (0.53 above)",
+    ("suzanne.ply", "yellow"): "toy model: purple climbs above mid-height on suzanne (0.73 above)",
+}
 
 
-@TWO_TONE_SHORTFALL
 @pytest.mark.parametrize("first,second", TWO_TONE)
-def test_two_tone_comes_out_the_right_way_up(model, mesh, first, second):
+def test_two_tone_comes_out_the_right_way_up(model, mesh, first, second, request):
+    from pathlib import Path
+
     from texfusion_rt.evaluation import texture_figures
 
+    reason = TWO_TONE_SHORTFALL.get((Path(mesh.source).name, first))
+    if reason:
+        request.applymarker(pytest.mark.xfail(strict=True, reason=reason))
     f = texture_figures(mesh, f"a {first} and {second} object", model, seed=0, overrides=STEPS)
     tt = f.two_tone
     assert tt.n_upper > 100 and tt.n_lower > 100
@@ -113,15 +122,6 @@ def _free_runs(model, mesh, sampler: str, seeds) -> list[tuple[str, float, float
     return [runs[s] for s in seeds]
 
 
-def _known_shortfall(request, mesh, shortfalls: dict) -> None:
-    """Mark this test a strict expected failure on the meshes ``shortfalls`` names."""
-    from pathlib import Path
-
-    reason = shortfalls.get(Path(mesh.source).name)
-    if reason:
-        request.applymarker(pytest.mark.xfail(strict=True, reason=reason))
-
-
 def test_colour_free_prompt_bakes_to_one_saturated_colour(model, mesh):
     from texfusion_rt.consistency import COLOURFUL_CHROMA
 
@@ -130,18 +130,9 @@ def test_colour_free_prompt_bakes_to_one_saturated_colour(model, mesh):
     assert not mixed, f"'{FREE}' over seeds 0-3 (colour, fraction, chroma, disagreement): {runs}"
 
 
-# Known shortfall, strict expected failure: on bunny, seeds 0-3, SIMS's views disagree by Delta E
-# 8.81 against 27.15 for the independent sampler (0.32; over seeds 0-7 8.7 against 32.6, 0.27):
-# the independent views of these four seeds happen to agree more than the others, and SIMS's views
-# keep a spread of hue (front views orange-yellow, rear views green-yellow on seed 3) above the
-# named colours' own spread (Delta E 6.2 for "a yellow object").
-AGREEMENT_SHORTFALL = {"bunny.ply": "SIMS / independent disagreement 0.32 on bunny, seeds 0-3"}
-
-
-def test_sims_views_agree_where_independent_views_do_not(model, mesh, request):
+def test_sims_views_agree_where_independent_views_do_not(model, mesh):
     """The paper's claim, measured: the decoded views of SIMS disagree at most 0.3 x as much as
     views denoised independently (same cameras, schedule, guidance and decoding)."""
-    _known_shortfall(request, mesh, AGREEMENT_SHORTFALL)
     sims = _free_runs(model, mesh, "sims", range(4))
     independent = _free_runs(model, mesh, "independent", range(4))
     d_sims = sum(r[3] for r in sims) / len(sims)
@@ -149,16 +140,7 @@ def test_sims_views_agree_where_independent_views_do_not(model, mesh, request):
     assert d_sims <= 0.3 * d_ind, f"disagreement SIMS {d_sims:.2f} vs independent {d_ind:.2f}: {sims} / {independent}"
 
 
-# Known shortfall of the sampler on this model, kept as a strict expected failure (the suite says
-# when it is fixed): measured at 20 steps, seeds 0-7, suzanne green x6, yellow x2 (bunny: green x6,
-# yellow, cyan); single front views of the same model (plain DDIM) take 5 classes over 16 seeds on
-# suzanne. SIMS's views pull the shared texture towards the model's mean colours
-# (texfusion_rt.rounds module doc).
-DIVERSITY_SHORTFALL = {"suzanne.ply": "SIMS keeps 2 colour classes over 8 seeds on suzanne"}
-
-
-def test_colour_free_seeds_keep_several_colours(model, mesh, request):
+def test_colour_free_seeds_keep_several_colours(model, mesh):
     """Consistency by collapse does not count: 8 seeds of "an object" give 3 or more colour classes."""
-    _known_shortfall(request, mesh, DIVERSITY_SHORTFALL)
     names = [r[0] for r in _free_runs(model, mesh, "sims", range(8))]
     assert len(set(names)) >= 3, f"'{FREE}' over seeds 0-7: {names}"

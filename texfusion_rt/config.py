@@ -105,11 +105,13 @@ class RoundsConfig:
     round2_from : "last" (the paper's z_{0,lr}: the last step's aggregated x0), "latest"
         (each texel's most recent x0 prediction over round 1, so texels the last step's views
         missed do not start round 2 from 0) or "views" (default: the last step's x0 views projected
-        densely onto round 2's texture, :func:`~texfusion_rt.rounds.project_views`: a view reads
-        about one of every four round-1 texels it covers, so "last" leaves half of the texels
+        densely onto round 2's texture, :func:`~texfusion_rt.rounds.project_views`: a view's
+        pixel centers show a fifth to an eighth of the round-1 texels it covers, so after
+        Algorithm 1's nearest-texel write (``footprint1 = 1``) "last" leaves half of the texels
         round 2 reads at 0; measured with the toy model at 20 steps, the share of round 2's read
-        texels that start from 0 is 0.49-0.59 with "last", 0.04-0.09 "latest", 0.02-0.03
-        "views" (4x supersampled) on bunny and suzanne, ``bench/bench_toy.py --ablation``).
+        texels that start from 0 is then 0.49-0.62 with "last", 0.04-0.09 "latest", 0.01-0.03
+        "views" on bunny and suzanne; after the default footprint write "last" 0.09, "views"
+        0.01 on suzanne, ``tests/test_round2_start.py``).
     advance_unvisited : carry texels no view of a step visited to the next level with a DDIM step
         on their latest x0 (default; Algorithm 1 leaves them a level behind).
     sync_steps : the first steps of round 1 as synchronized-x0 texture DDIM
@@ -120,6 +122,12 @@ class RoundsConfig:
         that joins later starts its carried background from the lead view's. Beyond the paper, off
         by default; what it measured: the :mod:`~texfusion_rt.rounds` module doc.
     view_prompts : append ", <front|side|rear|top> view" to the prompt per view.
+    footprint1, footprint2 : the rounds' write-back (3, 3): 1 is Algorithm 1's R^-1 (a view
+        writes the texels its pixel centers show: 13-21 % of those its pixels cover on bunny and
+        suzanne, in both rounds, at 16 and 64 latent pixels), an odd s > 1 writes every texel inside a hit pixel's footprint,
+        found by casting s x s rays per pixel, each texel from the pixel that covers most of it
+        (``footprint`` of :func:`~texfusion_rt.sims.sims_requests`; why and what it measured: the
+        :mod:`~texfusion_rt.rounds` module doc).
     """
 
     preset: Preset = "object"
@@ -144,6 +152,8 @@ class RoundsConfig:
     lead_steps: int = 0
     view_prompts: bool = True
     background: Literal["carry", "lead", "unit", "sigma", "white"] = "lead"
+    footprint1: int = 3
+    footprint2: int = 3
 
     def __post_init__(self) -> None:
         if self.steps < 1:
@@ -152,6 +162,10 @@ class RoundsConfig:
             raise ConfigError(f"rounds.t_min, t_max = {self.t_min}, {self.t_max}; expected 0 <= t_min < t_max <= 1000")
         if not (self.eta >= 0 and 0 <= self.tau1 <= 1 and 0 <= self.tau2 <= 1):
             raise ConfigError("rounds.eta must be >= 0 and rounds.tau1, tau2 in [0, 1]")
+        for name in ("footprint1", "footprint2"):
+            s = getattr(self, name)
+            if s < 1 or s % 2 == 0:
+                raise ConfigError(f"rounds.{name} = {s}; expected an odd number, 1 (nearest texel) or more")
         if self.lead_steps < 0:
             raise ConfigError(f"rounds.lead_steps = {self.lead_steps}; expected 0 or more")
         if self.resolution is not None and (self.resolution < 8 or self.resolution % 8):

@@ -21,9 +21,10 @@ several pixels per texel. Texels that no view of round 1's last step saw have no
 start from 0 (the latent prior mean), so they are pure noise at t = 500. That is
 ``round2_from = "last"``; the default, ``"views"``, takes the same last step's x0 predictions as
 the views show them, projected densely onto round 2's texture (:func:`project_views`), because a
-round-1 view reads about one of every four texels it covers: "last" leaves 0.51-0.59 of the texels
-round 2 reads at 0, "views" 0.011-0.015 (toy model, "an object", 20 steps, bunny and suzanne, the
-other settings at their defaults; the run report's ``round2_start_from_zero``).
+round-1 view's pixel centers show a fifth to an eighth of the texels it covers: after Algorithm 1's
+nearest-texel write "last" leaves 0.51-0.62 of the texels round 2 reads at 0, after the default
+footprint write (below) 0.09, "views" 0.01 either way (toy model, 20 steps, bunny and suzanne; the
+run report's ``round2_start_from_zero``).
 
 Randomness, in order from the one generator: round-1 camera jitter for all steps (each step
 ``2 * copies * 9`` uniforms, see :func:`~texfusion_rt.cameras.jitter_cameras`), z_T (H1, W1, C)
@@ -33,38 +34,58 @@ float32, round 1's SIMS draws (see :func:`~texfusion_rt.sims.sims`), the round-2
 Sampler defaults beyond the paper, each measured with the toy model on "an object", the prompt
 whose colour nothing but the sampler keeps the same from every side (``bench/bench_toy.py``, 20
 steps, bunny | suzanne; Delta E: the cross-view disagreement of the decoded views,
-:mod:`~texfusion_rt.consistency`; ``--ablation`` prints one row per setting, 4 seeds):
+:mod:`~texfusion_rt.consistency`; ``--ablation`` prints one row per setting, 4 seeds, the others
+at their defaults; the defaults give 7.6 | 6.5, the independent sampler 27.2 | 27.7):
 
+* ``footprint1 = footprint2 = 3``: a view writes every texel its hit pixels cover (3 x 3 rays per
+  pixel, each texel from the pixel that covers most of it,
+  :func:`~texfusion_rt.projection.footprint_plan`), not only the texels its pixel centers show.
+  The texture-size rule puts several texels under a pixel: a view's pixel centers show 13-21 % of
+  the texels its pixels cover (bunny and suzanne, both rounds, 16 and 64 latent pixels). Under
+  Algorithm 1's R^-1 the texels between a view's centers keep what other views, or earlier
+  steps, wrote there, and the next step's re-jittered views read a salt-and-pepper mixture of
+  many views' outputs; with the footprint write a view's area holds that view's output. Delta E
+  with the nearest-texel write in both rounds 8.8 | 7.7 (every seed green or yellow), in round 2
+  only 8.9 | 7.3; 5 x 5 rays 7.3 | 6.9. One pixel per texel, not the mean of the pixels that
+  cover it: a texel on the border of two pixels would take the mean of two independent DDIM
+  samples, with half the noise variance, and pass the deficit on to every view that reads it
+  (under the Gaussian oracle with a constant mean, the standardized std at t = 300 was 0.94 on
+  bunny with the mean, 1.00 with one pixel: ``tests/test_sims_oracle.py``).
 * ``background = "lead"``: every view shows, where it misses the mesh, the image the step's first
   view (the lead, the front camera) carries from step to step. On the toy model the colour of a
   colour-free prompt is read from the background: pinned to fresh noise (even the exact noised
   trajectory of a white picture) one full-frame view of "a red object" comes out pink and named
   colours fall to 2/8; with each view carrying a background of its own ("carry") each view is
-  pulled its own way (Delta E 10.0 | 10.5 against 8.8 | 7.7, the other defaults kept).
-  With the lead's background every view follows one trajectory's decision.
+  pulled its own way (Delta E 7.5 | 8.6); the N(0, 1) background gives 7.9 | 6.4 with every seed
+  green. With the lead's background every view follows one trajectory's decision.
 * ``tau1 = 1`` (the paper: 0.5): a temperature below 1 shrinks the DDIM noise, and single front
   views of "an object" on bunny (20 steps, 1000 -> 300, eta 1) come out yellow on 11 of 16
   seeds at tau 0.5 against 6 colour classes at tau 1; in the rounds tau1 0.5 gives Delta E
-  9.5 | 8.4. Round 2 keeps the paper's tau2 = 0 (tau2 = 1: 9.8 | 8.1).
-* ``round2_from = "views"`` (above; "last": 9.1 | 7.7) and ``advance_unvisited = True``: texels no
-  view of a step visited take a DDIM step on their latest x0 instead of staying a level behind
-  (9.4 | 8.0 without; under the point-mass oracle the standardized std at t = 300 of the texels
-  the last step's views missed is 1.03 | 1.05 with it, 1.46 | 1.55 without,
+  7.9 | 7.4 with green or yellow on every seed. Round 2 keeps the paper's tau2 = 0 (tau2 = 1:
+  7.7 | 6.4, suzanne green on every seed).
+* ``round2_from = "views"`` (above; "last": 8.1 | 6.5, "latest" 7.5 | 6.4; with the footprint write
+  "last" leaves 0.09 of round 2's read texels at 0, 0.62 with the nearest-texel write, "views"
+  0.01 either way: suzanne, ``tests/test_round2_start.py``) and ``advance_unvisited = True``:
+  texels no view of a step visited take a DDIM step on their latest x0 instead of staying a level
+  behind (8.0 | 6.7 without; under the point-mass oracle the standardized std at t = 300 of the
+  texels the last step's views missed is 1.03 | 1.05 with it, 1.46 | 1.55 without,
   ``tests/test_sims_oracle.py``).
 
-Together, over seeds 0-7: one colour per texture (single-colour fraction 0.97 | 0.97, chroma >=
-51 | 61), Delta E 8.7 | 8.2 against 32.6 | 32.2 for the independent sampler at the same settings
-(0.27 | 0.25; seeds 0-3 alone 0.32 | 0.28), named colours 8/8 on both meshes; the settings before
-(carried backgrounds, tau1 0.5, round 2 from the last x0, texels left behind) gave 9.6 | 8.1 with
-every seed yellow. What is left: the seeds keep fewer colours than single views do (bunny green
-x6, yellow, cyan; suzanne green x6, yellow x2; 16 single front views take 5-6 classes): every
-view's x0 prediction pulls the shared texture towards the model's mean colours at high noise.
-Settings that lower Delta E further collapse the seeds onto one colour (4 seeds each: one prompt
-for all views 5.7 | 5.4, green on all of seeds 0-7 too; synchronized x0 for the first 10 steps
-7.7 | 7.8; the N(0, 1) background 6.8 | 6.9: green on every seed); jitter off keeps more colours
-but mixes them within a texture (fraction 0.70 | 0.89); running the lead view alone for round
-1's first steps (``rounds.lead_steps = K``, off by default) does neither (6 or 14 steps: Delta E
-9.4-9.5 | 7.9-8.0, suzanne yellow on every seed at 14).
+Together, over seeds 0-7: one colour per texture (single-colour fraction 0.97 | 0.98, >= 0.91 |
+0.96 on every seed, chroma >= 42 | 42), Delta E 8.1 | 6.4 against 32.6 | 32.2 for the independent
+sampler (0.25 | 0.20; seeds 0-3: 0.28 | 0.23), three colour classes on each mesh (bunny cyan x5,
+green x2, yellow; suzanne green x6, yellow, cyan), named colours 8/8 on both meshes; the paper's
+settings (own backgrounds, tau1 0.5, round 2 from the last x0, texels left behind, nearest-texel
+write) give 9.6 | 8.1 with every seed yellow. What is left: the seeds keep fewer colours than
+single views do (16 single front views take 5-6 classes, plain DDIM): every view's x0 prediction
+pulls the shared texture towards the model's mean colours at high noise. Settings that lower
+Delta E further collapse the seeds onto one colour (one prompt for all views 5.5 | 5.1,
+synchronized x0 for the first 10 steps 6.7 | 6.4, ``renoise = "fresh"`` 6.6 | 6.7: green or
+green and cyan on every seed; eta 0: 9.7 | 7.1, all green); jitter off mixes colours within a
+texture on suzanne (fraction down to 0.87, Delta E 8.8); the paper's joint guidance goes pale
+(chroma 38, cyan on every seed, 9.9 | 10.3); running the lead view alone for round 1's first
+steps (``rounds.lead_steps = K``, off by default) does not help (6 or 14 steps: 8.5-9.3 |
+7.1; up to round 1's last step with jitter off: 11.5 | 7.9, three classes on 4 seeds of each mesh).
 
 ``rounds.sampler = "independent"`` replaces both rounds by :func:`independent_rounds`: every view
 denoised on its own with the same schedules, the baseline the paper argues against, kept to
@@ -167,6 +188,20 @@ class TwoRounds:
         return self.round2.views
 
 
+def _footprint_source(raycaster, tex_shape: tuple[int, int], resolution: int, s: int):
+    """(camera, its buffers) -> buffers at ``s`` times ``resolution``, no depth, rays cast inside
+    the hit pixels only (a footprint write-back's, :func:`~texfusion_rt.projection.footprint_plan`),
+    or None for s = 1 (nearest texel)."""
+    if s == 1:
+        return None
+
+    def fine(cam: Camera, buf: ViewBuffers) -> ViewBuffers:
+        within = np.repeat(np.repeat(buf.hit, s, axis=0), s, axis=1)
+        return raycaster.buffers(cam, tex_shape, resolution * s, depth=None, within=within)
+
+    return fine
+
+
 def texfusion_rounds(denoiser: Denoiser, mesh, prompt: str, abar_train: np.ndarray, rng: np.random.Generator,
                      cfg: RoundsConfig = RoundsConfig(), **options) -> TwoRounds:
     """Both rounds of SIMS answered by ``denoiser`` (:func:`~texfusion_rt.sims.drive` over
@@ -219,6 +254,7 @@ def texfusion_rounds_requests(
         plan1 = [base1] * s1.steps
     z_T = rng.standard_normal(tex1 + (channels,), dtype=np.float32)  # z_T ~ N(0, I)
     buffers1 = lambda cam: raycaster.buffers(cam, tex1, res)  # noqa: E731
+    fine1 = _footprint_source(raycaster, tex1, res, cfg.footprint1)
     if cfg.background == "white":
         if background_latent is None:
             raise ConfigError("rounds.background = 'white' needs the model's white latent (background_latent)")
@@ -242,7 +278,7 @@ def texfusion_rounds_requests(
         z_T, plan1, buffers1, s1, rng, prompt,
         eta=cfg.eta, tau=cfg.tau1, renoise=cfg.renoise, callback=callback, round_label=1, prefetch=prefetch,
         advance_unvisited=cfg.advance_unvisited, view_prompts=cfg.view_prompts, **bg,
-        keep_latest=cfg.round2_from == "latest",
+        keep_latest=cfg.round2_from == "latest", footprint=fine1,
     )
 
     # Round 2: carry the aggregated x0 texture, upsample (nearest), encode to t = round2_t.
@@ -270,6 +306,7 @@ def texfusion_rounds_requests(
         z_start, [base2] * s2.steps, lambda cam: raycaster.buffers(cam, tex2, res), s2, rng, prompt,
         eta=cfg.eta, tau=cfg.tau2, renoise=cfg.renoise, callback=callback, round_label=2, prefetch=prefetch,
         advance_unvisited=cfg.advance_unvisited, view_prompts=cfg.view_prompts, **bg,
+        footprint=_footprint_source(raycaster, tex2, res, cfg.footprint2),
     )
     used = r2.x0_seen
     round2_from_zero = float(from_zero[used].mean()) if used.any() else 0.0
