@@ -7,7 +7,8 @@ Sections (all by default):
   50 steps. Critical path = the sampler's own work per camera-step (compose, render, DDIM,
   inverse-render, aggregate), i.e. without the denoiser call and without waiting for the geometry
   worker. Measured twice: buffers precomputed (pure critical path) and live prefetch (the worker
-  ray casts concurrently on the other core). Target: <= 0.5 ms median.
+  ray casts concurrently on the other core). Target: <= 0.5 ms median. Both for Algorithm 1's
+  nearest-texel write and for the rounds' default footprint write (3 x 3 rays per pixel).
 - ``calls``: denoiser (UNet) calls of the default two-round configuration, counted by running it
   with a counting null denoiser on bunny (object preset) and from the schedules (both presets).
 - ``tiny``: full two-round SIMS wall time with the bundled tiny model at 32x32 and 64x64 latent
@@ -67,15 +68,25 @@ def bench_overhead() -> None:
     hits = np.mean([b.n_hit for b in cache.values()])
     print(f"[overhead] bunny round-1 texture {tex}, 64x64 views, {len(plan[0])} jittered cameras x "
           f"{sched.steps} steps; mean hit pixels per view {hits:.0f}; geometry buffers {t_buf * 1e3:.2f} ms/view")
-    for label, source, prefetch in (("precomputed buffers", cache.__getitem__, 24),
-                                    ("live prefetch (ray casting on the worker)", lambda c: rc.buffers(c, tex, 64), 24)):
-        for rep in range(2):
-            res = sims(NullDenoiser(AB), z_T, plan, source, sched, np.random.default_rng(2), tau=0.5, prefetch=prefetch)
-            st = res.stats
-        per = np.asarray(st.camera_step_s) * 1e3
-        print(f"[overhead] {label}: critical path per camera-step median {np.median(per):.3f} ms, "
-              f"p90 {np.percentile(per, 90):.3f} ms, mean incl. per-step work {st.critical_s / st.camera_steps * 1e3:.3f} ms; "
-              f"total {st.total_s:.2f} s = denoise {st.denoise_s:.2f} + wait {st.wait_s:.2f} + sampler {st.critical_s:.2f}")
+    t0 = time.perf_counter()
+    inside = lambda b: np.repeat(np.repeat(b.hit, 3, axis=0), 3, axis=1)  # noqa: E731
+    fine = {c: rc.buffers(c, tex, 192, depth=None, within=inside(b)) for c, b in cache.items()}
+    print(f"[overhead] footprint buffers (3 x 3 rays per hit pixel, no depth) "
+          f"{(time.perf_counter() - t0) / len(fine) * 1e3:.2f} ms/view")
+    live = lambda c: rc.buffers(c, tex, 64)  # noqa: E731
+    live_fine = lambda c, b: rc.buffers(c, tex, 192, depth=None, within=inside(b))  # noqa: E731
+    for write, pre, run in (("nearest-texel write", None, None),
+                            ("footprint write 3x3", lambda c, b: fine[c], live_fine)):
+        for label, source, footprint in (("precomputed buffers", cache.__getitem__, pre),
+                                         ("live prefetch (ray casting on the worker)", live, run)):
+            for rep in range(2):
+                res = sims(NullDenoiser(AB), z_T, plan, source, sched, np.random.default_rng(2), tau=0.5, prefetch=24,
+                           footprint=footprint)
+                st = res.stats
+            per = np.asarray(st.camera_step_s) * 1e3
+            print(f"[overhead] {write}, {label}: critical path per camera-step median {np.median(per):.3f} ms, "
+                  f"p90 {np.percentile(per, 90):.3f} ms, mean incl. per-step work {st.critical_s / st.camera_steps * 1e3:.3f} ms; "
+                  f"total {st.total_s:.2f} s = denoise {st.denoise_s:.2f} + wait {st.wait_s:.2f} + sampler {st.critical_s:.2f}")
 
 
 def bench_calls() -> None:

@@ -37,8 +37,12 @@ TWO_TONE = ("a red and blue object", "a yellow and purple object")
 # the lead view's background, tau1 1, round 2 from the views, texels advanced; RoundsConfig).
 ABLATION = {
     "defaults": [],
-    "before: own backgrounds, tau1 0.5, round 2 from the last x0, texels left behind": [
-        "rounds.background=carry", "rounds.tau1=0.5", "rounds.round2_from=last", "rounds.advance_unvisited=false"],
+    "the paper's: own backgrounds, tau1 0.5, round 2 from the last x0, texels left behind, nearest-texel write": [
+        "rounds.background=carry", "rounds.tau1=0.5", "rounds.round2_from=last", "rounds.advance_unvisited=false",
+        "rounds.footprint1=1", "rounds.footprint2=1"],
+    "nearest-texel write in both rounds (Algorithm 1's R^-1)": ["rounds.footprint1=1", "rounds.footprint2=1"],
+    "nearest-texel write in round 2": ["rounds.footprint2=1"],
+    "footprint write, 5 x 5 rays per pixel": ["rounds.footprint1=5", "rounds.footprint2=5"],
     "each view carries its own background": ["rounds.background=carry"],
     "the paper's N(0, 1) background": ["rounds.background=unit"],
     "tau1 0.5 (the paper)": ["rounds.tau1=0.5"],
