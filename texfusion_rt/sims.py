@@ -462,6 +462,12 @@ def _advance_unvisited(z: np.ndarray, z_lvl: np.ndarray, visited: np.ndarray, x0
     z[m] = np.float32(np.sqrt(abar_prev)) * x0 + np.float32(np.sqrt(1.0 - abar_prev)) * eps
 
 
+def _inverse_render(plan: ViewPlan, fp: FootprintPlan | None, hits: np.ndarray) -> np.ndarray:
+    """R^-1 of hit-pixel values (C, k): (m, C) at ``plan.texels`` (the per-texel mean), or
+    (m', C) at ``fp.texels`` (each covered texel its pixel's value)."""
+    return texel_mean(plan, hits) if fp is None else footprint_values(fp, hits)
+
+
 def view_prompt(prompt: str, camera: Camera) -> str:
     """View-dependent prompt of the paper's appendix: ``"<prompt>, <front|side|rear|top> view"``."""
     return f"{prompt}, {camera.label} view"
@@ -547,10 +553,11 @@ def sims_requests(
         outside the hit pixels may be left uncast, ``RayCaster.buffers``' ``within``): a view writes
         every texel inside its hit pixels' footprints (:func:`~texfusion_rt.projection.footprint_plan`),
         each the x_{i-1,n} of the pixel that covers most of it, with Eq. 4's quality rule over
-        those texels. Where a texture has several texels per pixel (the texture-size rule makes at least
-        one), the nearest-texel write leaves most of the texels a view covers to other views, and
-        the next step's re-jittered views read a mixture of views' outputs; the footprint write
-        hands each view's area to one view's output. Computed on the worker thread with the plans.
+        those texels. Where a texture has several texels per pixel (the texture-size rule makes
+        at least one), the nearest-texel write leaves most of the texels a view covers to other
+        views, and the next step's re-jittered views read a mixture of views' outputs; the
+        footprint write hands each view's area to one view's output. Computed on the worker
+        thread with the plans.
 
     Returns a :class:`SimsResult`; its ``stats.denoise_s`` is the time spent waiting for answers.
     The notation (code -> paper) is the block above the loop. Contract violations (inconsistent
@@ -659,14 +666,11 @@ def sims_requests(
                     #    on the hit pixels (R^-1's gather; the per-pixel step commutes with it).
                     x_prev, x0_hit = ddim_step(hit_pixels(plan, x), hit_pixels(plan, eps), coef, draws.ddim)
 
-                    # 5. Inverse render: z'_{i-1,n} = R^-1(x_{i-1,n}; C_n), the per-texel mean
-                    #    (over the texels the pixel centers show, or the pixels' footprints).
-                    if fp is None:
-                        wtx, quality, mean = tx, plan.quality, (lambda v: texel_mean(plan, v))
-                    else:
-                        wtx, quality, mean = fp.texels, fp.quality, (lambda v: footprint_values(fp, v))
-                    z_new = mean(x_prev)
-                    x0_mean = mean(x0_hit) if track or last else None
+                    # 5. Inverse render: z'_{i-1,n} = R^-1(x_{i-1,n}; C_n), per texel the mean of the
+                    #    pixels that show it, or under a footprint write the pixel that covers it.
+                    wtx, quality = (tx, plan.quality) if fp is None else (fp.texels, fp.quality)
+                    z_new = _inverse_render(plan, fp, x_prev)
+                    x0_mean = _inverse_render(plan, fp, x0_hit) if track or last else None
 
                     # 6. Aggregate (Eq. 4): U = M_{i,n} > 0 and Q_{i,n} > Q_i; then M_i, Q_i.
                     q_old = Q[wtx]
