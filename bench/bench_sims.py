@@ -35,7 +35,7 @@ from texfusion_rt.mesh import load_mesh  # noqa: E402
 from texfusion_rt.oracle import NullDenoiser, OracleDenoiser, WriteTracker, smooth_field  # noqa: E402
 from texfusion_rt.raycast import RayCaster  # noqa: E402
 from texfusion_rt.guidance import guidance_for  # noqa: E402
-from texfusion_rt.rounds import RoundsConfig, round_schedules, texfusion_rounds  # noqa: E402
+from texfusion_rt.rounds import RoundsConfig, footprint_source, round_schedules, texfusion_rounds  # noqa: E402
 from texfusion_rt.schedule import alphas_cumprod, ddim_schedule  # noqa: E402
 from texfusion_rt.sims import sims  # noqa: E402
 from texfusion_rt.texsize import round_layout  # noqa: E402
@@ -69,12 +69,11 @@ def bench_overhead() -> None:
     print(f"[overhead] bunny round-1 texture {tex}, 64x64 views, {len(plan[0])} jittered cameras x "
           f"{sched.steps} steps; mean hit pixels per view {hits:.0f}; geometry buffers {t_buf * 1e3:.2f} ms/view")
     t0 = time.perf_counter()
-    inside = lambda b: np.repeat(np.repeat(b.hit, 3, axis=0), 3, axis=1)  # noqa: E731
-    fine = {c: rc.buffers(c, tex, 192, depth=None, within=inside(b)) for c, b in cache.items()}
+    live_fine = footprint_source(rc, tex, 64, 3)
+    fine = {c: live_fine(c, b) for c, b in cache.items()}
     print(f"[overhead] footprint buffers (3 x 3 rays per hit pixel, no depth) "
           f"{(time.perf_counter() - t0) / len(fine) * 1e3:.2f} ms/view")
     live = lambda c: rc.buffers(c, tex, 64)  # noqa: E731
-    live_fine = lambda c, b: rc.buffers(c, tex, 192, depth=None, within=inside(b))  # noqa: E731
     for write, pre, run in (("nearest-texel write", None, None),
                             ("footprint write 3x3", lambda c, b: fine[c], live_fine)):
         for label, source, footprint in (("precomputed buffers", cache.__getitem__, pre),

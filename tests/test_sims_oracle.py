@@ -21,7 +21,7 @@ from texfusion_rt.mesh import load_mesh
 from texfusion_rt.oracle import FieldOracle, NullDenoiser, OracleDenoiser, PlaneWaveField, WriteTracker, smooth_field
 from texfusion_rt.raycast import RayCaster
 from texfusion_rt.guidance import guidance_for
-from texfusion_rt.rounds import RoundsConfig, project_views, round_schedules, texfusion_rounds, upsample_nearest
+from texfusion_rt.rounds import RoundsConfig, footprint_source, project_views, round_schedules, texfusion_rounds, upsample_nearest
 from texfusion_rt.schedule import alphas_cumprod, ddim_schedule
 from texfusion_rt.sims import sims
 from texfusion_rt.texsize import round_layout
@@ -62,7 +62,7 @@ def run_oracle(name, s, renoise, steps, jitter, tau=1.0, seed=0, mu=None, footpr
     cam_rng = np.random.default_rng(seed)
     plan = [jitter_cameras(base, cam_rng) for _ in range(steps)] if jitter else [base] * steps
     if footprint > 1:
-        options["footprint"] = lambda cam, buf: rc.buffers(cam, tex, 64 * footprint, depth=None)
+        options["footprint"] = footprint_source(rc, tex, 64, footprint)
     if mu is None:
         mu = smooth_field(tex, C, np.random.default_rng(seed + 1))
     track = WriteTracker(tex[0] * tex[1])

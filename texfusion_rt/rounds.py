@@ -188,7 +188,7 @@ class TwoRounds:
         return self.round2.views
 
 
-def _footprint_source(raycaster, tex_shape: tuple[int, int], resolution: int, s: int):
+def footprint_source(raycaster, tex_shape: tuple[int, int], resolution: int, s: int):
     """(camera, its buffers) -> buffers at ``s`` times ``resolution``, no depth, rays cast inside
     the hit pixels only (a footprint write-back's, :func:`~texfusion_rt.projection.footprint_plan`),
     or None for s = 1 (nearest texel)."""
@@ -254,7 +254,7 @@ def texfusion_rounds_requests(
         plan1 = [base1] * s1.steps
     z_T = rng.standard_normal(tex1 + (channels,), dtype=np.float32)  # z_T ~ N(0, I)
     buffers1 = lambda cam: raycaster.buffers(cam, tex1, res)  # noqa: E731
-    fine1 = _footprint_source(raycaster, tex1, res, cfg.footprint1)
+    fine1 = footprint_source(raycaster, tex1, res, cfg.footprint1)
     if cfg.background == "white":
         if background_latent is None:
             raise ConfigError("rounds.background = 'white' needs the model's white latent (background_latent)")
@@ -306,7 +306,7 @@ def texfusion_rounds_requests(
         z_start, [base2] * s2.steps, lambda cam: raycaster.buffers(cam, tex2, res), s2, rng, prompt,
         eta=cfg.eta, tau=cfg.tau2, renoise=cfg.renoise, callback=callback, round_label=2, prefetch=prefetch,
         advance_unvisited=cfg.advance_unvisited, view_prompts=cfg.view_prompts, **bg,
-        footprint=_footprint_source(raycaster, tex2, res, cfg.footprint2),
+        footprint=footprint_source(raycaster, tex2, res, cfg.footprint2),
     )
     used = r2.x0_seen
     round2_from_zero = float(from_zero[used].mean()) if used.any() else 0.0
