@@ -2,7 +2,7 @@
 
     OMP_WAIT_POLICY=PASSIVE python bench/bench_toy.py [--model models/toy-sd2-depth]
         [--steps 10,20,50] [--seeds 4] [--meshes bunny.ply,suzanne.ply] [--grid docs/toy-grid.png]
-        [--only named,two-tone,free] [--set KEY=VALUE ...]
+        [--only named,two-tone,free] [--set KEY=VALUE ...] [--ablation ROWS] [--two-tone-views]
 
 Prints, from the model's manifest, the training's wall time per phase and final losses; the model
 gate (16 single-view plain-DDIM samples of "an object": how many are one saturated colour, how
@@ -17,6 +17,8 @@ many colour classes); then per step count and sampler (``sims``, ``independent``
   SIMS / independent.
 
 ``--grid`` writes a picture grid (prompt x mesh turntable previews) for the README.
+``--two-tone-views`` measures the two-tone split of single views alone (no sampler), on the
+meshes and on held-out procedural shapes: is a shortfall the model's or the sampler's?
 """
 
 from __future__ import annotations
@@ -147,6 +149,50 @@ def picture_grid(model, meshes: list, path: Path, extra: list) -> None:
           f"columns {' | '.join(m.source.split('/')[-1] for m in meshes)}, two azimuths each")
 
 
+def two_tone_views(model, meshes, shapes: int = 8, steps: int = 20) -> None:
+    """The two-tone split of the model's single views (plain DDIM, seed 0, azimuth 0 and 135,
+    elevation 30, tight FOV), no sampler involved: on each test mesh, and on ``shapes`` held-out
+    procedural shapes of the training generator (``export.toy.procedural_mesh`` on its own seed;
+    needs the ``export`` extra). The share of hit pixels above y = 0 nearer the first colour /
+    below nearer the second, and how many views reach 0.9 on both halves."""
+    from types import SimpleNamespace
+
+    from texfusion_rt.cameras import fit_fov, orbit_camera
+    from texfusion_rt.consistency import NAMED_COLOURS, delta_e, srgb_to_lab
+    from texfusion_rt.evaluation import single_view_samples, two_tone_colours
+    from texfusion_rt.raycast import RayCaster
+
+    sets = [(Path(m.source).name, [m]) for m in meshes]
+    try:
+        from texfusion_rt.export.toy import procedural_mesh
+    except ImportError as e:  # torch is not installed: the test meshes only
+        print(f"two-tone views: no procedural shapes ({e})")
+    else:
+        rng = np.random.default_rng(12345)  # not the training seed's stream
+        held = [procedural_mesh(rng) for _ in range(shapes)]
+        sets.append((f"{shapes} held-out procedural shapes",
+                     [SimpleNamespace(vertices=v.astype(np.float32), faces=f.astype(np.int32), uv=None) for v, f in held]))
+    for label, group in sets:
+        t0 = time.perf_counter()
+        parts = []
+        for prompt in TWO_TONE:
+            first, second = (srgb_to_lab(np.asarray(NAMED_COLOURS[c], np.float64)) for c in two_tone_colours(prompt))
+            shares = []
+            for mesh in group:
+                caster = RayCaster.from_mesh(mesh)
+                for az in (0.0, 135.0):
+                    cam = orbit_camera(az, 30.0, fit_fov(mesh.vertices, [orbit_camera(az, 30.0, 60.0)]))
+                    view = single_view_samples(model, mesh, prompt, [0], steps=steps, camera=cam)[0]
+                    xyz, hit = caster.surface_points(cam, view.image.shape[0])
+                    y, lab = xyz[..., 1][hit], srgb_to_lab(view.image[hit].astype(np.float64))
+                    near_first = delta_e(lab, first[None]) < delta_e(lab, second[None])
+                    shares.append((near_first[y > 0].mean(), (~near_first[y < 0]).mean()))
+            sh = np.array(shares)
+            parts.append(f"{prompt}: {sh[:, 0].mean():.2f}/{sh[:, 1].mean():.2f}, "
+                         f"{int((sh >= 0.9).all(axis=1).sum())}/{len(sh)} views >= 0.9 on both")
+        print(f"two-tone single views, {label}: " + " | ".join(parts) + f" ({time.perf_counter() - t0:.0f} s)", flush=True)
+
+
 def ablation(model, meshes, args) -> None:
     """One line per candidate: "an object" over ``--seeds`` seeds on each mesh, SIMS only."""
     rows = list(ABLATION) if args.ablation == "all" else args.ablation.split(";")
@@ -171,6 +217,8 @@ def main() -> None:
     ap.add_argument("--grid", type=Path, default=None)
     ap.add_argument("--no-gate", action="store_true")
     ap.add_argument("--set", dest="overrides", action="append", default=[])
+    ap.add_argument("--two-tone-views", action="store_true",
+                    help="only the two-tone split of single views, on the meshes and on held-out procedural shapes")
     ap.add_argument("--ablation", default=None,
                     help="comma-separated rows of ABLATION to run (or 'all') on the colour-free prompt")
     args = ap.parse_args()
@@ -182,6 +230,9 @@ def main() -> None:
     meshes = [load_mesh(MESHES / name) for name in args.meshes.split(",")]
     if args.ablation:
         ablation(model, meshes, args)
+        return
+    if args.two_tone_views:
+        two_tone_views(model, meshes)
         return
     training_figures(args.model)
     if not args.no_gate:

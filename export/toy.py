@@ -108,7 +108,12 @@ class ToyRecipe:
     drop_depth: float = 0.05
     caption_mix: dict = field(default_factory=lambda: {"named": 0.35, "two_tone": 0.25, "free": 0.40})
     # share of each caption kind in UNet batches (pictures are drawn with these weights): the
-    # colour-free mode needs the most (its colour comes from the noise alone)
+    # colour-free mode needs the most (its colour comes from the noise alone). Measured: more
+    # two-tone (pictures 0.30/0.30/0.40, UNet rows 0.2/0.3/0.5, seed 0, --minutes 42, 4117 UNet
+    # steps) did not sharpen the split: SIMS at 20 steps gave named colours 6/8 | 7/8 and two-tone
+    # 0.94/0.82, 0.17/0.97 | 0.81/0.67, 0.27/0.98 on bunny | suzanne (the defaults' model: 8/8,
+    # 0.91/0.93, 0.95/0.85 | 8/8, 0.53/0.98, 0.73/0.86): which colour takes the middle changes
+    # from one training run to the next
     unet_caption_mix: dict = field(default_factory=lambda: {"named": 0.3, "two_tone": 0.2, "free": 0.5})
     text_lr: float = 3e-4
     minutes: float | None = None

@@ -61,6 +61,9 @@ def test_named_colours_land_on_their_colour(model, mesh):
 # 0.73/0.86 (with Algorithm 1's nearest-texel write: 0.87/0.97, 0.96/0.83; 0.49/0.99, 0.73/0.78;
 # the sampler settings before the lead view's background: 0.84/0.92, 0.97/0.71; 0.56/0.95,
 # 0.71/0.72). The split is right way up, but one colour spreads across mid-height.
+# Not only on unseen shapes: on 8 held-out procedural shapes of the training generator (single
+# views, azimuth 0 and 135, elevation 30, 20 steps), the model gives 0.83/0.91 (red/blue) and
+# 0.91/0.68 (yellow/purple), and none of the 16 views per pair reaches 0.9 on both halves.
 TWO_TONE_SHORTFALL = {
     ("bunny.ply", "yellow"): "toy model: purple climbs above mid-height on bunny (0.85 below)",
     ("suzanne.ply", "red"): "toy model: blue climbs above mid-height on suzanne (0.53 above)",
