@@ -36,6 +36,22 @@ def test_projected_views_cover_every_texel_a_view_sees():
     assert len(np.unique(vals)) == len(cams)  # each view wins somewhere (best quality)
 
 
+def test_projected_views_never_carry_a_background_pixel_onto_the_surface():
+    """A texel just past a view's silhouette is seen by sub-pixel rays of a latent pixel whose
+    centre missed the mesh; that pixel's x0 is background and must not reach the texture."""
+    mesh = load_mesh(shared_mesh_path("suzanne.ply"))
+    layout = round_layout(mesh, "object", resolution=16)
+    caster = RayCaster.from_mesh(mesh)
+    cams = preset_cameras("object", layout.fov1_deg)
+    tex = tuple(layout.tex_shape2)
+    hits = [caster.buffers(c, tex, 16, depth=None).hit for c in cams]
+    x0 = np.stack([np.where(h, n + 1, 1000.0)[None].repeat(4, 0).astype(np.float32) for n, h in enumerate(hits)])
+    z, seen = project_views(x0, cams, caster, tex, 16)
+    vals = z.reshape(-1, 4)[seen.reshape(-1)]
+    assert seen.sum() > 1000
+    assert set(np.unique(vals)) <= set(range(1, len(cams) + 1)), "a background pixel's value reached a texel"
+
+
 def test_round2_from_views_starts_fewer_texels_from_zero():
     model = load_model(MODEL)
     mesh = load_mesh(shared_mesh_path("suzanne.ply"))

@@ -111,7 +111,8 @@ class RoundsConfig:
         round 2 reads at 0; measured with the toy model at 20 steps, the share of round 2's read
         texels that start from 0 is then 0.49-0.62 with "last", 0.04-0.09 "latest", 0.01-0.03
         "views" on bunny and suzanne; after the default footprint write "last" 0.09, "views"
-        0.01 on suzanne, ``tests/test_round2_start.py``).
+        0.015 on suzanne, ``tests/test_round2_start.py``; "views" 0.014-0.028 on "an object",
+        8 seeds: the texels only sub-pixel rays past a silhouette show start from 0).
     advance_unvisited : carry texels no view of a step visited to the next level with a DDIM step
         on their latest x0 (default; Algorithm 1 leaves them a level behind).
     sync_steps : the first steps of round 1 as synchronized-x0 texture DDIM

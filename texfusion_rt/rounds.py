@@ -23,8 +23,8 @@ start from 0 (the latent prior mean), so they are pure noise at t = 500. That is
 the views show them, projected densely onto round 2's texture (:func:`project_views`), because a
 round-1 view's pixel centers show a fifth to an eighth of the texels it covers: after Algorithm 1's
 nearest-texel write "last" leaves 0.51-0.62 of the texels round 2 reads at 0, after the default
-footprint write (below) 0.09, "views" 0.01 either way (toy model, 20 steps, bunny and suzanne; the
-run report's ``round2_start_from_zero``).
+footprint write (below) 0.09, "views" 0.014-0.03 either way (toy model, 20 steps, bunny and
+suzanne; the run report's ``round2_start_from_zero``).
 
 Randomness, in order from the one generator: round-1 camera jitter for all steps (each step
 ``2 * copies * 9`` uniforms, see :func:`~texfusion_rt.cameras.jitter_cameras`), z_T (H1, W1, C)
@@ -35,7 +35,9 @@ Sampler defaults beyond the paper, each measured with the toy model on "an objec
 whose colour nothing but the sampler keeps the same from every side (``bench/bench_toy.py``, 20
 steps, bunny | suzanne; Delta E: the cross-view disagreement of the decoded views,
 :mod:`~texfusion_rt.consistency`; ``--ablation`` prints one row per setting, 4 seeds, the others
-at their defaults; the defaults give 7.6 | 6.5, the independent sampler 27.2 | 27.7):
+at their defaults; the defaults give 7.5 | 6.4, the independent sampler 27.2 | 27.7; the other
+rows were measured before :func:`project_views` cast its sub-pixel rays inside hit pixels only,
+when the defaults gave 7.6 | 6.5):
 
 * ``footprint1 = footprint2 = 3``: a view writes every texel its hit pixels cover (3 x 3 rays per
   pixel, each texel from the pixel that covers most of it,
@@ -65,15 +67,15 @@ at their defaults; the defaults give 7.6 | 6.5, the independent sampler 27.2 | 2
   7.7 | 6.4, suzanne green on every seed).
 * ``round2_from = "views"`` (above; "last": 8.1 | 6.5, "latest" 7.5 | 6.4; with the footprint write
   "last" leaves 0.09 of round 2's read texels at 0, 0.62 with the nearest-texel write, "views"
-  0.01 either way: suzanne, ``tests/test_round2_start.py``) and ``advance_unvisited = True``:
+  0.015 either way: suzanne, ``tests/test_round2_start.py``) and ``advance_unvisited = True``:
   texels no view of a step visited take a DDIM step on their latest x0 instead of staying a level
   behind (8.0 | 6.7 without; under the point-mass oracle the standardized std at t = 300 of the
   texels the last step's views missed is 1.03 | 1.05 with it, 1.46 | 1.55 without,
   ``tests/test_sims_oracle.py``).
 
 Together, over seeds 0-7: one colour per texture (single-colour fraction 0.97 | 0.98, >= 0.91 |
-0.96 on every seed, chroma >= 42 | 42), Delta E 8.1 | 6.4 against 32.6 | 32.2 for the independent
-sampler (0.25 | 0.20; seeds 0-3: 0.28 | 0.23), three colour classes on each mesh (bunny cyan x5,
+0.96 on every seed, chroma >= 41 | 42), Delta E 7.9 | 6.4 against 32.6 | 32.2 for the independent
+sampler (0.24 | 0.20; seeds 0-3: 0.27 | 0.23), three colour classes on each mesh (bunny cyan x5,
 green x2, yellow; suzanne green x6, yellow, cyan), named colours 8/8 on both meshes; the paper's
 settings (own backgrounds, tau1 0.5, round 2 from the last x0, texels left behind, nearest-texel
 write) give 9.6 | 8.1 with every seed yellow. What is left: the seeds keep fewer colours than
@@ -143,16 +145,21 @@ def project_views(x0_views: np.ndarray, cameras: Sequence[Camera], raycaster, te
     rendered through the camera's buffers at ``resolution * supersample``, so a texel smaller
     than a latent pixel still takes the value of the pixel that covers it (an odd factor keeps
     each pixel's own center ray, so every texel the view reads is among them); where views overlap,
-    the one with the best view quality wins (Eq. 4's rule). Returns (H, W, C) float32, 0 where no
-    view sees the texel, and the (H, W) bool mask of the texels some view sees.
+    the one with the best view quality wins (Eq. 4's rule). Sub-pixel rays are cast inside the
+    view's hit pixels only (:func:`footprint_source`): a ray past the silhouette of a pixel whose
+    centre missed the mesh would carry that pixel's background x0 onto the surface (5-8 % of the
+    texels on bunny and suzanne, measured). Returns (H, W, C) float32, 0 where no view sees the
+    texel, and the (H, W) bool mask of the texels some view sees.
     """
     H, W = tex_shape
     C = x0_views.shape[1]
     out = np.zeros((H * W, C), np.float32)
     best = np.full(H * W, -np.inf, np.float32)
     s = int(supersample)
+    fine = footprint_source(raycaster, tex_shape, resolution, s)
     for x0, cam in zip(x0_views, cameras):
-        plan = plan_view(raycaster.buffers(cam, tex_shape, resolution * s))
+        own = raycaster.buffers(cam, tex_shape, resolution, depth=None)
+        plan = plan_view(own if fine is None else fine(cam, own))
         up = np.repeat(np.repeat(np.asarray(x0, np.float32), s, axis=1), s, axis=2).reshape(C, -1)
         mean = inverse_render_mean(plan, up)
         win = plan.quality > best[plan.texels]
