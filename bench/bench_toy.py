@@ -158,7 +158,7 @@ def two_tone_views(model, meshes, shapes: int = 8, steps: int = 20) -> None:
     from types import SimpleNamespace
 
     from texfusion_rt.cameras import fit_fov, orbit_camera
-    from texfusion_rt.consistency import NAMED_COLOURS, delta_e, srgb_to_lab
+    from texfusion_rt.consistency import two_tone_split
     from texfusion_rt.evaluation import single_view_samples, two_tone_colours
     from texfusion_rt.raycast import RayCaster
 
@@ -176,17 +176,16 @@ def two_tone_views(model, meshes, shapes: int = 8, steps: int = 20) -> None:
         t0 = time.perf_counter()
         parts = []
         for prompt in TWO_TONE:
-            first, second = (srgb_to_lab(np.asarray(NAMED_COLOURS[c], np.float64)) for c in two_tone_colours(prompt))
+            first, second = two_tone_colours(prompt)
             shares = []
             for mesh in group:
                 caster = RayCaster.from_mesh(mesh)
                 for az in (0.0, 135.0):
                     cam = orbit_camera(az, 30.0, fit_fov(mesh.vertices, [orbit_camera(az, 30.0, 60.0)]))
                     view = single_view_samples(model, mesh, prompt, [0], steps=steps, camera=cam)[0]
-                    xyz, hit = caster.surface_points(cam, view.image.shape[0])
-                    y, lab = xyz[..., 1][hit], srgb_to_lab(view.image[hit].astype(np.float64))
-                    near_first = delta_e(lab, first[None]) < delta_e(lab, second[None])
-                    shares.append((near_first[y > 0].mean(), (~near_first[y < 0]).mean()))
+                    xyz, _ = caster.surface_points(cam, view.image.shape[0])
+                    tt = two_tone_split(xyz, view.image, first, second, mask=view.hit)
+                    shares.append((tt.upper, tt.lower))
             sh = np.array(shares)
             parts.append(f"{prompt}: {sh[:, 0].mean():.2f}/{sh[:, 1].mean():.2f}, "
                          f"{int((sh >= 0.9).all(axis=1).sum())}/{len(sh)} views >= 0.9 on both")
