@@ -2,8 +2,8 @@
 
 ``texfusion-rt export toy OUT`` renders its training data with the runtime's own ray caster and
 SD2-depth map convention (:class:`texfusion_rt.raycast.RayCaster`), trains a VAE and a
-depth-conditioned UNet at toy widths (the CLIP text encoder stays frozen at its random
-initialisation: captions only need distinct embeddings), saves the result as a diffusers folder
+depth-conditioned UNet at toy widths together with the tiny CLIP text encoder (from its random
+initialisation, at a lower learning rate), saves the result as a diffusers folder
 (``unet/ vae/ text_encoder/ tokenizer/ scheduler/``) and exports that folder through
 :func:`~texfusion_rt.export.sd2_depth.load_diffusers` and
 :func:`~texfusion_rt.export.sd2_depth.write_folder`, exactly the path a user's real checkpoint
@@ -291,7 +291,14 @@ def random_caption(rng: np.random.Generator, mix: dict) -> tuple[str, np.ndarray
 def random_camera(vertices: np.ndarray, rng: np.random.Generator):
     """An orbit camera as the runtime places them: distance 1.5, elevation mostly around the
     30-degree ring (some level, some near the top view), FOV between the tight fit and the
-    bounding-sphere fit."""
+    bounding-sphere fit.
+
+    Measured: cameras drawn from the runtime's own ones instead (elevation 20-40 for 78 %, the
+    top view 78-90 for 14 %, level for 8 %; FOV round 1's sphere fit 40 %, round 2's nine-camera
+    fit 40 %, between 20 %; seed 0, --minutes 43, 4414 UNet steps) trained to a lower loss (VAE
+    23.47 dB, eps MSE 0.0338) and balanced the single-view split (held-out shapes 0.80/0.92,
+    0.83/0.91), but SIMS at 20 steps gave named colours 6/8 on bunny and suzanne (red -> orange,
+    orange -> yellow) and two-tone 0.93/0.89, 0.95/0.87 | 0.58/1.00, 0.62/0.99: not kept."""
     u = rng.random()
     el = rng.uniform(10, 50) if u < 0.7 else (rng.uniform(-10, 10) if u < 0.82 else rng.uniform(65, 90))
     cam = orbit_camera(rng.uniform(0, 360), el, 60.0)
