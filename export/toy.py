@@ -298,7 +298,11 @@ def random_camera(vertices: np.ndarray, rng: np.random.Generator):
     fit 40 %, between 20 %; seed 0, --minutes 43, 4414 UNet steps) trained to a lower loss (VAE
     23.47 dB, eps MSE 0.0338) and balanced the single-view split (held-out shapes 0.80/0.92,
     0.83/0.91), but SIMS at 20 steps gave named colours 6/8 on bunny and suzanne (red -> orange,
-    orange -> yellow) and two-tone 0.93/0.89, 0.95/0.87 | 0.58/1.00, 0.62/0.99: not kept."""
+    orange -> yellow) and two-tone 0.93/0.89, 0.95/0.87 | 0.58/1.00, 0.62/0.99: not kept. The
+    same run continued for 5602 more UNet steps on the same data (past the 45-minute budget):
+    held-out split 0.86/0.93, 0.86/0.93, named 7/8 | 7/8 (red -> orange), two-tone 0.96/0.87,
+    0.95/0.90 | 0.59/1.00, 0.63/0.99: longer training sharpens the single views, and suzanne's
+    texture still splits at y = +0.1."""
     u = rng.random()
     el = rng.uniform(10, 50) if u < 0.7 else (rng.uniform(-10, 10) if u < 0.82 else rng.uniform(65, 90))
     cam = orbit_camera(rng.uniform(0, 360), el, 60.0)
