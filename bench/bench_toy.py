@@ -3,6 +3,7 @@
     OMP_WAIT_POLICY=PASSIVE python bench/bench_toy.py [--model models/toy-sd2-depth]
         [--steps 10,20,50] [--seeds 4] [--meshes bunny.ply,suzanne.ply] [--grid docs/toy-grid.png]
         [--only named,two-tone,free] [--set KEY=VALUE ...] [--ablation ROWS] [--two-tone-views]
+        [--two-tone-by-view]
 
 Prints, from the model's manifest, the training's wall time per phase and final losses; the model
 gate (16 single-view plain-DDIM samples of "an object": how many are one saturated colour, how
@@ -19,6 +20,8 @@ many colour classes); then per step count and sampler (``sims``, ``independent``
 ``--grid`` writes a picture grid (prompt x mesh turntable previews) for the README.
 ``--two-tone-views`` measures the two-tone split of single views alone (no sampler), on the
 meshes and on held-out procedural shapes: is a shortfall the model's or the sampler's?
+``--two-tone-by-view`` splits each two-tone SIMS texture and, alone, each of its final decoded
+views: is a texture's shortfall every view's, or the one view's that owns those texels?
 """
 
 from __future__ import annotations
@@ -205,6 +208,28 @@ def ablation(model, meshes, args) -> None:
                       f"| {r['free']} ({time.perf_counter() - t0:.0f} s)", flush=True)
 
 
+def two_tone_by_view(model, meshes, steps: int, extra: list) -> None:
+    """Each two-tone prompt's SIMS texture (seed 0) split as the texture counts it (seen texels)
+    and, on area-uniform surface points, by each final decoded view alone
+    (``consistency.two_tone_by_view``): is a shortfall every view's, or one view's that the
+    quality aggregation lets own those texels?"""
+    from texfusion_rt.consistency import two_tone_by_view as by_view
+    from texfusion_rt.evaluation import texture_figures, two_tone_colours
+    from texfusion_rt.raycast import RayCaster
+
+    for mesh in meshes:
+        for prompt in TWO_TONE:
+            t0 = time.perf_counter()
+            f = texture_figures(mesh, prompt, model, seed=0, overrides=[f"rounds.steps={steps}"] + extra)
+            a = f.asset
+            views = by_view(a.views, a.cameras, RayCaster.from_mesh(a.mesh), *two_tone_colours(prompt),
+                            rng=np.random.default_rng(0))
+            print(f"two-tone by view, {Path(mesh.source).name}, {prompt}, steps {steps}: texture "
+                  f"{f.two_tone.upper:.2f}/{f.two_tone.lower:.2f} ({time.perf_counter() - t0:.0f} s)")
+            print("  " + " ".join(f"{c.azimuth_deg:.0f}/{c.elevation_deg:.0f}: {t.upper:.2f}/{t.lower:.2f}"
+                                  for c, t in zip(a.cameras, views)))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--model", type=Path, default=MODEL)
@@ -218,6 +243,8 @@ def main() -> None:
     ap.add_argument("--set", dest="overrides", action="append", default=[])
     ap.add_argument("--two-tone-views", action="store_true",
                     help="only the two-tone split of single views, on the meshes and on held-out procedural shapes")
+    ap.add_argument("--two-tone-by-view", action="store_true",
+                    help="only the two-tone split of each SIMS texture and of each of its final views (first of --steps)")
     ap.add_argument("--ablation", default=None,
                     help="comma-separated rows of ABLATION to run (or 'all') on the colour-free prompt")
     args = ap.parse_args()
@@ -232,6 +259,9 @@ def main() -> None:
         return
     if args.two_tone_views:
         two_tone_views(model, meshes)
+        return
+    if args.two_tone_by_view:
+        two_tone_by_view(model, meshes, int(args.steps.split(",")[0]), args.overrides)
         return
     training_figures(args.model)
     if not args.no_gate:

@@ -17,6 +17,7 @@ from texfusion_rt.consistency import (
     nearest_named,
     single_colour_fraction,
     srgb_to_lab,
+    two_tone_by_view,
     two_tone_split,
 )
 from texfusion_rt.raycast import RayCaster
@@ -127,6 +128,30 @@ def test_views_that_disagree_score_high(bunny_scene):
     # the same red everywhere agrees
     same = _render(caster, cams, lambda n, xyz: np.broadcast_to(red, xyz.shape))
     assert cross_view_disagreement(same, cams, caster, points=pts).mean < 1e-6
+
+
+def test_two_tone_by_view_tells_the_view_that_is_upside_down(bunny_scene):
+    mesh, caster, cams = bunny_scene
+    red, blue = np.array(NAMED_COLOURS["red"]), np.array(NAMED_COLOURS["blue"])
+
+    def split(n, xyz):  # red above mid-height, blue below; view 2 upside down
+        up = (xyz[:, 1:2] > 0) != (n == 2)
+        return np.where(up, red, blue)
+
+    views = _render(caster, cams, split)
+    res = two_tone_by_view(views, cams, caster, "red", "blue", n_points=8000, rng=np.random.default_rng(3))
+    assert len(res) == len(cams)
+    for n, t in enumerate(res):
+        assert t.n_upper > 200 and t.n_lower > 200, (n, t)
+        if n == 2:
+            assert t.upper < 0.05 and t.lower < 0.05, t
+        else:  # nearest-pixel sampling misses only along the boundary
+            assert t.upper > 0.95 and t.lower > 0.9, (n, t)
+    # a half no view sees has a NaN share, not 0 or 1
+    above_all = two_tone_by_view(views, cams, caster, "red", "blue", n_points=2000, mid=10.0)
+    assert all(t.n_upper == 0 and np.isnan(t.upper) and t.n_lower > 0 for t in above_all)
+    with pytest.raises(ValueError):
+        two_tone_by_view(views[:3], cams, caster, "red", "blue")
 
 
 def test_disagreement_rejects_mismatched_views(bunny_scene):

@@ -194,29 +194,13 @@ def cross_view_disagreement(
     score about 0 (sampling error only); views painted red and blue on alternate cameras score
     far above 30.
     """
-    views = np.asarray(views)
-    if views.ndim != 4 or views.shape[-1] != 3 or len(views) != len(cameras):
-        raise ValueError(f"views must be (N, H, W, 3) for {len(cameras)} cameras, got shape {views.shape}")
+    views, pts = _views_and_points(views, cameras, caster, points, n_points, rng)
     N, H, W, _ = views.shape
-    if points is None:
-        rng = np.random.default_rng(0) if rng is None else rng
-        points, _ = sample_surface(caster.vertices, caster.faces, int(n_points), rng)
-    pts = np.asarray(points, np.float64).reshape(-1, 3)
     n = len(pts)
-    sees = np.asarray(caster.visibility(list(cameras), pts), bool)  # (N, n)
+    sees = np.zeros((N, n), bool)
     lab = np.full((N, n, 3), np.nan)
-    for v, cam in enumerate(cameras):
-        pq, z = cam.project(pts, H, W)
-        col = np.floor(pq[:, 0])
-        row = np.floor(pq[:, 1])
-        sees[v] &= (z > 0) & (col >= 0) & (col < W) & (row >= 0) & (row < H)
-        k = np.flatnonzero(sees[v])
-        r, c = row[k].astype(np.int64), col[k].astype(np.int64)
-        pix_xyz, pix_hit = caster.surface_points(cam, (H, W))
-        footprint = 2.0 * z[k] * cam.tan_half_fov / H
-        near = pix_hit[r, c] & (np.linalg.norm(pix_xyz[r, c] - pts[k], axis=1) <= pixel_tolerance * footprint)
-        sees[v, k[~near]] = False
-        k, r, c = k[near], r[near], c[near]
+    for v, (k, r, c) in enumerate(_view_pixels(cameras, caster, pts, H, W, pixel_tolerance)):
+        sees[v, k] = True
         lab[v, k] = srgb_to_lab(views[v, r, c])
     count = sees.sum(axis=0)
     use = count >= max(int(min_views), 1)
@@ -233,6 +217,64 @@ def cross_view_disagreement(
         view_lab = np.where(per_view[:, None] > 0, lab_sum / per_view[:, None], np.nan)
     return Disagreement(mean=float(spread.mean()), points=int(use.sum()), spread=spread, view_lab=view_lab,
                         views_per_point=float(count[use].mean()))
+
+
+def _views_and_points(views, cameras, caster, points, n_points, rng) -> tuple[np.ndarray, np.ndarray]:
+    """The views checked against the cameras, and the points: given, or ``n_points`` area-uniform
+    ones drawn from ``rng`` (None: ``default_rng(0)``)."""
+    views = np.asarray(views)
+    if views.ndim != 4 or views.shape[-1] != 3 or len(views) != len(cameras):
+        raise ValueError(f"views must be (N, H, W, 3) for {len(cameras)} cameras, got shape {views.shape}")
+    if points is None:
+        rng = np.random.default_rng(0) if rng is None else rng
+        points, _ = sample_surface(caster.vertices, caster.faces, int(n_points), rng)
+    return views, np.asarray(points, np.float64).reshape(-1, 3)
+
+
+def _view_pixels(cameras: Sequence[Camera], caster, pts: np.ndarray, H: int, W: int,
+                 pixel_tolerance: float) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Per camera, (k, row, col): the indices of the points it sees and the pixels showing them
+    (the visibility rule of :func:`cross_view_disagreement`)."""
+    sees = np.asarray(caster.visibility(list(cameras), pts), bool)  # (N, n)
+    out = []
+    for v, cam in enumerate(cameras):
+        pq, z = cam.project(pts, H, W)
+        col = np.floor(pq[:, 0])
+        row = np.floor(pq[:, 1])
+        k = np.flatnonzero(sees[v] & (z > 0) & (col >= 0) & (col < W) & (row >= 0) & (row < H))
+        r, c = row[k].astype(np.int64), col[k].astype(np.int64)
+        pix_xyz, pix_hit = caster.surface_points(cam, (H, W))
+        footprint = 2.0 * z[k] * cam.tan_half_fov / H
+        near = pix_hit[r, c] & (np.linalg.norm(pix_xyz[r, c] - pts[k], axis=1) <= pixel_tolerance * footprint)
+        out.append((k[near], r[near], c[near]))
+    return out
+
+
+def two_tone_by_view(
+    views: np.ndarray,
+    cameras: Sequence[Camera],
+    caster,
+    first: Colour,
+    second: Colour,
+    points: np.ndarray | None = None,
+    n_points: int = 20000,
+    rng: np.random.Generator | None = None,
+    mid: float = 0.0,
+    pixel_tolerance: float = 2.0,
+) -> list[TwoTone]:
+    """The two-tone split (:func:`two_tone_split`) of each view on its own, over the surface
+    points it sees, so a texture's shortfall can be traced to every view or to one of them.
+
+    views, cameras, caster, points, n_points, rng, pixel_tolerance : as for
+    :func:`cross_view_disagreement` (area-uniform points by default, seen by the same rule; a
+    view's colour at a point is its nearest pixel's). first, second, mid : as for
+    :func:`two_tone_split`. Returns one :class:`TwoTone` per view, in camera order (NaN shares
+    for a half the view does not see).
+    """
+    views, pts = _views_and_points(views, cameras, caster, points, n_points, rng)
+    _, H, W, _ = views.shape
+    return [two_tone_split(pts[k], views[v, r, c], first, second, mid=mid)
+            for v, (k, r, c) in enumerate(_view_pixels(cameras, caster, pts, H, W, pixel_tolerance))]
 
 
 # ------------------------------------------------------------------------ colour of a texture
