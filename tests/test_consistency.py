@@ -131,7 +131,7 @@ def test_views_that_disagree_score_high(bunny_scene):
 
 
 def test_two_tone_by_view_tells_the_view_that_is_upside_down(bunny_scene):
-    mesh, caster, cams = bunny_scene
+    _, caster, cams = bunny_scene
     red, blue = np.array(NAMED_COLOURS["red"]), np.array(NAMED_COLOURS["blue"])
 
     def split(n, xyz):  # red above mid-height, blue below; view 2 upside down

@@ -194,12 +194,11 @@ def cross_view_disagreement(
     score about 0 (sampling error only); views painted red and blue on alternate cameras score
     far above 30.
     """
-    views, pts = _views_and_points(views, cameras, caster, points, n_points, rng)
-    N, H, W, _ = views.shape
-    n = len(pts)
+    views, pts, per_view = _view_samples(views, cameras, caster, points, n_points, rng, pixel_tolerance)
+    N, n = len(views), len(pts)
     sees = np.zeros((N, n), bool)
     lab = np.full((N, n, 3), np.nan)
-    for v, (k, r, c) in enumerate(_view_pixels(cameras, caster, pts, H, W, pixel_tolerance)):
+    for v, (k, r, c) in enumerate(per_view):
         sees[v, k] = True
         lab[v, k] = srgb_to_lab(views[v, r, c])
     count = sees.sum(axis=0)
@@ -219,24 +218,22 @@ def cross_view_disagreement(
                         views_per_point=float(count[use].mean()))
 
 
-def _views_and_points(views, cameras, caster, points, n_points, rng) -> tuple[np.ndarray, np.ndarray]:
-    """The views checked against the cameras, and the points: given, or ``n_points`` area-uniform
-    ones drawn from ``rng`` (None: ``default_rng(0)``)."""
+def _view_samples(views, cameras: Sequence[Camera], caster, points, n_points: int, rng,
+                  pixel_tolerance: float) -> tuple[np.ndarray, np.ndarray, list]:
+    """(views, points, per camera (k, row, col)): the views checked against the cameras; the
+    points given, or ``n_points`` area-uniform ones drawn from ``rng`` (None: ``default_rng(0)``);
+    and per camera the indices of the points it sees and the pixels showing them (the visibility
+    rule of :func:`cross_view_disagreement`)."""
     views = np.asarray(views)
     if views.ndim != 4 or views.shape[-1] != 3 or len(views) != len(cameras):
         raise ValueError(f"views must be (N, H, W, 3) for {len(cameras)} cameras, got shape {views.shape}")
+    _, H, W, _ = views.shape
     if points is None:
         rng = np.random.default_rng(0) if rng is None else rng
         points, _ = sample_surface(caster.vertices, caster.faces, int(n_points), rng)
-    return views, np.asarray(points, np.float64).reshape(-1, 3)
-
-
-def _view_pixels(cameras: Sequence[Camera], caster, pts: np.ndarray, H: int, W: int,
-                 pixel_tolerance: float) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    """Per camera, (k, row, col): the indices of the points it sees and the pixels showing them
-    (the visibility rule of :func:`cross_view_disagreement`)."""
+    pts = np.asarray(points, np.float64).reshape(-1, 3)
     sees = np.asarray(caster.visibility(list(cameras), pts), bool)  # (N, n)
-    out = []
+    per_view = []
     for v, cam in enumerate(cameras):
         pq, z = cam.project(pts, H, W)
         col = np.floor(pq[:, 0])
@@ -246,8 +243,8 @@ def _view_pixels(cameras: Sequence[Camera], caster, pts: np.ndarray, H: int, W: 
         pix_xyz, pix_hit = caster.surface_points(cam, (H, W))
         footprint = 2.0 * z[k] * cam.tan_half_fov / H
         near = pix_hit[r, c] & (np.linalg.norm(pix_xyz[r, c] - pts[k], axis=1) <= pixel_tolerance * footprint)
-        out.append((k[near], r[near], c[near]))
-    return out
+        per_view.append((k[near], r[near], c[near]))
+    return views, pts, per_view
 
 
 def two_tone_by_view(
@@ -271,10 +268,8 @@ def two_tone_by_view(
     :func:`two_tone_split`. Returns one :class:`TwoTone` per view, in camera order (NaN shares
     for a half the view does not see).
     """
-    views, pts = _views_and_points(views, cameras, caster, points, n_points, rng)
-    _, H, W, _ = views.shape
-    return [two_tone_split(pts[k], views[v, r, c], first, second, mid=mid)
-            for v, (k, r, c) in enumerate(_view_pixels(cameras, caster, pts, H, W, pixel_tolerance))]
+    views, pts, per_view = _view_samples(views, cameras, caster, points, n_points, rng, pixel_tolerance)
+    return [two_tone_split(pts[k], views[v, r, c], first, second, mid=mid) for v, (k, r, c) in enumerate(per_view)]
 
 
 # ------------------------------------------------------------------------ colour of a texture
