@@ -28,7 +28,7 @@ import numpy as np
 
 from . import __version__, outputs, preview
 from .bake import bake_texture, rasterize_uv, seen_by_samples
-from .colorfield import fit_color_field
+from .colorfield import ColorField, fit_color_field
 from .config import TextureConfig
 from .errors import Cancelled, ConfigError, OutputError
 from .guidance import guidance_for
@@ -320,28 +320,12 @@ def texture_steps(job: Job) -> Requests[TexturedAsset]:
         images = mdl.vae_decode(x0)  # (N, 3, 8h, 8w) in [-1, 1]
         views = np.clip((np.transpose(images, (0, 2, 3, 1)) + 1.0) * 0.5, 0.0, 1.0).astype(np.float32)
 
+    cameras = [buf.camera for buf in two.views]
     with timer.stage("colour field"):
-        xyz, masks = [], []
-        for buf in two.views:
-            pts, hit = caster.surface_points(buf.camera, views.shape[1:3])
-            xyz.append(pts)
-            masks.append(hit)
-        if not any(m.any() for m in masks):
-            raise ConfigError("no camera sees the mesh; check --up/--front and the mesh scale")
-        field_ = fit_color_field(xyz, list(views), masks, cfg.colorfield, rng)
+        fitted = fit_views(caster, cameras, views, cfg, rng)
 
     with timer.stage("bake"):
-        S = cfg.bake.texture_size
-        raster = rasterize_uv(prepared.vertices, prepared.faces, prepared.uv, (S, S))
-        colors = field_.query(raster.xyz)
-        samples = np.concatenate([p[m] for p, m in zip(xyz, masks)])
-        seen = seen_by_samples(raster.xyz, samples)
-        texture = bake_texture(raster, colors, seen=seen, pad_texels=cfg.bake.pad_texels)
-        texture = np.clip(texture, 0.0, 1.0).astype(np.float32)
-        seen_img = np.zeros(S * S, bool)
-        seen_img[raster.texel] = seen
-        texel_xyz = np.zeros((S * S, 3), np.float32)
-        texel_xyz[raster.texel] = raster.xyz
+        baked = bake_views(prepared, fitted, cfg)
 
     report = {
         "texfusion_rt": __version__,
@@ -359,15 +343,70 @@ def texture_steps(job: Job) -> Requests[TexturedAsset]:
         "round2_start_from_zero": (round(float(two.round2_from_zero), 4)
                                    if hasattr(two, "round2_from_zero") else None),
         "views": int(views.shape[0]),
-        "texture_size": S,
-        "texture_coverage": round(float(seen.mean()) if seen.size else 0.0, 4),
-        "atlas_texels": int(raster.n_covered),
+        "texture_size": cfg.bake.texture_size,
+        "texture_coverage": baked.coverage,
+        "atlas_texels": baked.atlas_texels,
         "timings_s": dict(timer.times, total=round(time.perf_counter() - job.t_start, 3)),
         "versions": _versions(),
     }
-    return TexturedAsset(mesh=prepared, texture=texture, views=views, report=report,
-                         seen=seen_img.reshape(S, S), texel_xyz=texel_xyz.reshape(S, S, 3),
-                         cameras=[buf.camera for buf in two.views])
+    return TexturedAsset(mesh=prepared, texture=baked.texture, views=views, report=report,
+                         seen=baked.seen, texel_xyz=baked.texel_xyz, cameras=cameras)
+
+
+@dataclass(frozen=True, eq=False)
+class FittedViews:
+    """The colour field fitted to decoded views (stage 8), with the surface point and hit mask of
+    every view pixel it was fitted to."""
+
+    field: ColorField
+    xyz: list  # per view (H, W, 3) float32
+    masks: list  # per view (H, W) bool
+
+
+@dataclass(frozen=True, eq=False)
+class BakedTexture:
+    """A baked UV texture (stage 9): ``texture`` (S, S, 3) sRGB in [0, 1], ``seen`` (S, S) bool
+    (texels some view saw), ``texel_xyz`` (S, S, 3) their surface points, ``coverage`` the seen
+    share of the atlas's texels and ``atlas_texels`` how many texels the atlas covers."""
+
+    texture: np.ndarray
+    seen: np.ndarray
+    texel_xyz: np.ndarray
+    coverage: float
+    atlas_texels: int
+
+
+def fit_views(caster: RayCaster, cameras, views: np.ndarray, cfg: TextureConfig,
+              rng: np.random.Generator) -> FittedViews:
+    """Distil views (N, H, W, 3) sRGB in [0, 1], seen by ``cameras``, into a colour field: each
+    pixel's colour at the surface point its center ray hits (paper 4.2.2). Draws from ``rng``."""
+    xyz, masks = [], []
+    for camera in cameras:
+        pts, hit = caster.surface_points(camera, views.shape[1:3])
+        xyz.append(pts)
+        masks.append(hit)
+    if not any(m.any() for m in masks):
+        raise ConfigError("no camera sees the mesh; check --up/--front and the mesh scale")
+    return FittedViews(fit_color_field(xyz, list(views), masks, cfg.colorfield, rng), xyz, masks)
+
+
+def bake_views(prepared: PreparedMesh, fitted: FittedViews, cfg: TextureConfig) -> BakedTexture:
+    """The colour field queried at every texel of the mesh's UV atlas, texels no view saw filled
+    from their seen neighbours (:mod:`texfusion_rt.bake`)."""
+    S = cfg.bake.texture_size
+    raster = rasterize_uv(prepared.vertices, prepared.faces, prepared.uv, (S, S))
+    colors = fitted.field.query(raster.xyz)
+    samples = np.concatenate([p[m] for p, m in zip(fitted.xyz, fitted.masks)])
+    seen = seen_by_samples(raster.xyz, samples)
+    texture = bake_texture(raster, colors, seen=seen, pad_texels=cfg.bake.pad_texels)
+    seen_img = np.zeros(S * S, bool)
+    seen_img[raster.texel] = seen
+    texel_xyz = np.zeros((S * S, 3), np.float32)
+    texel_xyz[raster.texel] = raster.xyz
+    return BakedTexture(texture=np.clip(texture, 0.0, 1.0).astype(np.float32), seen=seen_img.reshape(S, S),
+                        texel_xyz=texel_xyz.reshape(S, S, 3),
+                        coverage=round(float(seen.mean()) if seen.size else 0.0, 4),
+                        atlas_texels=int(raster.n_covered))
 
 
 class _RequestCount:
