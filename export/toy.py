@@ -52,7 +52,7 @@ import torch
 import trimesh
 
 from texfusion_rt.cameras import fit_fov, orbit_camera, sphere_fov
-from texfusion_rt.consistency import NAMED_COLOURS
+from texfusion_rt.consistency import NAMED_COLOURS, two_tone_views
 from texfusion_rt.mesh import normalize_transform
 from texfusion_rt.raycast import RayCaster
 from texfusion_rt.schedule import alphas_cumprod
@@ -317,9 +317,7 @@ def render_view(caster: RayCaster, camera, size: int, latent: int, upper: np.nda
     """Flat-albedo picture (size, size, 3) uint8 (2x2 supersampled, white background; colour
     ``upper`` where world y > 0, ``lower`` below) and the SD2-depth map (latent, latent) float32
     of the runtime's convention."""
-    xyz, hit = caster.surface_points(camera, size * ss)
-    col = np.where((xyz[..., 1:2] > 0.0), upper, lower)
-    img = np.where(hit[..., None], col, BACKGROUND).reshape(size, ss, size, ss, 3).mean(axis=(1, 3))
+    img = two_tone_views(caster, [camera], size, upper, lower, supersample=ss, background=BACKGROUND)[0]
     depth = caster.buffers(camera, (8, 8), latent).depth
     return np.round(img * 255).astype(np.uint8), depth.astype(np.float32)
 

@@ -19,6 +19,7 @@ from texfusion_rt.consistency import (
     srgb_to_lab,
     two_tone_by_view,
     two_tone_split,
+    two_tone_views,
 )
 from texfusion_rt.raycast import RayCaster
 from texfusion_rt.texsize import round_fovs
@@ -152,6 +153,27 @@ def test_two_tone_by_view_tells_the_view_that_is_upside_down(bunny_scene):
     assert all(t.n_upper == 0 and np.isnan(t.upper) and t.n_lower > 0 for t in above_all)
     with pytest.raises(ValueError):
         two_tone_by_view(views[:3], cams, caster, "red", "blue")
+
+
+def test_two_tone_views_paint_the_split_each_camera_sees(bunny_scene):
+    _, caster, cams = bunny_scene
+    red, blue = np.array(NAMED_COLOURS["red"]), np.array(NAMED_COLOURS["blue"])
+    one = two_tone_views(caster, cams, SIZE, "red", "blue", supersample=1, background=0.5)
+    ref = _render(caster, cams, lambda n, xyz: np.where(xyz[:, 1:2] > 0, red, blue))
+    np.testing.assert_allclose(one, ref, atol=1e-6)
+    # supersampled: each pixel is the mean of its sub-pixel rays, so most pixels inside one half
+    # keep its colour exactly (those at the split or the silhouette blend)
+    ss = two_tone_views(caster, cams[:2], SIZE, red, blue, supersample=2)
+    assert ss.shape == (2, SIZE, SIZE, 3) and ss.min() >= 0 and ss.max() <= 1
+    inside = np.all(one[:2] == red, axis=-1)
+    assert inside.sum() > 100
+    assert (np.abs(ss[inside] - red).max(axis=-1) < 1e-9).mean() > 0.8
+    # a mid above the mesh paints every hit pixel the second colour
+    low = two_tone_views(caster, cams[:1], SIZE, "red", "blue", mid=10.0, supersample=1, background=0.5)
+    hit = np.any(ref[0] != 0.5, axis=-1)
+    np.testing.assert_allclose(low[0][hit], np.broadcast_to(blue, (hit.sum(), 3)))
+    with pytest.raises(ValueError):
+        two_tone_views(caster, cams, SIZE, "red", "mauve")
 
 
 def test_disagreement_rejects_mismatched_views(bunny_scene):

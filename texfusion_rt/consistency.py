@@ -129,8 +129,8 @@ def nearest_named(rgb: Sequence[float] | np.ndarray) -> str:
     return _nearest_named_lab(srgb_to_lab(rgb))
 
 
-def _as_lab(colour: Colour) -> np.ndarray:
-    """(3,) Lab of a name in NAMED_COLOURS or of an sRGB triple."""
+def _as_srgb(colour: Colour) -> np.ndarray:
+    """(3,) float64 sRGB of a name in NAMED_COLOURS or of an sRGB triple."""
     if isinstance(colour, str):
         if colour not in NAMED_COLOURS:
             raise ValueError(f"unknown colour name {colour!r}; known: {', '.join(_NAMES)}")
@@ -138,7 +138,12 @@ def _as_lab(colour: Colour) -> np.ndarray:
     rgb = np.asarray(colour, np.float64)
     if rgb.shape != (3,):
         raise ValueError(f"a colour is a name or an sRGB triple, got shape {rgb.shape}")
-    return srgb_to_lab(rgb)
+    return rgb
+
+
+def _as_lab(colour: Colour) -> np.ndarray:
+    """(3,) Lab of a name in NAMED_COLOURS or of an sRGB triple."""
+    return srgb_to_lab(_as_srgb(colour))
 
 
 # ------------------------------------------------------------------------- views on a surface
@@ -369,3 +374,33 @@ def two_tone_split(
     upper = float((d_first[up] < d_second[up]).mean()) if n_up else float("nan")
     lower = float((d_second[down] < d_first[down]).mean()) if n_down else float("nan")
     return TwoTone(upper=upper, lower=lower, n_upper=n_up, n_lower=n_down)
+
+
+def two_tone_views(
+    caster,
+    cameras: Sequence[Camera],
+    size: int,
+    first: Colour,
+    second: Colour,
+    mid: float = 0.0,
+    supersample: int = 2,
+    background: float = 1.0,
+) -> np.ndarray:
+    """The two-tone answer as each camera shows it: flat ``first`` where the surface lies above
+    ``mid`` (world y), ``second`` below, grey level ``background`` where a ray misses the mesh.
+
+    The toy model's two-tone training pictures are these, and decoded views replaced by them
+    measure what the colour field and the bake (or a VAE round trip) lose of an exact split.
+    caster : a :class:`~texfusion_rt.raycast.RayCaster` of the mesh. Each pixel is the mean of
+    ``supersample`` x ``supersample`` sub-pixel rays. Returns (N, size, size, 3) float64 sRGB.
+    """
+    up, down = _as_srgb(first), _as_srgb(second)
+    ss = int(supersample)
+    if ss < 1 or size < 1:
+        raise ValueError(f"two_tone_views: size {size} and supersample {supersample} must be >= 1")
+    out = np.empty((len(cameras), size, size, 3), np.float64)
+    for k, camera in enumerate(cameras):
+        xyz, hit = caster.surface_points(camera, size * ss)
+        colour = np.where(xyz[..., 1:2] > mid, up, down)
+        out[k] = np.where(hit[..., None], colour, background).reshape(size, ss, size, ss, 3).mean(axis=(1, 3))
+    return out
