@@ -3,7 +3,7 @@
     OMP_WAIT_POLICY=PASSIVE python bench/bench_toy.py [--model models/toy-sd2-depth]
         [--steps 10,20,50] [--seeds 4] [--meshes bunny.ply,suzanne.ply] [--grid docs/toy-grid.png]
         [--only named,two-tone,free] [--set KEY=VALUE ...] [--ablation ROWS] [--two-tone-views]
-        [--two-tone-by-view]
+        [--two-tone-by-view] [--two-tone-ceiling]
 
 Prints, from the model's manifest, the training's wall time per phase and final losses; the model
 gate (16 single-view plain-DDIM samples of "an object": how many are one saturated colour, how
@@ -22,6 +22,9 @@ many colour classes); then per step count and sampler (``sims``, ``independent``
 meshes and on held-out procedural shapes: is a shortfall the model's or the sampler's?
 ``--two-tone-by-view`` splits each two-tone SIMS texture and, alone, each of its final decoded
 views: is a texture's shortfall every view's, or the one view's that owns those texels?
+``--two-tone-ceiling`` bakes, from each two-tone SIMS run's cameras, the exact split and its VAE
+round trip (``evaluation.two_tone_ceiling``): what a perfect UNet would get, with and without
+the model's latent space.
 """
 
 from __future__ import annotations
@@ -230,6 +233,24 @@ def two_tone_by_view(model, meshes, steps: int, extra: list) -> None:
                                   for c, t in zip(a.cameras, views)))
 
 
+def two_tone_ceiling(model, meshes, steps: int, extra: list) -> None:
+    """Each two-tone prompt's SIMS texture (seed 0) beside the texture baked from the exact split
+    as its cameras see it, and from the exact split's VAE round trip."""
+    from texfusion_rt.evaluation import texture_figures, two_tone_colours
+    from texfusion_rt.evaluation import two_tone_ceiling as ceiling
+
+    overrides = [f"rounds.steps={steps}"] + extra
+    for mesh in meshes:
+        for prompt in TWO_TONE:
+            t0 = time.perf_counter()
+            f = texture_figures(mesh, prompt, model, seed=0, overrides=overrides)
+            c = ceiling(f.asset, model, *two_tone_colours(prompt), overrides=overrides)
+            print(f"two-tone ceiling, {Path(mesh.source).name}, {prompt}, steps {steps}: SIMS "
+                  f"{f.two_tone.upper:.2f}/{f.two_tone.lower:.2f} | exact views {c.views.upper:.2f}/"
+                  f"{c.views.lower:.2f} | exact views through the VAE {c.vae.upper:.2f}/{c.vae.lower:.2f} "
+                  f"({time.perf_counter() - t0:.0f} s)", flush=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--model", type=Path, default=MODEL)
@@ -243,6 +264,8 @@ def main() -> None:
     ap.add_argument("--set", dest="overrides", action="append", default=[])
     ap.add_argument("--two-tone-views", action="store_true",
                     help="only the two-tone split of single views, on the meshes and on held-out procedural shapes")
+    ap.add_argument("--two-tone-ceiling", action="store_true",
+                    help="only the two-tone split a perfect UNet would bake, with and without the model's VAE")
     ap.add_argument("--two-tone-by-view", action="store_true",
                     help="only the two-tone split of each SIMS texture and of each of its final views (first of --steps)")
     ap.add_argument("--ablation", default=None,
@@ -259,6 +282,9 @@ def main() -> None:
         return
     if args.two_tone_views:
         two_tone_views(model, meshes)
+        return
+    if args.two_tone_ceiling:
+        two_tone_ceiling(model, meshes, int(args.steps.split(",")[0]), args.overrides)
         return
     if args.two_tone_by_view:
         two_tone_by_view(model, meshes, int(args.steps.split(",")[0]), args.overrides)

@@ -206,6 +206,7 @@ def test_vae_encode_samples_posterior_with_rng(model):
     mean, logvar = model.graphs["vae_encoder"].run({"image": img})
     noise = np.random.default_rng(7).standard_normal(mean.shape, dtype=np.float32)
     np.testing.assert_allclose(a, model.scaling_factor * (mean + np.exp(0.5 * logvar) * noise), atol=1e-5)
+    np.testing.assert_allclose(model.vae_encode(img, None), model.scaling_factor * mean, atol=1e-6)
     with pytest.raises(ConfigError, match="multiples of 8"):
         model.vae_encode(img[:, :, :30], rng)
 

@@ -65,6 +65,12 @@ def test_named_colours_land_on_their_colour(model, mesh):
 # Not only on unseen shapes: on 8 held-out procedural shapes of the training generator (single
 # views, azimuth 0 and 135, elevation 30, 20 steps), the model gives 0.83/0.91 (red/blue) and
 # 0.91/0.68 (yellow/purple), and none of the 16 views per pair reaches 0.9 on both halves.
+# The model's VAE is part of it (bench_toy.py --two-tone-ceiling): the exact split as the run's
+# cameras see it bakes to 0.99/1.00, 1.00/1.00 | 1.00/0.99, 1.00/0.95, but through the VAE (encode,
+# decode) to 0.80/1.00, 1.00/0.67 | 0.95/0.61, 1.00/0.00. Suzanne's seen lower half is a sliver at
+# grazing angles (3480 pixels of the nine 128-pixel views against 34498 above mid-height, 71 % of
+# them in 8 x 8 latent blocks shared with the upper half or the background), and the toy VAE
+# keeps one colour per block there; no UNet of this VAE can paint it.
 TWO_TONE_SHORTFALL = {
     ("bunny.ply", "yellow"): "toy model: purple climbs above mid-height on bunny (0.85 below)",
     ("suzanne.ply", "red"): "toy model: blue climbs above mid-height on suzanne (0.52 above)",
@@ -86,6 +92,26 @@ def test_two_tone_comes_out_the_right_way_up(model, mesh, first, second, request
     assert tt.n_upper > 100 and tt.n_lower > 100
     assert tt.upper >= 0.9 and tt.lower >= 0.9, (
         f"{first} above / {second} below: {tt.upper:.3f} / {tt.lower:.3f} of the seen texels")
+
+
+@pytest.mark.parametrize("first,second", TWO_TONE)
+def test_colour_field_and_bake_keep_an_exact_two_tone_split(model, mesh, first, second):
+    """The decoded views of a run replaced by the exact split as each of its cameras sees it
+    bake to the two-tone bar: the colour field and the bake are not what a texture's shortfall
+    comes from. Their VAE round trip is the model's own ceiling, which the bench reports."""
+    from texfusion_rt.evaluation import texture_figures, two_tone_ceiling
+
+    overrides = ["rounds.steps=2"]  # the ceiling takes the run's cameras and view size, not its colours
+    if mesh.source not in _CAMERA_RUNS:
+        _CAMERA_RUNS[mesh.source] = texture_figures(mesh, "a red and blue object", model, seed=0, overrides=overrides)
+    f = _CAMERA_RUNS[mesh.source]
+    c = two_tone_ceiling(f.asset, model, first, second, overrides=overrides)
+    for tt in (c.views, c.vae):  # the same seen texels as the run's own split counts
+        assert (tt.n_upper, tt.n_lower) == (f.two_tone.n_upper, f.two_tone.n_lower)
+    assert c.views.upper >= 0.9 and c.views.lower >= 0.9, c
+
+
+_CAMERA_RUNS: dict = {}
 
 
 def _gate_samples(model, mesh):

@@ -8,6 +8,10 @@
 * :func:`texture_figures` — one ``texture_mesh`` run measured: the baked texture's single-colour
   fraction and median colour, the decoded views' cross-view disagreement, and (for a two-tone
   prompt) which colour lies above and below mid-height.
+* :func:`two_tone_ceiling` — what a perfect denoiser would bake for a two-tone prompt: the run's
+  final decoded views replaced by the exact split as each camera shows it, baked the pipeline's
+  way, then the same through the model's VAE (encode, decode). A split the VAE loses is out of
+  any UNet's reach.
 """
 
 from __future__ import annotations
@@ -20,8 +24,8 @@ import numpy as np
 from .cameras import orbit_camera
 from .config import load_config
 from .consistency import (COLOURFUL_CHROMA, NAMED_COLOURS, Disagreement, SingleColour, TwoTone,
-                          cross_view_disagreement, single_colour_fraction, two_tone_split)
-from .pipeline import texture_mesh
+                          cross_view_disagreement, single_colour_fraction, two_tone_split, two_tone_views)
+from .pipeline import bake_views, fit_views, texture_mesh
 from .raycast import RayCaster
 from .schedule import alphas_cumprod, ddim_coefficients, ddim_schedule, ddim_step
 from .sims import view_prompt
@@ -126,3 +130,33 @@ def texture_figures(mesh, prompt: str, model, seed: int = 0, overrides: Sequence
     pair = two_tone_colours(prompt)
     tt = two_tone_split(asset.texel_xyz, asset.texture, pair[0], pair[1], mask=asset.seen) if pair else None
     return TextureFigures(colour=colour, disagreement=dis, two_tone=tt, asset=asset)
+
+
+@dataclass(frozen=True)
+class TwoToneCeiling:
+    """Output of :func:`two_tone_ceiling`: the split of the texture baked from the exact two-tone
+    views (``views``: what the colour field and the bake keep) and from their VAE round trip
+    (``vae``: what the model's latent space keeps as well)."""
+
+    views: TwoTone
+    vae: TwoTone
+
+
+def two_tone_ceiling(asset, model, first: str, second: str, overrides: Sequence[str] = ()) -> TwoToneCeiling:
+    """Bake the exact answer to "a <first> and <second> object" from ``asset``'s cameras.
+
+    asset : a :class:`~texfusion_rt.pipeline.TexturedAsset` (its mesh, cameras and view size);
+    model : the model whose VAE the round trip takes (posterior mean, then decode); overrides :
+    the run's settings (:data:`MEASURE_OVERRIDES` first, as :func:`texture_figures`). The colour
+    field of each bake draws from its own ``default_rng(0)``.
+    """
+    cfg = load_config(None, list(MEASURE_OVERRIDES) + list(overrides))
+    caster = RayCaster.from_mesh(asset.mesh)
+    exact = two_tone_views(caster, asset.cameras, asset.views.shape[1], first, second).astype(np.float32)
+    latents = model.vae_encode(np.ascontiguousarray(exact.transpose(0, 3, 1, 2) * 2.0 - 1.0), None)
+    round_trip = np.clip((model.vae_decode(latents).transpose(0, 2, 3, 1) + 1.0) * 0.5, 0.0, 1.0)
+    split = []
+    for views in (exact, round_trip):
+        baked = bake_views(asset.mesh, fit_views(caster, asset.cameras, views, cfg, np.random.default_rng(0)), cfg)
+        split.append(two_tone_split(baked.texel_xyz, baked.texture, first, second, mask=baked.seen))
+    return TwoToneCeiling(views=split[0], vae=split[1])

@@ -135,10 +135,11 @@ class Model:
             return np.zeros((0, 3, latents.shape[2] * s, latents.shape[3] * s), np.float32)
         return np.clip(np.concatenate(out), -1.0, 1.0)
 
-    def vae_encode(self, images: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    def vae_encode(self, images: np.ndarray, rng: np.random.Generator | None) -> np.ndarray:
         """Images ``(B, 3, H, W)`` float32 in [-1, 1], H and W multiples of 8 -> latents
         ``(B, 4, H/8, W/8)`` float32 = scaling_factor * (mean + exp(logvar / 2) * n), n ~ N(0, I)
-        drawn from ``rng`` (a sample of the VAE posterior, already scaled)."""
+        drawn from ``rng`` (a sample of the VAE posterior, already scaled); ``rng`` None gives
+        the posterior mean, scaled."""
         images = np.asarray(images, dtype=np.float32)
         s = self.vae_scale_factor
         if images.ndim != 4 or images.shape[1] != 3 or images.shape[2] % s or images.shape[3] % s:
@@ -146,6 +147,8 @@ class Model:
                               f"with H and W multiples of {s}")
         mean, logvar = self.graphs["vae_encoder"].run({"image": images})
         mean, logvar = mean.astype(np.float32), logvar.astype(np.float32)
+        if rng is None:
+            return mean * np.float32(self.scaling_factor)
         noise = rng.standard_normal(mean.shape, dtype=np.float32)
         return (mean + np.exp(0.5 * logvar) * noise) * np.float32(self.scaling_factor)
 
