@@ -386,7 +386,16 @@ def _to_tensor(images: np.ndarray) -> torch.Tensor:
 
 def train_vae(vae, data: Dataset, recipe: ToyRecipe, gen: torch.Generator, deadline: float | None,
               progress: Callable[[str], None] = log.info) -> dict:
-    """L2 reconstruction of random crops + a small KL; returns the phase's record."""
+    """L2 reconstruction of random crops + a small KL; returns the phase's record.
+
+    Measured: the bundled model's VAE trained further on whole 128-pixel pictures (2400 fresh
+    ones, batch 8, AdamW 3e-4 with cosine decay; PSNR on 256 held-out pictures, 22.84 dB before)
+    sharpens but does not keep a two-tone split finer than a latent pixel. The decoder alone, 1000
+    steps (the UNet's latents unchanged): 24.48 dB; SIMS's two-tone at 20 steps went from 0.91/0.93,
+    0.96/0.85 | 0.52/0.98, 0.73/0.86 to 0.94/0.91, 0.87/0.80 | 0.60/0.96, 0.83/0.61 on bunny |
+    suzanne, and the exact answer's round trip (``evaluation.two_tone_ceiling``) kept 0.59 and
+    0.00 of suzanne's lower half (0.61 and 0.00 before). Encoder and decoder, 1000 steps (24.61 dB
+    at 750): 0.57 and 0.00. Not kept."""
     vae.train()
     opt = torch.optim.AdamW(vae.parameters(), lr=recipe.vae_lr, weight_decay=0.0)
     n, S = len(data.images), recipe.image_size
