@@ -94,24 +94,20 @@ def test_two_tone_comes_out_the_right_way_up(model, mesh, first, second, request
         f"{first} above / {second} below: {tt.upper:.3f} / {tt.lower:.3f} of the seen texels")
 
 
-@pytest.mark.parametrize("first,second", TWO_TONE)
-def test_colour_field_and_bake_keep_an_exact_two_tone_split(model, mesh, first, second):
+def test_colour_field_and_bake_keep_an_exact_two_tone_split(model, mesh):
     """The decoded views of a run replaced by the exact split as each of its cameras sees it
     bake to the two-tone bar: the colour field and the bake are not what a texture's shortfall
-    comes from. Their VAE round trip is the model's own ceiling, which the bench reports."""
+    comes from. Yellow over purple, whose exact bake is the tighter of the two pairs (suzanne's
+    lower half 0.95, the rest 0.99-1.00). Its VAE round trip is the model's own ceiling, which
+    the bench reports (bench_toy.py --two-tone-ceiling)."""
     from texfusion_rt.evaluation import texture_figures, two_tone_ceiling
 
     overrides = ["rounds.steps=2"]  # the ceiling takes the run's cameras and view size, not its colours
-    if mesh.source not in _CAMERA_RUNS:
-        _CAMERA_RUNS[mesh.source] = texture_figures(mesh, "a red and blue object", model, seed=0, overrides=overrides)
-    f = _CAMERA_RUNS[mesh.source]
-    c = two_tone_ceiling(f.asset, model, first, second, overrides=overrides)
+    f = texture_figures(mesh, "a yellow and purple object", model, seed=0, overrides=overrides)
+    c = two_tone_ceiling(f.asset, model, "yellow", "purple", overrides=overrides)
     for tt in (c.views, c.vae):  # the same seen texels as the run's own split counts
         assert (tt.n_upper, tt.n_lower) == (f.two_tone.n_upper, f.two_tone.n_lower)
     assert c.views.upper >= 0.9 and c.views.lower >= 0.9, c
-
-
-_CAMERA_RUNS: dict = {}
 
 
 def _gate_samples(model, mesh):
