@@ -194,6 +194,14 @@ def test_vae_decode_batches_and_range(model):
     np.testing.assert_allclose(model.vae_decode(z[1:2]), full[1:2], atol=1e-5)
 
 
+def test_decode_views_is_vae_decode_as_srgb_channel_last(model):
+    z = np.random.default_rng(4).standard_normal((2, 4, 4, 6)).astype(np.float32) * 3
+    views = model.decode_views(z)
+    assert views.shape == (2, 32, 48, 3) and views.dtype == np.float32
+    assert views.min() >= 0 and views.max() <= 1
+    np.testing.assert_array_equal(views, (model.vae_decode(z).transpose(0, 2, 3, 1) + 1) / 2)
+
+
 def test_vae_encode_samples_posterior_with_rng(model):
     rng = np.random.default_rng(3)
     img = rng.uniform(-1, 1, (2, 3, 32, 48)).astype(np.float32)

@@ -92,7 +92,7 @@ def single_view_samples(model, mesh, prompt: str, seeds: Sequence[int], *, steps
             coef = ddim_coefficients(float(sched.abar[i]), float(sched.abar[i - 1]), eta=0.0)
             eps = denoiser(x, int(sched.timesteps[i]), np.repeat(depth, v, axis=0), [text] * v)
             x, x0 = ddim_step(x, np.asarray(eps, np.float32), coef)
-        images = np.clip((model.vae_decode(np.ascontiguousarray(x0)).transpose(0, 2, 3, 1) + 1) / 2, 0, 1)
+        images = model.decode_views(x0)
         for s, img in zip(group, images):
             col = single_colour_fraction(img, hit)
             clean = col.fraction >= CLEAN_VIEW_FRACTION and col.chroma >= COLOURFUL_CHROMA
@@ -154,7 +154,7 @@ def two_tone_ceiling(asset, model, first: str, second: str, overrides: Sequence[
     caster = RayCaster.from_mesh(asset.mesh)
     exact = two_tone_views(caster, asset.cameras, asset.views.shape[1], first, second).astype(np.float32)
     latents = model.vae_encode(np.ascontiguousarray(exact.transpose(0, 3, 1, 2) * 2.0 - 1.0), None)
-    round_trip = np.clip((model.vae_decode(latents).transpose(0, 2, 3, 1) + 1.0) * 0.5, 0.0, 1.0)
+    round_trip = model.decode_views(latents)
     split = []
     for views in (exact, round_trip):
         baked = bake_views(asset.mesh, fit_views(caster, asset.cameras, views, cfg, np.random.default_rng(0)), cfg)

@@ -316,9 +316,7 @@ def texture_steps(job: Job) -> Requests[TexturedAsset]:
             channels=mdl.latent_channels, callback=on_event, background_latent=bg_latent))
 
     with timer.stage("decode"):
-        x0 = np.ascontiguousarray(two.x0_views, np.float32)
-        images = mdl.vae_decode(x0)  # (N, 3, 8h, 8w) in [-1, 1]
-        views = np.clip((np.transpose(images, (0, 2, 3, 1)) + 1.0) * 0.5, 0.0, 1.0).astype(np.float32)
+        views = mdl.decode_views(np.asarray(two.x0_views, np.float32))  # (N, 8h, 8w, 3) in [0, 1]
 
     cameras = [buf.camera for buf in two.views]
     with timer.stage("colour field"):

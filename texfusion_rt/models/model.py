@@ -135,6 +135,12 @@ class Model:
             return np.zeros((0, 3, latents.shape[2] * s, latents.shape[3] * s), np.float32)
         return np.clip(np.concatenate(out), -1.0, 1.0)
 
+    def decode_views(self, latents: np.ndarray) -> np.ndarray:
+        """Latents ``(B, 4, h, w)`` (scaled) -> views ``(B, 8h, 8w, 3)`` float32 sRGB in [0, 1],
+        channel-last: :meth:`vae_decode` as the colour field and the instruments read it."""
+        images = self.vae_decode(np.ascontiguousarray(latents))
+        return np.clip((np.transpose(images, (0, 2, 3, 1)) + 1.0) * 0.5, 0.0, 1.0).astype(np.float32)
+
     def vae_encode(self, images: np.ndarray, rng: np.random.Generator | None) -> np.ndarray:
         """Images ``(B, 3, H, W)`` float32 in [-1, 1], H and W multiples of 8 -> latents
         ``(B, 4, H/8, W/8)`` float32 = scaling_factor * (mean + exp(logvar / 2) * n), n ~ N(0, I)
