@@ -395,7 +395,30 @@ def train_vae(vae, data: Dataset, recipe: ToyRecipe, gen: torch.Generator, deadl
     0.96/0.85 | 0.52/0.98, 0.73/0.86 to 0.94/0.91, 0.87/0.80 | 0.60/0.96, 0.83/0.61 on bunny |
     suzanne, and the exact answer's round trip (``evaluation.two_tone_ceiling``) kept 0.59 and
     0.00 of suzanne's lower half (0.61 and 0.00 before). Encoder and decoder, 1000 steps (24.61 dB
-    at 750): 0.57 and 0.00. Not kept."""
+    at 750): 0.57 and 0.00. Not kept.
+
+    Why (the bundled VAE): its latents spread along one direction, object against background
+    (covariance eigenvalues 15.5, 0.086, 0.008, 0.004 over 64 pictures), so colour lives in
+    directions whose spread (std 0.06-0.29) is of the order of the posterior's (0.04-0.37 per
+    channel); and with one GroupNorm group the whole picture's statistics enter every pixel.
+    Suzanne's purple chin under a yellow head encodes nearer to green's latents (0.35) than to its
+    own alone (0.51), and on bunny purple's own latents pasted under yellow ones decode green.
+    Per pixel of the nine round-2 views (the exact red/blue, yellow/purple split through encode and
+    decode, share above nearer the first colour / below nearer the second), bunny | suzanne:
+    bundled 0.82/0.97, 1.00/0.71 | 0.98/0.71, 1.00/0.00. The decoder alone trained 800 more steps
+    (encoder frozen; batch 8, AdamW 5e-4 cosine; half of each batch plane-split pictures, two
+    colours either side of a random plane through a procedural shape; L2 weighted per colour region
+    by area^-0.5): 0.96/0.99, 1.00/0.90 | 0.99/0.77, 1.00/0.00, and SIMS at 20 steps moved within a
+    run's noise (two-tone 0.93/0.92, 0.97/0.86 | 0.59/0.98, 0.81/0.64; named 8/8 | 8/8): the
+    encoder has lost suzanne's purple. A fresh VAE with those pictures and that loss at this
+    recipe's steps, batch and crops (cosine decay; 2400 + 1440 pictures): 22.96 dB on 128 held-out
+    pictures, eigenvalues 9.2, 1.0, 0.054, 0.006, per pixel 0.99/0.96, 0.99/0.95 | 1.00/0.76,
+    1.00/0.66, and baked as ``evaluation.two_tone_ceiling`` does 0.98/0.98, 0.98/0.97 | 1.00/0.45,
+    1.00/0.38 (bundled: 0.80/1.00, 1.00/0.67 | 0.95/0.61, 1.00/0.00). The same without the
+    plane-split pictures and weights, constant lr, KL 1e-9: 21.97 dB, per pixel 0.88/0.97,
+    1.00/0.00 | 1.00/0.52, 1.00/0.00. Not kept: a new encoder needs a new UNet, and a UNet step
+    took 1.1 s on the day of the measurement (0.44 s in the bundled model's training): the
+    recipe's 4800 steps did not fit the budget."""
     vae.train()
     opt = torch.optim.AdamW(vae.parameters(), lr=recipe.vae_lr, weight_decay=0.0)
     n, S = len(data.images), recipe.image_size

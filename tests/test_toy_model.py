@@ -71,6 +71,10 @@ def test_named_colours_land_on_their_colour(model, mesh):
 # grazing angles (3480 pixels of the nine 128-pixel views against 34498 above mid-height, 71 % of
 # them in 8 x 8 latent blocks shared with the upper half or the background), and the toy VAE
 # keeps one colour per block there; no UNet of this VAE can paint it.
+# Its encoder loses the purple chin under a yellow head (export.toy.train_vae's docstring): a
+# decoder trained further does not bring it back, and a VAE trained afresh with plane-split
+# pictures bakes the exact split to 0.98/0.98, 0.98/0.97 | 1.00/0.45, 1.00/0.38 through its round
+# trip, bunny's ceiling cleared and suzanne's not.
 TWO_TONE_SHORTFALL = {
     ("bunny.ply", "yellow"): "toy model: purple climbs above mid-height on bunny (0.85 below)",
     ("suzanne.ply", "red"): "toy model: blue climbs above mid-height on suzanne (0.52 above)",
