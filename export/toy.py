@@ -414,11 +414,14 @@ def train_vae(vae, data: Dataset, recipe: ToyRecipe, gen: torch.Generator, deadl
     recipe's steps, batch and crops (cosine decay; 2400 + 1440 pictures): 22.96 dB on 128 held-out
     pictures, eigenvalues 9.2, 1.0, 0.054, 0.006, per pixel 0.99/0.96, 0.99/0.95 | 1.00/0.76,
     1.00/0.66, and baked as ``evaluation.two_tone_ceiling`` does 0.98/0.98, 0.98/0.97 | 1.00/0.45,
-    1.00/0.38 (bundled: 0.80/1.00, 1.00/0.67 | 0.95/0.61, 1.00/0.00). The same without the
+    1.00/0.38 (bundled: 0.80/1.00, 1.00/0.67 | 0.95/0.61, 1.00/0.00); at 2400 steps 26.57 dB,
+    per pixel 0.98/0.99, 1.00/0.96 | 0.99/0.95, 1.00/0.78, baked 0.97/1.00, 1.00/0.98 |
+    0.98/0.92, 1.00/0.47: all but suzanne's purple past 0.9. The same without the
     plane-split pictures and weights, constant lr, KL 1e-9: 21.97 dB, per pixel 0.88/0.97,
     1.00/0.00 | 1.00/0.52, 1.00/0.00. Not kept: a new encoder needs a new UNet, and a UNet step
     took 1.1 s on the day of the measurement (0.44 s in the bundled model's training): the
-    recipe's 4800 steps did not fit the budget."""
+    recipe's 4800 steps did not fit the budget. The next retrain's VAE recipe, then: plane-split
+    pictures, the balanced loss, cosine decay and about 2400 steps (some 5 more minutes)."""
     vae.train()
     opt = torch.optim.AdamW(vae.parameters(), lr=recipe.vae_lr, weight_decay=0.0)
     n, S = len(data.images), recipe.image_size

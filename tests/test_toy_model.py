@@ -74,7 +74,8 @@ def test_named_colours_land_on_their_colour(model, mesh):
 # Its encoder loses the purple chin under a yellow head (export.toy.train_vae's docstring): a
 # decoder trained further does not bring it back, and a VAE trained afresh with plane-split
 # pictures bakes the exact split to 0.98/0.98, 0.98/0.97 | 1.00/0.45, 1.00/0.38 through its round
-# trip, bunny's ceiling cleared and suzanne's not.
+# trip at the recipe's 1200 steps, and to 0.97/1.00, 1.00/0.98 | 0.98/0.92, 1.00/0.47 at 2400:
+# suzanne's purple still lost. Not kept (no UNet trained on it yet).
 TWO_TONE_SHORTFALL = {
     ("bunny.ply", "yellow"): "toy model: purple climbs above mid-height on bunny (0.85 below)",
     ("suzanne.ply", "red"): "toy model: blue climbs above mid-height on suzanne (0.52 above)",
