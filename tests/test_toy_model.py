@@ -70,12 +70,10 @@ def test_named_colours_land_on_their_colour(model, mesh):
 # decode) to 0.80/1.00, 1.00/0.67 | 0.95/0.61, 1.00/0.00. Suzanne's seen lower half is a sliver at
 # grazing angles (3480 pixels of the nine 128-pixel views against 34498 above mid-height, 71 % of
 # them in 8 x 8 latent blocks shared with the upper half or the background), and the toy VAE
-# keeps one colour per block there; no UNet of this VAE can paint it.
-# Its encoder loses the purple chin under a yellow head (export.toy.train_vae's docstring): a
-# decoder trained further does not bring it back, and a VAE trained afresh with plane-split
-# pictures bakes the exact split to 0.98/0.98, 0.98/0.97 | 1.00/0.45, 1.00/0.38 through its round
-# trip at the recipe's 1200 steps, and to 0.97/1.00, 1.00/0.98 | 0.98/0.92, 1.00/0.47 at 2400:
-# suzanne's purple still lost. Not kept (no UNet trained on it yet).
+# loses it there: its encoder takes the purple chin under a yellow head for green, so no UNet of
+# this VAE can paint it. The VAE remedies measured (a decoder trained further; a VAE trained
+# afresh with plane-split pictures, whose best round trip still keeps only 0.47 of suzanne's
+# purple) are recorded in export.toy.train_vae's docstring.
 TWO_TONE_SHORTFALL = {
     ("bunny.ply", "yellow"): "toy model: purple climbs above mid-height on bunny (0.85 below)",
     ("suzanne.ply", "red"): "toy model: blue climbs above mid-height on suzanne (0.52 above)",
