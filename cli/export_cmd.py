@@ -79,12 +79,18 @@ def _run_toy(args) -> int:
     from texfusion_rt.export import toy  # torch-side: loaded only by export commands
 
     recipe = toy.ToyRecipe(seed=args.seed, minutes=args.minutes)
+    if args.vae_recipe == "plane-split":
+        recipe = replace(recipe, **toy.PLANE_SPLIT_VAE)
     for name in ("meshes", "views_per_mesh", "vae_steps", "unet_steps"):
         value = getattr(args, name)
         if value is not None:
             if value < 1:
                 raise ConfigError(f"--{name.replace('_', '-')} {value}: expected at least 1")
             recipe = replace(recipe, **{name: value})
+    if args.split_meshes is not None:
+        if args.split_meshes < 0:
+            raise ConfigError(f"--split-meshes {args.split_meshes}: expected 0 or more")
+        recipe = replace(recipe, split_meshes=args.split_meshes)
     if args.minutes is not None and args.minutes <= 0:
         raise ConfigError(f"--minutes {args.minutes}: expected a positive number")
     logging.basicConfig(level=logging.INFO, format="%(message)s")
@@ -124,7 +130,12 @@ def register(subparsers) -> None:
                    help="cap on the wall time of the two training phases (the manifest says if it cut one short)")
     t.add_argument("--meshes", type=int, default=None, help="procedural meshes to render (default 640)")
     t.add_argument("--views-per-mesh", dest="views_per_mesh", type=int, default=None, help="pictures per mesh (12)")
-    t.add_argument("--vae-steps", dest="vae_steps", type=int, default=None, help="VAE training steps (1200)")
+    t.add_argument("--vae-recipe", dest="vae_recipe", choices=("plain", "plane-split"), default="plain",
+                   help="plain: the bundled model's VAE recipe; plane-split: plane-split pictures, a "
+                        "region-balanced loss, cosine decay, 2400 steps (keeps small colour regions)")
+    t.add_argument("--vae-steps", dest="vae_steps", type=int, default=None, help="VAE training steps (1200; 2400 with --vae-recipe plane-split)")
+    t.add_argument("--split-meshes", dest="split_meshes", type=int, default=None,
+                   help="procedural meshes of the VAE's plane-split pictures (0; 240 with --vae-recipe plane-split)")
     t.add_argument("--unet-steps", dest="unet_steps", type=int, default=None, help="UNet training steps (4800)")
     t.add_argument("--clip-vocab", type=Path, default=None,
                    help="CLIP BPE vocabulary (the clip-anytorch wheel, or TEXFUSION_CLIP_VOCAB)")

@@ -25,8 +25,11 @@ Data (never the meshes of the test suite: shapes are made here):
   ``"a <upper> and <lower> <noun>"`` split at mid-height in world up (y = 0 of the normalized
   frame), and colour-free ``"a <noun>"`` / ``"an object"`` with a random saturated colour.
 
-Training: VAE on random crops (L2 + a small KL), scaling factor measured as 1 / std of the
-encoded latents (not assumed 0.18215); UNet with epsilon prediction, the model's own noise schedule
+Training: VAE on random crops (L2 + a small KL; with ``--vae-recipe plane-split``, half of each
+batch from plane-split pictures made for it alone, two colours either side of a random plane, a
+region-balanced L2 and cosine decay, so that a small region beside a large one of another colour
+survives the round trip), scaling factor measured as 1 / std of the encoded latents (not assumed
+0.18215); UNet with epsilon prediction, the model's own noise schedule
 (:func:`texfusion_rt.schedule.alphas_cumprod`), min-SNR-5 loss weights, AdamW with warm-up, an EMA
 of the weights (exported), and conditioning dropout that teaches every guidance branch: the joint
 unconditional (empty prompt and depth 0, the manifest's "no depth" value), text only, depth only.
@@ -94,8 +97,17 @@ class ToyRecipe:
     vae_steps: int = 1200
     vae_batch: int = 16
     vae_crop: int = 64
-    vae_lr: float = 1e-3
+    vae_lr: float = 1e-3  # peak, after a linear warm-up over vae_warmup steps
+    vae_warmup: int = 0
+    vae_decay: str = "constant"  # or "cosine" (to 0 at vae_steps)
     vae_kl: float = 1e-6
+    # plane-split pictures (VAE only, :func:`split_pictures`): meshes x views, their share of each
+    # VAE batch, and the exponent of the region-balanced loss (:func:`region_weights`; 0: plain L2).
+    # Off in the bundled model's recipe; PLANE_SPLIT_VAE turns them on
+    split_meshes: int = 0
+    split_views: int = 6
+    vae_split_share: float = 0.5
+    vae_balance: float = 0.0
     unet_steps: int = 4800
     unet_batch: int = 48
     unet_lr: float = 1e-3
@@ -121,6 +133,15 @@ class ToyRecipe:
     @property
     def latent_size(self) -> int:
         return self.image_size // 8
+
+
+# ``export toy --vae-recipe plane-split``: the VAE recipe that keeps a small region of one colour
+# beside a large region of another through the round trip (measured in :func:`train_vae`). Not
+# yet the bundled model's: no UNet has been trained on its latents. About 12 minutes more VAE
+# training than the bundled recipe (2400 steps at about 0.3 s), so ``--unet-steps 3600`` keeps the
+# whole run near 45 minutes on two cores.
+PLANE_SPLIT_VAE = {"vae_steps": 2400, "vae_warmup": 50, "vae_decay": "cosine", "split_meshes": 240,
+                   "vae_balance": 0.5}
 
 
 # ------------------------------------------------------------------------------------ shapes
@@ -354,6 +375,62 @@ def make_dataset(recipe: ToyRecipe, rng: np.random.Generator, progress: Callable
 # ------------------------------------------------------------------------------------- training
 
 
+def _split_colour(rng: np.random.Generator) -> np.ndarray:
+    """Half a named colour (jittered as the captions jitter it), half any colour of some saturation."""
+    names = list(NAMED_COLOURS)
+    if rng.random() < 0.5:
+        c = np.asarray(NAMED_COLOURS[names[rng.integers(len(names))]])
+        return np.clip(c + rng.uniform(-0.05, 0.05, 3), 0.0, 1.0)
+    return _hsv_to_rgb(rng.random(), rng.uniform(0.3, 1.0), rng.uniform(0.3, 0.95))
+
+
+def split_pictures(recipe: ToyRecipe, rng: np.random.Generator,
+                   progress: Callable[[str], None] = log.info) -> np.ndarray:
+    """Pictures for the VAE only (no caption, no depth): a procedural shape in two colours either
+    side of a random plane, placed at a random 5-95 % quantile of the shape's extent along the
+    plane's normal: slivers and blocks of every size and direction, each colour beside another.
+    The toy pictures alone show two colours only split at mid-height in world up, so a VAE trained
+    on them alone keeps a picture's dominant colour and repaints a small region beside it (see
+    :func:`train_vae`). ``(split_meshes * split_views, S, S, 3)`` uint8."""
+    S = recipe.image_size
+    out = np.empty((recipe.split_meshes * recipe.split_views, S, S, 3), np.uint8)
+    k = 0
+    for m in range(recipe.split_meshes):
+        v, f = procedural_mesh(rng)
+        normal = rng.standard_normal(3)
+        # turn the plane's normal to world up: two_tone_views splits at a height in world y
+        R = trimesh.geometry.align_vectors(normal / np.linalg.norm(normal), [0.0, 1.0, 0.0])
+        v = v @ R[:3, :3].T
+        caster = RayCaster(v, f)
+        for _ in range(recipe.split_views):
+            cam = random_camera(v, rng)
+            mid = float(np.quantile(v[:, 1], rng.uniform(0.05, 0.95)))
+            img = two_tone_views(caster, [cam], S, _split_colour(rng), _split_colour(rng), mid=mid,
+                                 supersample=2, background=BACKGROUND)[0]
+            out[k] = np.round(img * 255).astype(np.uint8)
+            k += 1
+        if (m + 1) % 100 == 0:
+            progress(f"data: {m + 1}/{recipe.split_meshes} plane-split meshes")
+    return out
+
+
+def region_weights(x: torch.Tensor, power: float) -> torch.Tensor:
+    """Per-pixel loss weights (B, 1, H, W) that balance a picture's colour regions: pixels grouped
+    by colour (9 levels per channel), each group weighted by its area ** -power (areas below 0.2 %
+    counted as 0.2 %), normalized to mean 1 per picture. Plain L2 (power 0) lets a sliver of one
+    colour beside a large region of another cost almost nothing."""
+    if power == 0:
+        return torch.ones_like(x[:, :1])
+    q = torch.round((x.detach() + 1) * 4).long()  # [-1, 1] -> 0..8
+    key = (q[:, 0] * 81 + q[:, 1] * 9 + q[:, 2]).flatten(1)
+    w = torch.empty(key.shape, dtype=x.dtype)
+    for i in range(len(key)):
+        _, inv, cnt = torch.unique(key[i], return_inverse=True, return_counts=True)
+        wi = (cnt.to(x.dtype) / key.shape[1]).clamp_min(0.002).pow(-power)[inv]
+        w[i] = wi / wi.mean()
+    return w.view(len(x), 1, *x.shape[2:])
+
+
 def _build(seed: int):
     from diffusers import AutoencoderKL, UNet2DConditionModel
     from transformers import CLIPTextConfig, CLIPTextModel
@@ -384,69 +461,76 @@ def _to_tensor(images: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(images).permute(0, 3, 1, 2).float().div_(127.5).sub_(1.0)
 
 
-def train_vae(vae, data: Dataset, recipe: ToyRecipe, gen: torch.Generator, deadline: float | None,
-              progress: Callable[[str], None] = log.info) -> dict:
-    """L2 reconstruction of random crops + a small KL; returns the phase's record.
+def train_vae(vae, data: Dataset, split: np.ndarray, recipe: ToyRecipe, gen: torch.Generator,
+              deadline: float | None, progress: Callable[[str], None] = log.info) -> dict:
+    """Random crops of the toy pictures and, where the recipe has plane-split pictures
+    (:func:`split_pictures`), of those for ``vae_split_share`` of each batch; L2, region-balanced
+    where ``vae_balance`` > 0 (:func:`region_weights`), + a small KL; AdamW, with ``vae_warmup``
+    and ``vae_decay``. Returns the phase's record.
 
-    Measured: the bundled model's VAE trained further on whole 128-pixel pictures (2400 fresh
-    ones, batch 8, AdamW 3e-4 with cosine decay; PSNR on 256 held-out pictures, 22.84 dB before)
-    sharpens but does not keep a two-tone split finer than a latent pixel. The decoder alone, 1000
-    steps (the UNet's latents unchanged): 24.48 dB; SIMS's two-tone at 20 steps went from 0.91/0.93,
-    0.96/0.85 | 0.52/0.98, 0.73/0.86 to 0.94/0.91, 0.87/0.80 | 0.60/0.96, 0.83/0.61 on bunny |
-    suzanne, and the exact answer's round trip (``evaluation.two_tone_ceiling``) kept 0.59 and
-    0.00 of suzanne's lower half (0.61 and 0.00 before). Encoder and decoder, 1000 steps (24.61 dB
-    at 750): 0.57 and 0.00. Not kept.
-
-    Why (the bundled VAE): its latents spread along one direction, object against background
-    (covariance eigenvalues 15.5, 0.086, 0.008, 0.004 over 64 pictures), so colour lives in
-    directions whose spread (std 0.06-0.29) is of the order of the posterior's (0.04-0.37 per
-    channel); and with one GroupNorm group the whole picture's statistics enter every pixel.
-    Suzanne's purple chin under a yellow head encodes nearer to green's latents (0.35) than to its
-    own alone (0.51), and on bunny purple's own latents pasted under yellow ones decode green.
-    Per pixel of the nine round-2 views (the exact red/blue, yellow/purple split through encode and
-    decode, share above nearer the first colour / below nearer the second), bunny | suzanne:
-    bundled 0.82/0.97, 1.00/0.71 | 0.98/0.71, 1.00/0.00. The decoder alone trained 800 more steps
-    (encoder frozen; batch 8, AdamW 5e-4 cosine; half of each batch plane-split pictures, two
-    colours either side of a random plane through a procedural shape; L2 weighted per colour region
-    by area^-0.5): 0.96/0.99, 1.00/0.90 | 0.99/0.77, 1.00/0.00, and SIMS at 20 steps moved within a
-    run's noise (two-tone 0.93/0.92, 0.97/0.86 | 0.59/0.98, 0.81/0.64; named 8/8 | 8/8): the
-    encoder has lost suzanne's purple. A fresh VAE with those pictures and that loss at this
-    recipe's steps, batch and crops (cosine decay; 2400 + 1440 pictures): 22.96 dB on 128 held-out
-    pictures, eigenvalues 9.2, 1.0, 0.054, 0.006, per pixel 0.99/0.96, 0.99/0.95 | 1.00/0.76,
-    1.00/0.66, and baked as ``evaluation.two_tone_ceiling`` does 0.98/0.98, 0.98/0.97 | 1.00/0.45,
-    1.00/0.38 (bundled: 0.80/1.00, 1.00/0.67 | 0.95/0.61, 1.00/0.00); at 2400 steps 26.57 dB,
-    per pixel 0.98/0.99, 1.00/0.96 | 0.99/0.95, 1.00/0.78, baked 0.97/1.00, 1.00/0.98 |
-    0.98/0.92, 1.00/0.47: all but suzanne's purple past 0.9. The same without the
-    plane-split pictures and weights, constant lr, KL 1e-9: 21.97 dB, per pixel 0.88/0.97,
-    1.00/0.00 | 1.00/0.52, 1.00/0.00. Not kept: a new encoder needs a new UNet, and a UNet step
-    took 1.1 s on the day of the measurement (0.44 s in the bundled model's training): the
-    recipe's 4800 steps did not fit the budget. The next retrain's VAE recipe, then: plane-split
-    pictures, the balanced loss, cosine decay and about 2400 steps (some 5 more minutes)."""
+    Why :data:`PLANE_SPLIT_VAE` (measured with the bundled model's VAE, 1200 steps of plain L2 at a
+    constant lr, on the exact red/blue and yellow/purple split of bunny | suzanne as the nine round-2
+    cameras see it, per pixel through encode and decode: share above nearer the first colour /
+    below nearer the second): that VAE gave 0.82/0.97, 1.00/0.71 | 0.98/0.71, 1.00/0.00, and
+    ``evaluation.two_tone_ceiling`` (the same baked) 0.80/1.00, 1.00/0.67 | 0.95/0.61, 1.00/0.00:
+    it repainted suzanne's purple chin under a yellow head green. Its latents spread along one
+    direction, object against background (covariance eigenvalues 15.5, 0.086, 0.008, 0.004 over 64
+    pictures), so colour lived in directions whose spread was of the order of the posterior's
+    (std 0.04-0.37 per channel); with one GroupNorm group the whole picture's statistics enter
+    every pixel, and the chin encoded nearer to green's latents (0.35) than to its own alone
+    (0.51). KL 1e-9 instead of 1e-6 changed nothing (eigenvalues 33.6, 0.18). Training the decoder
+    alone further on plane-split pictures cleared bunny (0.96/0.99, 1.00/0.90) but not the chin
+    (0.00): the encoder had lost it; SIMS at 20 steps moved within a run's noise. (Trained further
+    on plain whole pictures instead, batch 8, AdamW 3e-4 cosine: the decoder alone, 1000 steps,
+    24.48 dB, baked suzanne lower halves 0.59 and 0.00; encoder and decoder 0.57 and 0.00.) A fresh VAE with
+    the plane-split pictures, the balanced loss and cosine decay (2400 toy and 1440 plane-split
+    pictures): 1200 steps 22.96 dB (held out), baked 0.98/0.98, 0.98/0.97 | 1.00/0.45, 1.00/0.38;
+    2400 steps 26.57 dB, eigenvalues wider (9.2, 1.0, 0.054, 0.006 at 1200), per pixel 0.98/0.99,
+    1.00/0.96 | 0.99/0.95, 1.00/0.78, baked 0.97/1.00, 1.00/0.98 | 0.98/0.92, 1.00/0.47. With a
+    constant lr the last iterate swung (suzanne's purple 0.39 at 1000 steps, 0.00 at 1200)."""
     vae.train()
     opt = torch.optim.AdamW(vae.parameters(), lr=recipe.vae_lr, weight_decay=0.0)
+    total, warm = recipe.vae_steps, max(recipe.vae_warmup, 1)
+    if recipe.vae_decay not in ("constant", "cosine"):
+        raise ValueError(f"vae_decay {recipe.vae_decay!r}: expected 'constant' or 'cosine'")
+
+    def factor(s: int) -> float:  # the lr factor of step s + 1
+        f = min(1.0, (s + 1) / warm)
+        if recipe.vae_decay == "cosine":
+            f *= 0.5 * (1.0 + math.cos(math.pi * min(s + 1, total) / total))
+        return f
+
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, factor)
     n, S = len(data.images), recipe.image_size
     c = min(recipe.vae_crop, S)
+    n_split = int(round(recipe.vae_batch * recipe.vae_split_share)) if len(split) else 0
     t0 = time.perf_counter()
     losses, step = [], 0
-    for step in range(1, recipe.vae_steps + 1):
-        idx = torch.randint(0, n, (recipe.vae_batch,), generator=gen).numpy()
+    for step in range(1, total + 1):
+        idx = torch.randint(0, n, (recipe.vae_batch - n_split,), generator=gen).numpy()
+        sidx = torch.randint(0, len(split), (n_split,), generator=gen).numpy() if n_split else []
         oy, ox = torch.randint(0, S - c + 1, (2,), generator=gen).tolist()
-        x = _to_tensor(data.images[idx, oy:oy + c, ox:ox + c])
+        x = data.images[idx, oy:oy + c, ox:ox + c]
+        if n_split:
+            x = np.concatenate([x, split[sidx, oy:oy + c, ox:ox + c]])
+        x = _to_tensor(x)
         post = vae.encode(x).latent_dist
         rec = vae.decode(post.sample(generator=gen)).sample
-        mse = torch.mean((rec - x) ** 2)
-        loss = mse + recipe.vae_kl * post.kl().mean()
+        err = (rec - x) ** 2
+        fit = torch.mean(region_weights(x, recipe.vae_balance) * err) if recipe.vae_balance else err.mean()
+        loss = fit + recipe.vae_kl * post.kl().mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
-        losses.append(mse.item())
+        sched.step()
+        losses.append(err.mean().item())
         if step % 100 == 0:
-            progress(f"vae {step}/{recipe.vae_steps}: mse {np.mean(losses[-100:]):.5f}")
+            progress(f"vae {step}/{total}: mse {np.mean(losses[-100:]):.5f}")
         if deadline is not None and time.perf_counter() > deadline:
             break
     vae.eval()
     return {"steps": step, "final_mse": float(np.mean(losses[-50:])), "wall_s": round(time.perf_counter() - t0, 1),
-            "cut_by_minutes": step < recipe.vae_steps}
+            "cut_by_minutes": step < total}
 
 
 @torch.no_grad()
@@ -619,7 +703,8 @@ def vae_cache_key(recipe: ToyRecipe) -> str:
     import hashlib
 
     keys = ("seed", "meshes", "views_per_mesh", "image_size", "caption_mix", "vae_steps", "vae_batch",
-            "vae_crop", "vae_lr", "vae_kl")
+            "vae_crop", "vae_lr", "vae_warmup", "vae_decay", "vae_kl", "split_meshes", "split_views",
+            "vae_split_share", "vae_balance")
     blob = json.dumps({"recipe": {k: getattr(recipe, k) for k in keys}, "vae": TOY["vae"]}, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
@@ -651,8 +736,9 @@ def train_toy(out: str | Path, recipe: ToyRecipe = ToyRecipe(), clip_vocab: Path
 
     t0 = time.perf_counter()
     data = make_dataset(recipe, rng, progress)
+    split = split_pictures(recipe, rng, progress)  # after the toy pictures: theirs are unchanged by it
     data_s = time.perf_counter() - t0
-    progress(f"data: {len(data.images)} pictures in {data_s:.0f} s")
+    progress(f"data: {len(data.images)} pictures and {len(split)} plane-split ones in {data_s:.0f} s")
 
     cached = Path(cache) / f"vae-{vae_cache_key(recipe)}.pt" if cache else None
     if cached is not None and cached.is_file():
@@ -662,7 +748,8 @@ def train_toy(out: str | Path, recipe: ToyRecipe = ToyRecipe(), clip_vocab: Path
         vae_rec = dict(json.loads(saved["record"]), reused_from_cache=cached.name)
         progress(f"vae: reused {cached}")
     else:
-        vae_rec = train_vae(vae, data, recipe, gen, clock.share(0.2), progress)
+        # the VAE phase may take up to a fifth of the time left per 1200 steps (the bundled recipe's)
+        vae_rec = train_vae(vae, data, split, recipe, gen, clock.share(min(0.5, recipe.vae_steps / 6000)), progress)
         if cached is not None and not vae_rec["cut_by_minutes"]:
             cached.parent.mkdir(parents=True, exist_ok=True)
             torch.save({"state": vae.state_dict(), "record": json.dumps(vae_rec)}, cached)
@@ -693,6 +780,7 @@ def train_toy(out: str | Path, recipe: ToyRecipe = ToyRecipe(), clip_vocab: Path
         training = {
             "recipe": asdict(recipe),
             "data": {"pictures": len(data.images), "meshes": recipe.meshes, "captions": len(distinct),
+                     "plane_split_pictures": len(split),
                      "wall_s": round(data_s, 1),
                      "shapes": "procedural trimesh unions + the example vase; no test mesh"},
             "vae": vae_rec,

@@ -87,6 +87,68 @@ def test_caption_grammar():
     assert min(seen.values()) > 50
 
 
+def test_default_recipe_is_the_bundled_models():
+    """``export toy`` without recipe options trains the bundled model's recipe (its manifest's
+    ``training.recipe``; the documented command adds only ``--minutes``), and the recipe options
+    that came after it are off by default."""
+    from dataclasses import asdict
+
+    from texfusion_rt.export.toy import PLANE_SPLIT_VAE, ToyRecipe
+
+    bundled = json.loads((REPO / "models" / "toy-sd2-depth" / "manifest.json").read_text())["training"]["recipe"]
+    default = asdict(ToyRecipe(minutes=bundled["minutes"]))
+    assert {k: default[k] for k in bundled} == bundled
+    later = {k: v for k, v in default.items() if k not in bundled}
+    assert later == {"vae_warmup": 0, "vae_decay": "constant", "split_meshes": 0, "split_views": 6,
+                     "vae_split_share": 0.5, "vae_balance": 0.0}
+    assert set(PLANE_SPLIT_VAE) <= set(default)
+
+
+def test_plane_split_pictures_put_two_colours_either_side_of_planes_of_any_direction():
+    from dataclasses import replace
+
+    from texfusion_rt.export.toy import BACKGROUND, ToyRecipe, split_pictures
+
+    recipe = replace(ToyRecipe(), split_meshes=6, split_views=3)
+    pics = split_pictures(recipe, np.random.default_rng(4), progress=lambda msg: None)
+    assert pics.shape == (18, 128, 128, 3) and pics.dtype == np.uint8
+    white = round(255 * BACKGROUND)
+    minor_shares, directions = [], []
+    for img in pics:
+        px = img.reshape(-1, 3).astype(int)
+        obj = px[np.any(px != white, axis=1)]
+        colours, counts = np.unique(obj, axis=0, return_counts=True)
+        order = np.argsort(counts)[::-1]
+        # flat albedo: two colours make (nearly) every object pixel, edges antialiased
+        assert counts[order[:2]].sum() >= 0.85 * len(obj)
+        minor_shares.append(counts[order[1]] / len(obj))
+        ys, xs = np.divmod(np.arange(128 * 128), 128)
+        first = np.all(img.reshape(-1, 3) == colours[order[0]], axis=1)
+        second = np.all(img.reshape(-1, 3) == colours[order[1]], axis=1)
+        d = np.array([xs[second].mean() - xs[first].mean(), ys[second].mean() - ys[first].mean()])
+        directions.append(np.degrees(np.arctan2(d[1], d[0])))
+    # the smaller colour ranges from a sliver to about half the object
+    assert min(minor_shares) < 0.15 and max(minor_shares) > 0.3
+    # the boundary is not always horizontal in the picture (the plane's normal is any direction)
+    assert np.ptp(np.mod(directions, 360.0)) > 90.0
+
+
+def test_region_weights_balance_a_sliver_against_a_large_region():
+    import torch
+
+    from texfusion_rt.export.toy import region_weights
+
+    x = -torch.ones(2, 3, 10, 10)  # black
+    x[0, 0, :1] = 1.0  # picture 0: a red row, 10 % of the pixels
+    for power in (0.0, 0.5, 1.0):
+        w = region_weights(x, power)
+        assert w.shape == (2, 1, 10, 10)
+        assert torch.allclose(w.mean(dim=(1, 2, 3)), torch.ones(2))
+        ratio = float(w[0, 0, :1].sum() / w[0, 0, 1:].sum())  # total weight, sliver / rest
+        assert ratio == pytest.approx((0.1 / 0.9) ** (1.0 - power), rel=1e-5)
+    assert torch.equal(region_weights(x, 0.5)[1], torch.ones(1, 10, 10))  # one colour: plain L2
+
+
 def test_export_toy_writes_a_model_the_runtime_runs(tmp_path):
     from texfusion_rt.models import load_model
 
@@ -94,7 +156,8 @@ def test_export_toy_writes_a_model_the_runtime_runs(tmp_path):
     env = dict(os.environ, OMP_WAIT_POLICY="PASSIVE")
     # the CLIP BPE list from a model folder's tokenizer.json (no wheel needed)
     cmd = [sys.executable, "-m", "texfusion_rt.cli.main", "export", "toy", str(out), "--meshes", "3",
-           "--views-per-mesh", "4", "--vae-steps", "2", "--unet-steps", "2", "--seed", "5", "-q",
+           "--views-per-mesh", "4", "--vae-recipe", "plane-split", "--split-meshes", "2", "--vae-steps", "2",
+           "--unet-steps", "2", "--seed", "5", "-q",
            "--clip-vocab", str(TOKENIZER)]
     res = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
     assert res.returncode == 0, res.stderr[-2000:]
@@ -102,6 +165,9 @@ def test_export_toy_writes_a_model_the_runtime_runs(tmp_path):
     assert manifest["sample_size"] == 16
     tr = manifest["training"]
     assert tr["data"]["pictures"] == 12 and tr["vae"]["steps"] == 2 and tr["unet"]["steps"] == 2
+    # the plane-split VAE recipe, its step count and plane-split meshes overridden
+    assert tr["data"]["plane_split_pictures"] == 2 * tr["recipe"]["split_views"]
+    assert tr["recipe"]["vae_decay"] == "cosine" and tr["recipe"]["vae_balance"] == 0.5
     assert manifest["exporter"]["source"]["kind"] == "toy"
     assert manifest["sampling"]["guidance"] == "text"
     assert 0.0 < manifest["scaling_factor"] == pytest.approx(tr["vae"]["scaling_factor"], rel=1e-4)
@@ -116,9 +182,11 @@ def test_export_toy_writes_a_model_the_runtime_runs(tmp_path):
     assert img.shape == (1, 3, 128, 128)
 
 
-def test_export_toy_bad_option_is_one_line(tmp_path):
+@pytest.mark.parametrize("option,value", [("--unet-steps", "0"), ("--split-meshes", "-1"),
+                                          ("--vae-recipe", "sharp")])
+def test_export_toy_bad_option_is_one_line(tmp_path, option, value):
     res = subprocess.run([sys.executable, "-m", "texfusion_rt.cli.main", "export", "toy", str(tmp_path / "m"),
-                          "--unet-steps", "0"], capture_output=True, text=True, timeout=120)
+                          option, value], capture_output=True, text=True, timeout=120)
     assert res.returncode == 2
-    assert len(res.stderr.strip().splitlines()) == 1 and "--unet-steps" in res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1 and option in res.stderr
     assert not (tmp_path / "m").exists()
