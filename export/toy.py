@@ -137,8 +137,8 @@ class ToyRecipe:
 
 # ``export toy --vae-recipe plane-split``: the VAE recipe that keeps a small region of one colour
 # beside a large region of another through the round trip (measured in :func:`train_vae`). Not
-# yet the bundled model's: no UNet has been trained on its latents. About 12 minutes more VAE
-# training than the bundled recipe (2400 steps at about 0.3 s), so ``--unet-steps 3600`` keeps the
+# yet the bundled model's. Its VAE phase is about 10 minutes longer than the bundled recipe's
+# (916 s for 2400 steps in a prototype run, against 320 s), so ``--unet-steps 3600`` keeps the
 # whole run near 45 minutes on two cores.
 PLANE_SPLIT_VAE = {"vae_steps": 2400, "vae_warmup": 50, "vae_decay": "cosine", "split_meshes": 240,
                    "vae_balance": 0.5}
@@ -487,7 +487,11 @@ def train_vae(vae, data: Dataset, split: np.ndarray, recipe: ToyRecipe, gen: tor
     pictures): 1200 steps 22.96 dB (held out), baked 0.98/0.98, 0.98/0.97 | 1.00/0.45, 1.00/0.38;
     2400 steps 26.57 dB, eigenvalues wider (9.2, 1.0, 0.054, 0.006 at 1200), per pixel 0.98/0.99,
     1.00/0.96 | 0.99/0.95, 1.00/0.78, baked 0.97/1.00, 1.00/0.98 | 0.98/0.92, 1.00/0.47. With a
-    constant lr the last iterate swung (suzanne's purple 0.39 at 1000 steps, 0.00 at 1200)."""
+    constant lr the last iterate swung (suzanne's purple 0.39 at 1000 steps, 0.00 at 1200).
+    Through this function, ``export toy --vae-recipe plane-split --seed 0`` (7680 toy and 1440
+    plane-split pictures): 26.20 dB on the first 512 toy pictures (the bundled VAE: 22.81),
+    scaling factor 0.7756, baked ceiling 0.96/1.00, 1.00/0.97 | 0.97/0.93, 1.00/0.63: suzanne's
+    purple chin under yellow is the one case still short of 0.9."""
     vae.train()
     opt = torch.optim.AdamW(vae.parameters(), lr=recipe.vae_lr, weight_decay=0.0)
     total, warm = recipe.vae_steps, max(recipe.vae_warmup, 1)
