@@ -137,7 +137,7 @@ class ToyRecipe:
 
 # ``export toy --vae-recipe plane-split``: the VAE recipe that keeps a small region of one colour
 # beside a large region of another through the round trip (measured in :func:`train_vae`). Not
-# yet the bundled model's. Its VAE phase is about 10 minutes longer than the bundled recipe's
+# the bundled model's: the UNet trained on its latents split two-tone prompts worse. Its VAE phase is about 10 minutes longer than the bundled recipe's
 # (916 s for 2400 steps in a prototype run, against 320 s), so ``--unet-steps 3600`` keeps the
 # whole run near 45 minutes on two cores.
 PLANE_SPLIT_VAE = {"vae_steps": 2400, "vae_warmup": 50, "vae_decay": "cosine", "split_meshes": 240,
@@ -491,7 +491,14 @@ def train_vae(vae, data: Dataset, split: np.ndarray, recipe: ToyRecipe, gen: tor
     Through this function, ``export toy --vae-recipe plane-split --seed 0`` (7680 toy and 1440
     plane-split pictures): 26.20 dB on the first 512 toy pictures (the bundled VAE: 22.81),
     scaling factor 0.7756, baked ceiling 0.96/1.00, 1.00/0.97 | 0.97/0.93, 1.00/0.63: suzanne's
-    purple chin under yellow is the one case still short of 0.9."""
+    purple chin under yellow is the one case still short of 0.9. The UNet trained on its latents
+    (the bundled recipe at 3600 steps, eps MSE 0.0393) did not carry that into SIMS: at 20 steps
+    two-tone 0.77/0.96, 0.64/0.96 | 0.44/0.98, 0.52/0.89 (bundled 0.91/0.93, 0.96/0.85 |
+    0.52/0.98, 0.73/0.86): the lower colours hold, the upper ones lose ground to them; named
+    colours 8/8 | 8/8; the gate 14/16 clean on bunny (4 classes), 15/16 on suzanne (5). Its single
+    views (``bench_toy.py --two-tone-views``) on 8 held-out shapes: 0.81/0.90, 0.84/0.81, 2 of 16
+    yellow/purple views past 0.9 on both halves (bundled 0.83/0.91, 0.91/0.68, none). Not kept:
+    the latents keep the split now; the UNet does not paint it."""
     vae.train()
     opt = torch.optim.AdamW(vae.parameters(), lr=recipe.vae_lr, weight_decay=0.0)
     total, warm = recipe.vae_steps, max(recipe.vae_warmup, 1)
