@@ -72,8 +72,10 @@ def test_named_colours_land_on_their_colour(model, mesh):
 # them in 8 x 8 latent blocks shared with the upper half or the background), and the toy VAE
 # loses it there: its encoder takes the purple chin under a yellow head for green, so no UNet of
 # this VAE can paint it. The VAE remedies measured (a decoder trained further; a VAE trained
-# afresh with plane-split pictures, whose best round trip still keeps only 0.47 of suzanne's
-# purple) are recorded in export.toy.train_vae's docstring.
+# afresh with plane-split pictures, `export toy --vae-recipe plane-split`, whose round trip keeps
+# 0.63 of suzanne's purple, and whose UNet's weaker half is lower on all four cases under SIMS,
+# bunny red/blue failing too: its lower colours climb higher) are recorded in
+# export.toy.train_vae's docstring.
 TWO_TONE_SHORTFALL = {
     ("bunny.ply", "yellow"): "toy model: purple climbs above mid-height on bunny (0.85 below)",
     ("suzanne.ply", "red"): "toy model: blue climbs above mid-height on suzanne (0.52 above)",
