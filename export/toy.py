@@ -137,9 +137,9 @@ class ToyRecipe:
 
 # ``export toy --vae-recipe plane-split``: the VAE recipe that keeps a small region of one colour
 # beside a large region of another through the round trip (measured in :func:`train_vae`). Not
-# the bundled model's: the UNet trained on its latents split two-tone prompts worse. Its VAE phase is about 10 minutes longer than the bundled recipe's
-# (916 s for 2400 steps in a prototype run, against 320 s), so ``--unet-steps 3600`` keeps the
-# whole run near 45 minutes on two cores.
+# the bundled model's: the UNet trained on its latents split two-tone prompts worse. Its VAE
+# phase is about 10 minutes longer than the bundled recipe's (916 s for 2400 steps in a prototype
+# run, against 320 s), so ``--unet-steps 3600`` keeps the whole run near 45 minutes on two cores.
 PLANE_SPLIT_VAE = {"vae_steps": 2400, "vae_warmup": 50, "vae_decay": "cosine", "split_meshes": 240,
                    "vae_balance": 0.5}
 
