@@ -155,16 +155,42 @@ def picture_grid(model, meshes: list, path: Path, extra: list) -> None:
           f"columns {' | '.join(m.source.split('/')[-1] for m in meshes)}, two azimuths each")
 
 
+def _logistic(X: np.ndarray, y: np.ndarray, iters: int = 50) -> np.ndarray:
+    """Newton's method for a logistic regression of y (0/1) on the columns of X."""
+    w = np.zeros(X.shape[1])
+    for _ in range(iters):
+        p = 1.0 / (1.0 + np.exp(-np.clip(X @ w, -30, 30)))
+        H = (X * (p * (1 - p))[:, None]).T @ X + 1e-6 * np.eye(len(w))
+        w += np.linalg.solve(H, X.T @ (y - p))
+    return w
+
+
+def split_follows_height(cam, xyz: np.ndarray, first: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per hit pixel, (world height, the height its image row shows at the camera target's
+    depth): a split that reads depth follows the first, one that does not follows the second
+    (they differ on surfaces nearer or farther than the target). ``first``: painted nearer the
+    first colour. Feed the stacked rows of many views to :func:`_logistic`."""
+    eye = np.asarray(cam.eye, np.float64)
+    _, _, fwd = cam.basis()
+    rel = xyz.astype(np.float64) - eye
+    dist = np.linalg.norm(np.asarray(cam.target, np.float64) - eye)
+    row_height = (eye + rel / (rel @ fwd)[:, None] * dist)[:, 1]
+    return np.stack([xyz[:, 1].astype(np.float64), row_height], 1), first
+
+
 def two_tone_views(model, meshes, shapes: int = 8, steps: int = 20) -> None:
     """The two-tone split of the model's single views (plain DDIM, seed 0, azimuth 0 and 135,
     elevation 30, tight FOV), no sampler involved: on each test mesh, and on ``shapes`` held-out
     procedural shapes of the training generator (``export.toy.procedural_mesh`` on its own seed;
     needs the ``export`` extra). The share of hit pixels above y = 0 nearer the first colour /
-    below nearer the second, and how many views reach 0.9 on both halves."""
+    below nearer the second, how many views reach 0.9 on both halves, and what the split follows:
+    a logistic fit of the side each pixel is painted on against its world height and the height
+    its image row shows at the camera target's depth (:func:`split_follows_height`), as the share
+    of the fit's weight on world height (1: the split reads depth; 0: it follows the image row)."""
     from types import SimpleNamespace
 
     from texfusion_rt.cameras import fit_fov, orbit_camera
-    from texfusion_rt.consistency import two_tone_split
+    from texfusion_rt.consistency import NAMED_COLOURS, delta_e, srgb_to_lab, two_tone_split
     from texfusion_rt.evaluation import single_view_samples, two_tone_colours
     from texfusion_rt.raycast import RayCaster
 
@@ -183,7 +209,7 @@ def two_tone_views(model, meshes, shapes: int = 8, steps: int = 20) -> None:
         parts = []
         for prompt in TWO_TONE:
             first, second = two_tone_colours(prompt)
-            shares = []
+            shares, heights, sides = [], [], []
             for mesh in group:
                 caster = RayCaster.from_mesh(mesh)
                 for az in (0.0, 135.0):
@@ -192,9 +218,18 @@ def two_tone_views(model, meshes, shapes: int = 8, steps: int = 20) -> None:
                     xyz, _ = caster.surface_points(cam, view.image.shape[0])
                     tt = two_tone_split(xyz, view.image, first, second, mask=view.hit)
                     shares.append((tt.upper, tt.lower))
+                    lab = srgb_to_lab(view.image[view.hit].astype(np.float64))
+                    nearer = delta_e(lab, srgb_to_lab(np.array(NAMED_COLOURS[first]))[None]) < \
+                        delta_e(lab, srgb_to_lab(np.array(NAMED_COLOURS[second]))[None])
+                    h, side = split_follows_height(cam, xyz[view.hit], nearer)
+                    heights.append(h)
+                    sides.append(side)
             sh = np.array(shares)
+            h, side = np.concatenate(heights), np.concatenate(sides).astype(np.float64)
+            w = _logistic(np.concatenate([np.ones((len(h), 1)), h], 1), side)
             parts.append(f"{prompt}: {sh[:, 0].mean():.2f}/{sh[:, 1].mean():.2f}, "
-                         f"{int((sh >= 0.9).all(axis=1).sum())}/{len(sh)} views >= 0.9 on both")
+                         f"{int((sh >= 0.9).all(axis=1).sum())}/{len(sh)} views >= 0.9 on both, "
+                         f"split follows height {w[1] / (w[1] + w[2]):.2f}")
         print(f"two-tone single views, {label}: " + " | ".join(parts) + f" ({time.perf_counter() - t0:.0f} s)", flush=True)
 
 
