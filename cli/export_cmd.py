@@ -91,6 +91,10 @@ def _run_toy(args) -> int:
         if args.split_meshes < 0:
             raise ConfigError(f"--split-meshes {args.split_meshes}: expected 0 or more")
         recipe = replace(recipe, split_meshes=args.split_meshes)
+    if args.boundary_weight is not None:
+        if not args.boundary_weight >= 0:  # also refuses nan
+            raise ConfigError(f"--boundary-weight {args.boundary_weight}: expected 0 or more")
+        recipe = replace(recipe, boundary_weight=args.boundary_weight)
     if args.minutes is not None and args.minutes <= 0:
         raise ConfigError(f"--minutes {args.minutes}: expected a positive number")
     logging.basicConfig(level=logging.INFO, format="%(message)s")
@@ -137,6 +141,8 @@ def register(subparsers) -> None:
     t.add_argument("--split-meshes", dest="split_meshes", type=int, default=None,
                    help="procedural meshes of the VAE's plane-split pictures (0; 240 with --vae-recipe plane-split)")
     t.add_argument("--unet-steps", dest="unet_steps", type=int, default=None, help="UNet training steps (4800)")
+    t.add_argument("--boundary-weight", dest="boundary_weight", type=float, default=None,
+                   help="extra UNet loss weight on the latent pixels along each two-tone split (0)")
     t.add_argument("--clip-vocab", type=Path, default=None,
                    help="CLIP BPE vocabulary (the clip-anytorch wheel, or TEXFUSION_CLIP_VOCAB)")
     t.add_argument("--keep-diffusers", type=Path, default=None,

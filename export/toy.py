@@ -115,6 +115,11 @@ class ToyRecipe:
     ema: float = 0.999
     min_snr: float = 5.0
     x0_weight_cap: float = 10.0
+    # extra epsilon-loss weight on the latent pixels along a two-tone picture's split
+    # (:func:`boundary_weights`): 0 is the plain loss; the band reaches boundary_band latent
+    # pixels either side of the blocks the split runs through
+    boundary_weight: float = 0.0
+    boundary_band: int = 1
     drop_both: float = 0.10
     drop_text: float = 0.05
     drop_depth: float = 0.05
@@ -348,6 +353,9 @@ class Dataset:
     images: np.ndarray  # (N, S, S, 3) uint8
     depth: np.ndarray  # (N, h, w) float32
     captions: list  # N strings with view suffix
+    # (N, h, w) bool: latent pixels of a two-tone picture whose 8 x 8 block shows surface both
+    # above and below mid-height (:func:`split_blocks`); False on the other pictures
+    boundary: np.ndarray | None = None
 
 
 def make_dataset(recipe: ToyRecipe, rng: np.random.Generator, progress: Callable[[str], None] = log.info) -> Dataset:
@@ -356,6 +364,7 @@ def make_dataset(recipe: ToyRecipe, rng: np.random.Generator, progress: Callable
     S, h = recipe.image_size, recipe.latent_size
     images = np.empty((n, S, S, 3), np.uint8)
     depth = np.empty((n, h, h), np.float32)
+    boundary = np.zeros((n, h, h), bool)
     captions = []
     k = 0
     for m in range(recipe.meshes):
@@ -365,11 +374,39 @@ def make_dataset(recipe: ToyRecipe, rng: np.random.Generator, progress: Callable
             cam = random_camera(v, rng)
             text, upper, lower = random_caption(rng, recipe.caption_mix)
             images[k], depth[k] = render_view(caster, cam, S, h, upper, lower)
+            if caption_kind(text) == "two_tone":
+                boundary[k] = split_blocks(caster, cam, S, h)
             captions.append(f"{text}, {cam.label} view")
             k += 1
         if (m + 1) % 100 == 0:
             progress(f"data: {m + 1}/{recipe.meshes} meshes")
-    return Dataset(images, depth, captions)
+    return Dataset(images, depth, captions, boundary)
+
+
+def split_blocks(caster: RayCaster, camera, size: int, latent: int) -> np.ndarray:
+    """(latent, latent) bool: the latent pixels whose block of the ``size`` picture (pixel-centre
+    rays) holds surface both above and below mid-height (world y 0), where a two-tone split runs."""
+    xyz, hit = caster.surface_points(camera, size)
+    b = size // latent
+    up = (hit & (xyz[..., 1] > 0)).reshape(latent, b, latent, b).any(axis=(1, 3))
+    down = (hit & (xyz[..., 1] <= 0)).reshape(latent, b, latent, b).any(axis=(1, 3))
+    return up & down
+
+
+def boundary_weights(boundary: torch.Tensor, weight: float, band: int) -> torch.Tensor:
+    """Per-latent-pixel epsilon-loss weights (B, 1, h, w) from :func:`split_blocks` maps (B, h, w):
+    1 + ``weight`` on the split's blocks dilated by ``band`` pixels, normalized to mean 1 per
+    picture (a picture's share of the loss is unchanged; within it, the band gets more). Measured
+    on the bundled model: its two-tone split follows the image row, not the height (a logistic
+    fit of the side a pixel is painted on against its world height and the height its row shows
+    at the camera target's depth puts 0.16-0.24 of the weight on world height on held-out shapes,
+    none on suzanne), so the lower colour climbs on surfaces nearer the camera than the target;
+    the band is the only place the loss sees where the split runs."""
+    m = boundary.float().unsqueeze(1)
+    if band > 0:
+        m = torch.nn.functional.max_pool2d(m, 2 * band + 1, stride=1, padding=band)
+    w = 1.0 + weight * m
+    return w / w.mean(dim=(1, 2, 3), keepdim=True)
 
 
 # ------------------------------------------------------------------------------------- training
@@ -576,11 +613,13 @@ def caption_kind(caption: str) -> str:
 def train_unet(unet, text_encoder, token_ids: torch.Tensor, caption_ids: torch.Tensor, empty_ids: torch.Tensor,
                kinds: list[str], means: torch.Tensor, stds: torch.Tensor, depth: torch.Tensor, scale: float,
                recipe: ToyRecipe, gen: torch.Generator, deadline: float | None,
-               progress: Callable[[str], None] = log.info):
+               progress: Callable[[str], None] = log.info, boundary: torch.Tensor | None = None):
     """Epsilon prediction with min-SNR weights and conditioning dropout, the UNet and the text
     encoder together (a frozen random text encoder leaves "red" and "green" 9 % apart in its
     output, which a toy UNet did not learn to tell apart in 4000 steps); returns (EMA UNet, EMA text
-    encoder, record). Pictures are drawn with ``recipe.unet_caption_mix`` weights per kind."""
+    encoder, record). Pictures are drawn with ``recipe.unet_caption_mix`` weights per kind; where
+    ``recipe.boundary_weight`` > 0, ``boundary`` (:attr:`Dataset.boundary`) weighs the latent
+    pixels along each two-tone split (:func:`boundary_weights`)."""
     abar = torch.from_numpy(alphas_cumprod(configs.SCHEDULER)).float()
     both = torch.nn.ModuleDict({"unet": unet, "text": text_encoder}).train()
     ema = copy.deepcopy(both).eval()
@@ -622,7 +661,11 @@ def train_unet(unet, text_encoder, token_ids: torch.Tensor, caption_ids: torch.T
         # barely rewards (its x0 error is scaled by SNR)
         w = torch.maximum(torch.clamp(snr, max=recipe.min_snr) / snr,
                           torch.clamp(1.0 / snr, max=recipe.x0_weight_cap))
-        loss = (w * ((pred - eps) ** 2).mean(dim=(1, 2, 3))).mean()
+        if recipe.boundary_weight > 0:
+            pix = boundary_weights(boundary[idx], recipe.boundary_weight, recipe.boundary_band)
+            loss = (w * (pix * (pred - eps) ** 2).mean(dim=(1, 2, 3))).mean()
+        else:  # the plain loss, literally
+            loss = (w * ((pred - eps) ** 2).mean(dim=(1, 2, 3))).mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(both.parameters(), 1.0)
@@ -780,7 +823,8 @@ def train_toy(out: str | Path, recipe: ToyRecipe = ToyRecipe(), clip_vocab: Path
     unet_gen = torch.Generator().manual_seed(recipe.seed + 1)
     ema, text_ema, unet_rec = train_unet(
         unet, text_encoder, tokens[:-1], caption_ids, tokens[-1], [caption_kind(c) for c in data.captions],
-        means, stds, depth, scale, recipe, unet_gen, clock.share(1.0), progress)
+        means, stds, depth, scale, recipe, unet_gen, clock.share(1.0), progress,
+        boundary=torch.from_numpy(data.boundary))
     text_encoder = text_ema
 
     t0 = time.perf_counter()

@@ -100,7 +100,7 @@ def test_default_recipe_is_the_bundled_models():
     assert {k: default[k] for k in bundled} == bundled
     later = {k: v for k, v in default.items() if k not in bundled}
     assert later == {"vae_warmup": 0, "vae_decay": "constant", "split_meshes": 0, "split_views": 6,
-                     "vae_split_share": 0.5, "vae_balance": 0.0}
+                     "vae_split_share": 0.5, "vae_balance": 0.0, "boundary_weight": 0.0, "boundary_band": 1}
     assert set(PLANE_SPLIT_VAE) <= set(default)
 
 
@@ -149,6 +149,59 @@ def test_region_weights_balance_a_sliver_against_a_large_region():
     assert torch.equal(region_weights(x, 0.5)[1], torch.ones(1, 10, 10))  # one colour: plain L2
 
 
+def test_split_blocks_mark_where_the_two_tone_split_runs():
+    import trimesh
+
+    from texfusion_rt.cameras import orbit_camera
+    from texfusion_rt.export.toy import split_blocks
+    from texfusion_rt.raycast import RayCaster
+
+    # a unit cube seen from the front: its front face's mid-height crosses the picture in one row
+    # of blocks, lower the higher the camera (the face is nearer than the camera's target, which
+    # is the picture's middle); level, the split falls on a block edge and marks no block
+    box = trimesh.creation.box(extents=[1.0, 1.0, 1.0])
+    caster = RayCaster(np.asarray(box.vertices), np.asarray(box.faces))
+    for elevation, row in ((5.0, 8), (30.0, 11)):
+        b = split_blocks(caster, orbit_camera(0.0, elevation, 60.0), 128, 16)
+        assert b.shape == (16, 16) and b.dtype == bool
+        rows, cols = np.nonzero(b)
+        assert set(rows) == {row} and len(set(cols)) >= 12, (elevation, rows)
+    assert not split_blocks(caster, orbit_camera(0.0, 0.0, 60.0), 128, 16).any()
+    # seen from above, every hit block is upper surface: no split in the picture
+    assert not split_blocks(caster, orbit_camera(0.0, 90.0, 60.0), 128, 16).any()
+
+
+def test_dataset_marks_split_blocks_on_two_tone_pictures_only():
+    from dataclasses import replace
+
+    from texfusion_rt.export.toy import ToyRecipe, caption_kind, make_dataset
+
+    data = make_dataset(replace(ToyRecipe(), meshes=4, views_per_mesh=6), np.random.default_rng(2),
+                        progress=lambda msg: None)
+    kinds = np.array([caption_kind(c) for c in data.captions])
+    assert data.boundary.shape == data.depth.shape
+    assert not data.boundary[kinds != "two_tone"].any()
+    assert (kinds == "two_tone").any() and data.boundary[kinds == "two_tone"].any()
+
+
+def test_boundary_weights_move_loss_to_the_split_band():
+    import torch
+
+    from texfusion_rt.export.toy import boundary_weights
+
+    b = torch.zeros(2, 8, 8, dtype=torch.bool)
+    b[0, 4, 2] = True  # picture 0: one split block; picture 1: none
+    w = boundary_weights(b, 3.0, 1)
+    assert w.shape == (2, 1, 8, 8)
+    assert torch.allclose(w.mean(dim=(1, 2, 3)), torch.ones(2))  # each picture's share unchanged
+    band = torch.zeros(8, 8, dtype=torch.bool)
+    band[3:6, 1:4] = True  # the block dilated by one pixel
+    assert torch.allclose(w[0, 0][band], w[0, 0][band][0].expand(9))
+    assert float(w[0, 0][band][0] / w[0, 0][~band][0]) == pytest.approx(4.0)
+    assert torch.equal(w[1], torch.ones(1, 8, 8))
+    assert torch.equal(boundary_weights(b, 3.0, 0)[0, 0] > 1, b[0])
+
+
 def test_export_toy_writes_a_model_the_runtime_runs(tmp_path):
     from texfusion_rt.models import load_model
 
@@ -157,7 +210,7 @@ def test_export_toy_writes_a_model_the_runtime_runs(tmp_path):
     # the CLIP BPE list from a model folder's tokenizer.json (no wheel needed)
     cmd = [sys.executable, "-m", "texfusion_rt.cli.main", "export", "toy", str(out), "--meshes", "3",
            "--views-per-mesh", "4", "--vae-recipe", "plane-split", "--split-meshes", "2", "--vae-steps", "2",
-           "--unet-steps", "2", "--seed", "5", "-q",
+           "--unet-steps", "2", "--boundary-weight", "4", "--seed", "5", "-q",
            "--clip-vocab", str(TOKENIZER)]
     res = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
     assert res.returncode == 0, res.stderr[-2000:]
@@ -168,6 +221,7 @@ def test_export_toy_writes_a_model_the_runtime_runs(tmp_path):
     # the plane-split VAE recipe, its step count and plane-split meshes overridden
     assert tr["data"]["plane_split_pictures"] == 2 * tr["recipe"]["split_views"]
     assert tr["recipe"]["vae_decay"] == "cosine" and tr["recipe"]["vae_balance"] == 0.5
+    assert tr["recipe"]["boundary_weight"] == 4.0
     assert manifest["exporter"]["source"]["kind"] == "toy"
     assert manifest["sampling"]["guidance"] == "text"
     assert 0.0 < manifest["scaling_factor"] == pytest.approx(tr["vae"]["scaling_factor"], rel=1e-4)
@@ -183,7 +237,8 @@ def test_export_toy_writes_a_model_the_runtime_runs(tmp_path):
 
 
 @pytest.mark.parametrize("option,value", [("--unet-steps", "0"), ("--split-meshes", "-1"),
-                                          ("--vae-recipe", "sharp")])
+                                          ("--vae-recipe", "sharp"), ("--boundary-weight", "-1"),
+                                          ("--boundary-weight", "nan")])
 def test_export_toy_bad_option_is_one_line(tmp_path, option, value):
     res = subprocess.run([sys.executable, "-m", "texfusion_rt.cli.main", "export", "toy", str(tmp_path / "m"),
                           option, value], capture_output=True, text=True, timeout=120)
