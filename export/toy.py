@@ -401,7 +401,16 @@ def boundary_weights(boundary: torch.Tensor, weight: float, band: int) -> torch.
     fit of the side a pixel is painted on against its world height and the height its row shows
     at the camera target's depth puts 0.16-0.24 of the weight on world height on held-out shapes,
     none on suzanne), so the lower colour climbs on surfaces nearer the camera than the target;
-    the band is the only place the loss sees where the split runs."""
+    the band is the only place the loss sees where the split runs.
+
+    Measured (``--vae-recipe plane-split --boundary-weight 6 --unet-steps 3600 --minutes 82``,
+    seed 0, on the plane-split VAE from the cache; a slow machine cut the UNet at 3220 steps):
+    the split reads depth more (held-out shapes 0.34 and 0.66 of the weight on world height,
+    against 0.11 and 0.19 for the same recipe without the weight) but sits too high, the lower
+    colour climbing on every shape: single views 0.77/0.92, 0.79/0.93 on held-out shapes, and
+    SIMS at 20 steps 0.71/0.82, 0.63/0.98 | 0.36/0.97, 0.45/0.97 on bunny | suzanne (the
+    bundled model: 0.91/0.93, 0.96/0.85 | 0.52/0.98, 0.73/0.86), named colours 8/8 | 8/8, and
+    13 of 16 clean single views of "an object" on bunny, 15 on suzanne. Off by default."""
     m = boundary.float().unsqueeze(1)
     if band > 0:
         m = torch.nn.functional.max_pool2d(m, 2 * band + 1, stride=1, padding=band)

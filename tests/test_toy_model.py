@@ -75,7 +75,10 @@ def test_named_colours_land_on_their_colour(model, mesh):
 # afresh with plane-split pictures, `export toy --vae-recipe plane-split`, whose round trip keeps
 # 0.63 of suzanne's purple, and whose UNet's weaker half is lower on all four cases under SIMS,
 # bunny red/blue failing too: its lower colours climb higher) are recorded in
-# export.toy.train_vae's docstring.
+# export.toy.train_vae's docstring. The split follows the image row more than the height
+# (bench_toy.py --two-tone-views), so the lower colour climbs on surfaces nearer the camera than
+# its target; a UNet loss weighted along the split (export toy --boundary-weight) made it read
+# depth more but sit higher (export.toy.boundary_weights).
 TWO_TONE_SHORTFALL = {
     ("bunny.ply", "yellow"): "toy model: purple climbs above mid-height on bunny (0.85 below)",
     ("suzanne.ply", "red"): "toy model: blue climbs above mid-height on suzanne (0.52 above)",
