@@ -399,8 +399,8 @@ def boundary_weights(boundary: torch.Tensor, weight: float, band: int) -> torch.
     picture (a picture's share of the loss is unchanged; within it, the band gets more). Measured
     on the bundled model: its two-tone split follows the image row, not the height (a logistic
     fit of the side a pixel is painted on against its world height and the height its row shows
-    at the camera target's depth puts 0.16-0.24 of the weight on world height on held-out shapes,
-    none on suzanne), so the lower colour climbs on surfaces nearer the camera than the target;
+    at the camera target's depth, ``bench/bench_toy.py --two-tone-views``, puts 0.26 and 0.30 of
+    the weight on world height on held-out shapes, none on suzanne), so the lower colour climbs on surfaces nearer the camera than the target;
     the band is the only place the loss sees where the split runs.
 
     Measured (``--vae-recipe plane-split --boundary-weight 6 --unet-steps 3600 --minutes 82``,
