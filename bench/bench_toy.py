@@ -190,7 +190,7 @@ def two_tone_views(model, meshes, shapes: int = 8, steps: int = 20) -> None:
     from types import SimpleNamespace
 
     from texfusion_rt.cameras import fit_fov, orbit_camera
-    from texfusion_rt.consistency import NAMED_COLOURS, delta_e, srgb_to_lab, two_tone_split
+    from texfusion_rt.consistency import nearer_first, two_tone_split
     from texfusion_rt.evaluation import single_view_samples, two_tone_colours
     from texfusion_rt.raycast import RayCaster
 
@@ -218,10 +218,7 @@ def two_tone_views(model, meshes, shapes: int = 8, steps: int = 20) -> None:
                     xyz, _ = caster.surface_points(cam, view.image.shape[0])
                     tt = two_tone_split(xyz, view.image, first, second, mask=view.hit)
                     shares.append((tt.upper, tt.lower))
-                    lab = srgb_to_lab(view.image[view.hit].astype(np.float64))
-                    nearer = delta_e(lab, srgb_to_lab(np.array(NAMED_COLOURS[first]))[None]) < \
-                        delta_e(lab, srgb_to_lab(np.array(NAMED_COLOURS[second]))[None])
-                    h, side = split_follows_height(cam, xyz[view.hit], nearer)
+                    h, side = split_follows_height(cam, xyz[view.hit], nearer_first(view.image[view.hit], first, second))
                     heights.append(h)
                     sides.append(side)
             sh = np.array(shares)

@@ -354,7 +354,8 @@ class Dataset:
     depth: np.ndarray  # (N, h, w) float32
     captions: list  # N strings with view suffix
     # (N, h, w) bool: latent pixels of a two-tone picture whose 8 x 8 block shows surface both
-    # above and below mid-height (:func:`split_blocks`); False on the other pictures
+    # above and below mid-height (:func:`split_blocks`), False on the other pictures; all False
+    # unless the recipe weighs the boundary (the extra rays are cast only then)
     boundary: np.ndarray | None = None
 
 
@@ -374,7 +375,7 @@ def make_dataset(recipe: ToyRecipe, rng: np.random.Generator, progress: Callable
             cam = random_camera(v, rng)
             text, upper, lower = random_caption(rng, recipe.caption_mix)
             images[k], depth[k] = render_view(caster, cam, S, h, upper, lower)
-            if caption_kind(text) == "two_tone":
+            if recipe.boundary_weight > 0 and caption_kind(text) == "two_tone":
                 boundary[k] = split_blocks(caster, cam, S, h)
             captions.append(f"{text}, {cam.label} view")
             k += 1

@@ -176,8 +176,8 @@ def test_dataset_marks_split_blocks_on_two_tone_pictures_only():
 
     from texfusion_rt.export.toy import ToyRecipe, caption_kind, make_dataset
 
-    data = make_dataset(replace(ToyRecipe(), meshes=4, views_per_mesh=6), np.random.default_rng(2),
-                        progress=lambda msg: None)
+    data = make_dataset(replace(ToyRecipe(), meshes=4, views_per_mesh=6, boundary_weight=1.0),
+                        np.random.default_rng(2), progress=lambda msg: None)
     kinds = np.array([caption_kind(c) for c in data.captions])
     assert data.boundary.shape == data.depth.shape
     assert not data.boundary[kinds != "two_tone"].any()

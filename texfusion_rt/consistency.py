@@ -338,6 +338,12 @@ class TwoTone:
     n_lower: int
 
 
+def nearer_first(colours: np.ndarray, first: Colour, second: Colour) -> np.ndarray:
+    """(...) bool: which sRGB colours (..., 3) are nearer (Lab Delta E) ``first`` than ``second``."""
+    lab = srgb_to_lab(np.asarray(colours, np.float64))
+    return delta_e(lab, _as_lab(first)[None]) < delta_e(lab, _as_lab(second)[None])
+
+
 def two_tone_split(
     positions: np.ndarray,
     colours: np.ndarray,
