@@ -247,8 +247,10 @@ def two_tone_by_view(model, meshes, steps: int, extra: list) -> None:
     """Each two-tone prompt's SIMS texture (seed 0) split as the texture counts it (seen texels)
     and, on area-uniform surface points, by each final decoded view alone
     (``consistency.two_tone_by_view``): is a shortfall every view's, or one view's that the
-    quality aggregation lets own those texels?"""
+    quality aggregation lets own those texels? And the split of the views' majority on the same
+    points (``consistency.two_tone_view_vote``): is it in the views, or in the fusion?"""
     from texfusion_rt.consistency import two_tone_by_view as by_view
+    from texfusion_rt.consistency import two_tone_view_vote
     from texfusion_rt.evaluation import texture_figures, two_tone_colours
     from texfusion_rt.raycast import RayCaster
 
@@ -257,10 +259,13 @@ def two_tone_by_view(model, meshes, steps: int, extra: list) -> None:
             t0 = time.perf_counter()
             f = texture_figures(mesh, prompt, model, seed=0, overrides=[f"rounds.steps={steps}"] + extra)
             a = f.asset
-            views = by_view(a.views, a.cameras, RayCaster.from_mesh(a.mesh), *two_tone_colours(prompt),
-                            rng=np.random.default_rng(0))
+            caster = RayCaster.from_mesh(a.mesh)
+            views = by_view(a.views, a.cameras, caster, *two_tone_colours(prompt), rng=np.random.default_rng(0))
+            vote = two_tone_view_vote(a.views, a.cameras, caster, *two_tone_colours(prompt),
+                                      rng=np.random.default_rng(0))
             print(f"two-tone by view, {Path(mesh.source).name}, {prompt}, steps {steps}: texture "
-                  f"{f.two_tone.upper:.2f}/{f.two_tone.lower:.2f} ({time.perf_counter() - t0:.0f} s)")
+                  f"{f.two_tone.upper:.2f}/{f.two_tone.lower:.2f}, the views' majority "
+                  f"{vote.upper:.2f}/{vote.lower:.2f} ({time.perf_counter() - t0:.0f} s)")
             print("  " + " ".join(f"{c.azimuth_deg:.0f}/{c.elevation_deg:.0f}: {t.upper:.2f}/{t.lower:.2f}"
                                   for c, t in zip(a.cameras, views)))
 

@@ -18,6 +18,7 @@ from texfusion_rt.consistency import (
     single_colour_fraction,
     srgb_to_lab,
     two_tone_by_view,
+    two_tone_view_vote,
     two_tone_split,
     two_tone_views,
 )
@@ -153,6 +154,36 @@ def test_two_tone_by_view_tells_the_view_that_is_upside_down(bunny_scene):
     assert all(t.n_upper == 0 and np.isnan(t.upper) and t.n_lower > 0 for t in above_all)
     with pytest.raises(ValueError):
         two_tone_by_view(views[:3], cams, caster, "red", "blue")
+
+
+def test_two_tone_view_vote_follows_the_majority_of_the_views(bunny_scene):
+    _, caster, cams = bunny_scene
+    red, blue = np.array(NAMED_COLOURS["red"]), np.array(NAMED_COLOURS["blue"])
+
+    def painter(flipped):
+        def split(n, xyz):  # red above mid-height, blue below; the views in `flipped` upside down
+            up = (xyz[:, 1:2] > 0) != (n in flipped)
+            return np.where(up, red, blue)
+        return split
+
+    rng = lambda: np.random.default_rng(3)  # noqa: E731  the same points for every case
+    right = two_tone_view_vote(_render(caster, cams, painter(())), cams, caster, "red", "blue",
+                               n_points=8000, rng=rng())
+    assert right.n_upper > 500 and right.n_lower > 500, right
+    assert right.upper > 0.95 and right.lower > 0.9, right
+    # one view upside down is outvoted where others see the point: the split stays right, except
+    # on points that view alone sees (it turns them)
+    one = two_tone_view_vote(_render(caster, cams, painter((2,))), cams, caster, "red", "blue",
+                             n_points=8000, rng=rng())
+    assert (one.n_upper, one.n_lower) == (right.n_upper, right.n_lower)
+    assert 0.5 < one.upper < right.upper and 0.5 < one.lower < right.lower, (one, right)
+    # every view upside down: the vote is upside down
+    flipped = two_tone_view_vote(_render(caster, cams, painter(tuple(range(len(cams))))), cams, caster,
+                                 "red", "blue", n_points=8000, rng=rng())
+    assert flipped.upper < 0.05 and flipped.lower < 0.1, flipped
+    nobody = two_tone_view_vote(_render(caster, cams, painter(())), cams, caster, "red", "blue",
+                                n_points=2000, mid=10.0)
+    assert nobody.n_upper == 0 and np.isnan(nobody.upper) and nobody.n_lower > 0
 
 
 def test_two_tone_views_paint_the_split_each_camera_sees(bunny_scene):

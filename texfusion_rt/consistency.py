@@ -277,6 +277,41 @@ def two_tone_by_view(
     return [two_tone_split(pts[k], views[v, r, c], first, second, mid=mid) for v, (k, r, c) in enumerate(per_view)]
 
 
+def two_tone_view_vote(
+    views: np.ndarray,
+    cameras: Sequence[Camera],
+    caster,
+    first: Colour,
+    second: Colour,
+    points: np.ndarray | None = None,
+    n_points: int = 20000,
+    rng: np.random.Generator | None = None,
+    mid: float = 0.0,
+    pixel_tolerance: float = 2.0,
+) -> TwoTone:
+    """The two-tone split the views' majority paints, before any fusion: each surface point seen
+    by at least one view goes to the colour more of those views are nearer (a tie counts for
+    neither half, as in :func:`two_tone_split`). Beside the texture's own split it tells whether a
+    shortfall is in the views (their majority falls short too) or in the colour field and the
+    bake (the majority is right and the texture is not).
+
+    Arguments as for :func:`two_tone_by_view`; shares are over the points some view sees."""
+    views, pts, per_view = _view_samples(views, cameras, caster, points, n_points, rng, pixel_tolerance)
+    score = np.zeros(len(pts), np.int64)
+    seen = np.zeros(len(pts), bool)
+    for v, (k, r, c) in enumerate(per_view):
+        colours = views[v, r, c]
+        score[k] += nearer_first(colours, first, second).astype(np.int64)
+        score[k] -= nearer_first(colours, second, first).astype(np.int64)
+        seen[k] = True
+    y = pts[:, 1]
+    upper, lower = seen & (y > mid), seen & (y < mid)
+    n_up, n_low = int(upper.sum()), int(lower.sum())
+    return TwoTone(upper=float(np.mean(score[upper] > 0)) if n_up else float("nan"),
+                   lower=float(np.mean(score[lower] < 0)) if n_low else float("nan"),
+                   n_upper=n_up, n_lower=n_low)
+
+
 # ------------------------------------------------------------------------ colour of a texture
 
 
