@@ -411,7 +411,12 @@ def boundary_weights(boundary: torch.Tensor, weight: float, band: int) -> torch.
     colour climbing on every shape: single views 0.77/0.92, 0.79/0.93 on held-out shapes, and
     SIMS at 20 steps 0.71/0.82, 0.63/0.98 | 0.36/0.97, 0.45/0.97 on bunny | suzanne (the
     bundled model: 0.91/0.93, 0.96/0.85 | 0.52/0.98, 0.73/0.86), named colours 8/8 | 8/8, and
-    13 of 16 clean single views of "an object" on bunny, 15 on suzanne. Off by default."""
+    13 of 16 clean single views of "an object" on bunny, 15 on suzanne. On the bundled recipe's
+    own VAE (``--boundary-weight 6 --minutes 88``, seed 0, all 4800 UNet steps, VAE 22.34 dB):
+    the split reads depth more again (held-out 0.39 and 0.63; suzanne 0.14 and 0.20) and the
+    lower colour of yellow/purple is lost, single views 0.81/0.90, 0.94/0.32 on held-out shapes
+    (bundled 0.83/0.91, 0.91/0.68), SIMS at 20 steps 0.92/0.94, 1.00/0.34 | 0.48/0.99, 0.83/0.77,
+    named 8/8 | 8/8, 16 of 16 clean on both. Off by default."""
     m = boundary.float().unsqueeze(1)
     if band > 0:
         m = torch.nn.functional.max_pool2d(m, 2 * band + 1, stride=1, padding=band)

@@ -78,7 +78,10 @@ def test_named_colours_land_on_their_colour(model, mesh):
 # export.toy.train_vae's docstring. The split follows the image row more than the height
 # (bench_toy.py --two-tone-views), so the lower colour climbs on surfaces nearer the camera than
 # its target; a UNet loss weighted along the split (export toy --boundary-weight) made it read
-# depth more but sit higher (export.toy.boundary_weights).
+# depth more but sit higher, or, on this model's VAE recipe, lose yellow/purple's lower colour
+# (export.toy.boundary_weights). The shortfall is in the views, not the fusion: the split the
+# final views' majority paints (bench_toy.py --two-tone-by-view) is short too, suzanne red/blue
+# 0.64/0.93, yellow/purple 0.73/0.83, bunny yellow/purple 0.94/0.74.
 TWO_TONE_SHORTFALL = {
     ("bunny.ply", "yellow"): "toy model: purple climbs above mid-height on bunny (0.85 below)",
     ("suzanne.ply", "red"): "toy model: blue climbs above mid-height on suzanne (0.52 above)",
