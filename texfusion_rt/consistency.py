@@ -297,12 +297,13 @@ def two_tone_view_vote(
 
     Arguments as for :func:`two_tone_by_view`; shares are over the points some view sees."""
     views, pts, per_view = _view_samples(views, cameras, caster, points, n_points, rng, pixel_tolerance)
-    score = np.zeros(len(pts), np.int64)
+    lab_first, lab_second = _as_lab(first)[None], _as_lab(second)[None]
+    score = np.zeros(len(pts), np.int64)  # views nearer first minus views nearer second
     seen = np.zeros(len(pts), bool)
     for v, (k, r, c) in enumerate(per_view):
-        colours = views[v, r, c]
-        score[k] += nearer_first(colours, first, second).astype(np.int64)
-        score[k] -= nearer_first(colours, second, first).astype(np.int64)
+        lab = srgb_to_lab(np.asarray(views[v, r, c], np.float64))
+        d_first, d_second = delta_e(lab, lab_first), delta_e(lab, lab_second)
+        score[k] += (d_first < d_second).astype(np.int64) - (d_second < d_first).astype(np.int64)
         seen[k] = True
     y = pts[:, 1]
     upper, lower = seen & (y > mid), seen & (y < mid)
