@@ -544,7 +544,11 @@ def _worker_main(conn, folder: str, provider: str | None, threads: int | None, g
             task = conn.recv()
         except (EOFError, OSError):
             return
-        conn.send(("done", runner.run(task)))
+        result = runner.run(task)
+        try:
+            conn.send(("done", result))
+        except OSError:  # the driver is gone (interrupted mid-job): nobody to report to, quit quietly
+            return
 
 
 class _Local:
