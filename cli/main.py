@@ -6,7 +6,9 @@ each keeps onnxruntime and torch out of its imports, so ``texfusion-rt inspect``
 :class:`~texfusion_rt.errors.TexFusionError` becomes one line on stderr and exit status 2.
 SIGINT (Ctrl-C), SIGTERM and SIGHUP all raise in the main thread, so the same cleanup runs
 (temporary files removed, the previous outputs kept), and exit with 128 + the signal number:
-130, 143, 129. Python warnings (numpy's RuntimeWarnings, trimesh's) go to the debug log (-v).
+130, 143, 129, whatever exception the signal's own turned into on its way out. Cleanup gets
+60 s: past that, every thread's stack goes to stderr and the process exits 1 (a stuck cleanup
+must not outlive the job that a scheduler asked to stop). Python warnings (numpy's RuntimeWarnings, trimesh's) go to the debug log (-v).
 ``-v``/``-q`` are accepted before the subcommand and after it; ``--up -z`` (an axis value that
 looks like an option) is read as ``--up=-z``.
 """
@@ -14,6 +16,7 @@ looks like an option) is read as ``--up=-z``.
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import importlib
 import logging
 import re
@@ -56,15 +59,39 @@ class Terminated(KeyboardInterrupt):
 
 
 _SIGNALS = tuple(getattr(signal, n) for n in ("SIGINT", "SIGTERM", "SIGHUP") if hasattr(signal, n))
+# seconds the cleanup after a signal may take before the process dumps its stacks and exits
+CLEANUP_LIMIT_S = 60
+_received: list[int] = []  # the signal that stopped this run, once one has
 
 
 def _on_signal(signum, frame) -> None:
     # the first signal wins: another one must not cut short the cleanup that this one starts
     for sig in _SIGNALS:
         signal.signal(sig, signal.SIG_IGN)
+    _received.append(signum)
+    _arm_cleanup_watchdog()
     if signum == signal.SIGINT:
         raise KeyboardInterrupt
     raise Terminated(signum)
+
+
+def _arm_cleanup_watchdog() -> None:
+    """faulthandler's timer: a C thread, so arming it takes no lock that the interrupted code
+    might hold; it writes to the process's stderr even where sys.stderr is replaced."""
+    stream = sys.__stderr__
+    try:
+        if stream is not None:
+            faulthandler.dump_traceback_later(CLEANUP_LIMIT_S, exit=True, file=stream)
+    except (ValueError, OSError, AttributeError):  # no file descriptor behind stderr: no watchdog
+        pass
+
+
+def _stopped(signum: int) -> int:
+    if signum == signal.SIGINT:
+        sys.stderr.write("texfusion-rt: interrupted\n")
+    else:
+        sys.stderr.write(f"texfusion-rt: stopped by {signal.Signals(signum).name}\n")
+    return 128 + signum
 
 
 def _install_signal_handlers() -> dict:
@@ -159,19 +186,24 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     logging.captureWarnings(True)
     logging.getLogger("py.warnings").setLevel(logging.DEBUG if args.verbose else logging.ERROR)
+    _received.clear()
     old_handlers = _install_signal_handlers()
     try:
         return int(args.func(args) or 0)
-    except TexFusionError as exc:
-        sys.stderr.write(f"texfusion-rt: error: {exc}\n")
-        return 2
-    except Terminated as exc:
-        sys.stderr.write(f"texfusion-rt: stopped by {signal.Signals(exc.signum).name}\n")
-        return 128 + exc.signum
-    except KeyboardInterrupt:
-        sys.stderr.write("texfusion-rt: interrupted\n")
-        return 128 + signal.SIGINT
+    except BaseException as exc:
+        if _received:  # stopped by a signal, whatever its exception became on the way out
+            if not isinstance(exc, KeyboardInterrupt):
+                logging.getLogger(__name__).debug("the signal's exception came out as %r", exc)
+            return _stopped(_received[0])
+        if isinstance(exc, TexFusionError):
+            sys.stderr.write(f"texfusion-rt: error: {exc}\n")
+            return 2
+        if isinstance(exc, KeyboardInterrupt):  # raised by Python's own handler (handlers not ours)
+            return _stopped(signal.SIGINT)
+        raise
     finally:
+        if _received:
+            faulthandler.cancel_dump_traceback_later()
         for sig, handler in old_handlers.items():
             if handler is not None:
                 signal.signal(sig, handler)

@@ -25,7 +25,7 @@ MATH_MODULES = ("schedule", "sims", "projection", "guidance", "colorfield", "has
 # What a math module may import from outside the project (besides the standard library).
 MATH_THIRD_PARTY = {"numpy"}
 # Our modules that import the standard library alone (every module may import them).
-STDLIB_ONLY_MODULES = ("config", "errors")
+STDLIB_ONLY_MODULES = ("config", "errors", "interrupts")
 # tomllib's backport on Python 3.10 (config imports it only there): the standard library's part.
 STDLIB_BACKPORTS = {"tomli"}
 
@@ -176,7 +176,7 @@ def test_math_modules_import_numpy_only(graph, name):
 
 
 @pytest.mark.parametrize("name", STDLIB_ONLY_MODULES)
-def test_config_and_errors_import_the_standard_library_only(graph, name):
+def test_stdlib_only_modules_import_the_standard_library_only(graph, name):
     edges, external = graph
     bad = {m: sorted(external[m] - STDLIB_BACKPORTS)
            for m in sorted(_closure(f"texfusion_rt.{name}", edges))}

@@ -33,7 +33,6 @@ import json
 import logging
 import math
 import os
-import signal
 import tempfile
 import threading
 from pathlib import Path
@@ -44,6 +43,7 @@ import numpy as np
 from .consistency import srgb_to_linear
 from .errors import OutputError
 from .geometry import smooth_normals
+from .interrupts import signals_held
 
 log = logging.getLogger(__name__)
 
@@ -165,35 +165,6 @@ def sha256_file(path: str | os.PathLike) -> str:
     return h.hexdigest()
 
 
-# signals whose handlers must not run between two renames of one transaction
-_HELD_SIGNALS = {getattr(signal, n) for n in ("SIGINT", "SIGTERM", "SIGHUP") if hasattr(signal, n)}
-
-
-@contextlib.contextmanager
-def _signals_held() -> Iterator[None]:
-    """Hold SIGINT/SIGTERM/SIGHUP back for the block: a signal that arrives meanwhile is sent
-    again when the block ends, so its handler (or default action) runs after it.
-
-    Python runs signal handlers in the main thread only, so only there can one interrupt the
-    block; there a recorder stands in for the handlers (a thread's signal mask would not do:
-    the kernel may deliver to any thread that does not block the signal)."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    arrived: list[int] = []
-    old = {}
-    for sig in _HELD_SIGNALS:
-        if signal.getsignal(sig) is not None:  # None: a handler not set from Python; leave it
-            old[sig] = signal.signal(sig, lambda signum, frame: arrived.append(signum))
-    try:
-        yield
-    finally:
-        for sig, handler in old.items():
-            signal.signal(sig, handler)
-        for sig in dict.fromkeys(arrived):
-            os.kill(os.getpid(), sig)
-
-
 class Transaction:
     """Files written inside :func:`transaction`, waiting under their temporary names.
 
@@ -214,7 +185,7 @@ class Transaction:
         return {dest.name: sha256_file(tmp) for tmp, dest in self.staged}
 
     def _commit(self) -> None:
-        with _signals_held():
+        with signals_held():  # no handler between two renames
             for tmp, dest in self.staged:
                 try:
                     os.replace(tmp, dest)

@@ -23,8 +23,9 @@ critical path touches only the texels its view sees; per step, the texture is co
 
 from __future__ import annotations
 
+import queue
+import threading
 import time
-from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import closing
 from dataclasses import dataclass, field
 from typing import Callable, Generator, Generic, Literal, Protocol, Sequence, TypeVar, runtime_checkable
@@ -34,6 +35,7 @@ import numpy as np
 from .cameras import Camera
 from .config import Renoise
 from .gbuffer import ViewBuffers
+from .interrupts import signals_held
 from .projection import (FootprintPlan, ViewPlan, footprint_plan, footprint_values, hit_pixels, plan_view, render,
                          texel_mean)
 from .schedule import (DDIMCoefficients, Schedule, ddim_coefficients, ddim_step, renoise_coefficients,
@@ -186,38 +188,72 @@ def draw_view_noise(
 class Prefetcher(Generic[_Job]):
     """Runs ``work(pos)`` for pos = 0, 1, ... in order on one worker thread, ``ahead`` positions
     ahead of the consumer (0: inline, on the caller's thread). ``wait_s`` accumulates the time
-    :meth:`get` spent blocked."""
+    :meth:`get` spent blocked. An exception of ``work`` is raised by the :meth:`get` of its
+    position.
+
+    Interrupt-safe: the consumer's side takes no lock written in Python. Positions go to the
+    worker and results come back through :class:`queue.SimpleQueue` (C; its blocking ``get`` is
+    interrupted cleanly by a signal's handler). A ``concurrent.futures`` pool would not do: its
+    ``submit`` and ``Future.result`` enter ``threading.Condition``/``Semaphore`` blocks whose
+    ``__enter__`` is Python code, so a SIGTERM handler that raises right after the inner lock is
+    taken leaves the lock held forever; the worker then blocks on it, and ``close`` (or the
+    interpreter's exit, which joins pool threads) waits for the worker forever. The thread is
+    started with the signals held (``Thread.start`` waits on a Python-level Condition too), is a
+    daemon, and ``close`` stops it after the work item it is on."""
 
     def __init__(self, work: Callable[[int], _Job], n: int, ahead: int = 24):
         self._work = work
         self._n = int(n)
         self._ahead = max(int(ahead), 0)
-        self._futures: dict[int, Future] = {}
-        self._next = 0
-        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="sims-ahead") if self._ahead else None
+        self._next = 0  # positions handed to the worker: 0 .. _next - 1
+        self._todo: queue.SimpleQueue = queue.SimpleQueue()
+        self._done: queue.SimpleQueue = queue.SimpleQueue()
+        self._stop = False
+        self._thread: threading.Thread | None = None
         self.wait_s = 0.0
 
+    def _run(self) -> None:
+        while True:
+            pos = self._todo.get()
+            if pos is None or self._stop:
+                return
+            try:
+                out = (pos, self._work(pos), None)
+            except BaseException as exc:  # noqa: BLE001 -- raised again by the consumer's get
+                out = (pos, None, exc)
+            self._done.put(out)
+
     def _submit_until(self, end: int) -> None:
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._run, name="sims-ahead", daemon=True)
+            with signals_held():  # Thread.start is not interrupt-safe (see texfusion_rt.interrupts)
+                self._thread.start()
         while self._next < min(end, self._n):
-            self._futures[self._next] = self._pool.submit(self._work, self._next)
+            self._todo.put(self._next)
             self._next += 1
 
     def get(self, pos: int) -> _Job:
         t0 = time.perf_counter()
-        if self._pool is None:
+        if self._ahead == 0:
             out = self._work(pos)
         else:
-            self._submit_until(pos + 1)
-            out = self._futures.pop(pos).result()
             self._submit_until(pos + 1 + self._ahead)
+            got, out, exc = self._done.get()
+            if got != pos:
+                raise RuntimeError(f"prefetch: position {pos} asked for, {got} computed (positions must be asked in order)")
+            if exc is not None:
+                raise exc
         self.wait_s += time.perf_counter() - t0
         return out
 
     def close(self) -> None:
-        if self._pool is not None:
-            self._pool.shutdown(wait=True, cancel_futures=True)
-            self._pool = None
-        self._futures.clear()
+        """Stop the worker after the item it is on and wait for it; idempotent."""
+        self._stop = True
+        thread, self._thread = self._thread, None
+        if thread is not None:
+            self._todo.put(None)
+            if thread.is_alive():  # False too when an interrupt cut its start short: the None stops it
+                thread.join()
 
 
 class _PlanCache:
