@@ -37,8 +37,17 @@ def _common(p: argparse.ArgumentParser) -> None:
 
 
 def _quiet() -> None:
+    """Third-party chatter that says nothing about the user's export stays off stderr: INFO from
+    the ONNX exporter, its warning per torchvision operator it skips (we export none), and
+    diffusers' and transformers' progress bars (shard writes and weight loads of a second)."""
     for name in ("onnx_ir", "onnxscript", "torch.onnx", "torch.export", "torch._dynamo"):
         logging.getLogger(name).setLevel(logging.WARNING)
+    logging.getLogger("torch.onnx._internal.exporter._registration").setLevel(logging.ERROR)
+    import diffusers.utils.logging
+    import transformers.utils.logging
+
+    diffusers.utils.logging.disable_progress_bar()
+    transformers.utils.logging.disable_progress_bar()
 
 
 def _run_diffusers(args) -> int:

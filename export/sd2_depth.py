@@ -14,6 +14,7 @@ Three sources, one writer:
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import logging
 import platform
@@ -144,7 +145,9 @@ def load_diffusers(src: str | Path, controlnet: str | Path | None = None) -> Com
         raise ModelError(f"{src / 'unet' / 'config.json'}: in_channels is {ucfg.get('in_channels')}, "
                          "a depth UNet has 5 (4 latent + depth)")
     sched = _scheduler_settings(src / "scheduler" / "scheduler_config.json")  # before the weights
-    kw = {"local_files_only": True}
+    # low_cpu_mem_usage loads each weight once (not a random init first): accelerate does it,
+    # and without accelerate diffusers falls back with a warning, so ask only where it is there
+    kw = {"local_files_only": True, "low_cpu_mem_usage": importlib.util.find_spec("accelerate") is not None}
     unet = UNet2DConditionModel.from_pretrained(src, subfolder="unet", **kw).eval()
     vae = AutoencoderKL.from_pretrained(src, subfolder="vae", **kw).eval()
     te = CLIPTextModel.from_pretrained(src, subfolder="text_encoder", **kw).eval()
