@@ -6,9 +6,10 @@ each keeps onnxruntime and torch out of its imports, so ``texfusion-rt inspect``
 :class:`~texfusion_rt.errors.TexFusionError` becomes one line on stderr and exit status 2.
 SIGINT (Ctrl-C), SIGTERM and SIGHUP all raise in the main thread, so the same cleanup runs
 (temporary files removed, the previous outputs kept), and exit with 128 + the signal number:
-130, 143, 129, whatever exception the signal's own turned into on its way out. Cleanup gets
-60 s: past that, every thread's stack goes to stderr and the process exits 1 (a stuck cleanup
-must not outlive the job that a scheduler asked to stop). Python warnings (numpy's RuntimeWarnings, trimesh's) go to the debug log (-v).
+130, 143, 129, even where the signal's exception became another one on its way out. The
+cleanup gets 60 s: past that, every thread's stack goes to stderr and the process exits 1 (a
+stuck cleanup must not outlive the job that a scheduler asked to stop). Python warnings
+(numpy's RuntimeWarnings, trimesh's) go to the debug log (-v).
 ``-v``/``-q`` are accepted before the subcommand and after it; ``--up -z`` (an axis value that
 looks like an option) is read as ``--up=-z``.
 """

@@ -240,7 +240,8 @@ class Prefetcher(Generic[_Job]):
             self._submit_until(pos + 1 + self._ahead)
             got, out, exc = self._done.get()
             if got != pos:
-                raise RuntimeError(f"prefetch: position {pos} asked for, {got} computed (positions must be asked in order)")
+                raise RuntimeError(f"prefetch: position {pos} asked for, {got} computed "
+                                   "(positions must be asked in order)")
             if exc is not None:
                 raise exc
         self.wait_s += time.perf_counter() - t0
