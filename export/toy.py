@@ -416,7 +416,10 @@ def boundary_weights(boundary: torch.Tensor, weight: float, band: int) -> torch.
     the split reads depth more again (held-out 0.39 and 0.63; suzanne 0.14 and 0.20) and the
     lower colour of yellow/purple is lost, single views 0.81/0.90, 0.94/0.32 on held-out shapes
     (bundled 0.83/0.91, 0.91/0.68), SIMS at 20 steps 0.92/0.94, 1.00/0.34 | 0.48/0.99, 0.83/0.77,
-    named 8/8 | 8/8, 16 of 16 clean on both. Off by default."""
+    named 8/8 | 8/8, 16 of 16 clean on both. At weight 2 (``--boundary-weight 2 --minutes 42``,
+    seed 0, all 4800 UNet steps, VAE 22.67 dB) the same way: held-out single views 0.82/0.90,
+    0.92/0.46 (split follows height 0.35 and 0.20), SIMS at 20 steps 0.92/0.92, 1.00/0.44 |
+    0.50/0.98, 0.87/0.55, named 8/8 | 7/8, 16 of 16 clean on both. Off by default."""
     m = boundary.float().unsqueeze(1)
     if band > 0:
         m = torch.nn.functional.max_pool2d(m, 2 * band + 1, stride=1, padding=band)
