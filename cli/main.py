@@ -26,6 +26,7 @@ import sys
 
 from texfusion_rt import __version__
 from texfusion_rt.errors import TexFusionError
+from texfusion_rt.interrupts import STOP_SIGNALS
 
 DESCRIPTION = """\
 Paint a texture onto a 3D mesh (OBJ, PLY, STL, OFF, GLB, glTF) from a text prompt with
@@ -59,7 +60,6 @@ class Terminated(KeyboardInterrupt):
         self.signum = signum
 
 
-_SIGNALS = tuple(getattr(signal, n) for n in ("SIGINT", "SIGTERM", "SIGHUP") if hasattr(signal, n))
 # seconds the cleanup after a signal may take before the process dumps its stacks and exits
 CLEANUP_LIMIT_S = 60
 _received: list[int] = []  # the signal that stopped this run, once one has
@@ -67,7 +67,7 @@ _received: list[int] = []  # the signal that stopped this run, once one has
 
 def _on_signal(signum, frame) -> None:
     # the first signal wins: another one must not cut short the cleanup that this one starts
-    for sig in _SIGNALS:
+    for sig in STOP_SIGNALS:
         signal.signal(sig, signal.SIG_IGN)
     _received.append(signum)
     _arm_cleanup_watchdog()
@@ -99,7 +99,7 @@ def _install_signal_handlers() -> dict:
     """Route SIGINT/SIGTERM/SIGHUP to :func:`_on_signal`; returns the old handlers (none when
     not on the main thread, where Python cannot set handlers)."""
     try:
-        return {sig: signal.signal(sig, _on_signal) for sig in _SIGNALS}
+        return {sig: signal.signal(sig, _on_signal) for sig in STOP_SIGNALS}
     except ValueError:
         return {}
 

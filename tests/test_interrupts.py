@@ -65,6 +65,9 @@ def test_prefetch_results_come_in_order_and_work_errors_reach_the_consumer():
             fetch.get(3)
     finally:
         fetch.close()
+    fetch.close()  # idempotent
+    with pytest.raises(RuntimeError, match="after close"):  # not a wait on the stopped worker
+        fetch.get(4)
 
 
 @pytest.fixture

@@ -73,6 +73,7 @@ from typing import Any, Callable, Iterable
 from . import lockstep
 from .config import TextureConfig, apply_settings, load_config
 from .errors import ConfigError, OutputError, TexFusionError
+from .interrupts import STOP_SIGNALS
 from .mesh import SUPPORTED_EXTENSIONS, input_files
 from .models import Model, default_model, load_model, read_manifest
 from .outputs import jsonable, output_lock, refuse_inputs, sha256_file
@@ -519,17 +520,14 @@ class _Runner:
         return True
 
 
-_WORKER_SIGNALS = tuple(getattr(signal, n) for n in ("SIGINT", "SIGTERM", "SIGHUP") if hasattr(signal, n))
-
-
 def _worker_main(conn, folder: str, provider: str | None, threads: int | None, grouped: bool,
                  log_level: int) -> None:
     """A worker process: load the model, then run tasks from ``conn`` until it closes. Signals
     are the driver's business (Ctrl-C reaches the whole process group): ignored here. Log lines
     go to stderr as the driver's do, at its level."""
-    for sig in _WORKER_SIGNALS:
+    for sig in STOP_SIGNALS:
         signal.signal(sig, signal.SIG_IGN)
-    signal.pthread_sigmask(signal.SIG_UNBLOCK, _WORKER_SIGNALS)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)
     logging.basicConfig(level=log_level, format="texfusion-rt: %(message)s")
     logging.captureWarnings(True)
     logging.getLogger("py.warnings").setLevel(logging.DEBUG if log_level <= logging.DEBUG else logging.ERROR)
@@ -636,7 +634,7 @@ class _Processes(_Pool):
                                 name=f"texfusion-batch-{slot}")
         # the child starts with the signals blocked (it ignores them once running): a Ctrl-C
         # during its start-up is the driver's alone
-        old = signal.pthread_sigmask(signal.SIG_BLOCK, _WORKER_SIGNALS)
+        old = signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
         try:
             proc.start()
         finally:

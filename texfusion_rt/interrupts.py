@@ -17,8 +17,8 @@ import signal
 import threading
 from typing import Iterator
 
-# the signals that the command line turns into exceptions
-HELD_SIGNALS = tuple(getattr(signal, n) for n in ("SIGINT", "SIGTERM", "SIGHUP") if hasattr(signal, n))
+# the signals that stop a run: the command line turns them into exceptions, batch workers ignore them
+STOP_SIGNALS = tuple(getattr(signal, n) for n in ("SIGINT", "SIGTERM", "SIGHUP") if hasattr(signal, n))
 
 
 @contextlib.contextmanager
@@ -34,7 +34,7 @@ def signals_held() -> Iterator[None]:
         return
     arrived: list[int] = []
     old = {}
-    for sig in HELD_SIGNALS:
+    for sig in STOP_SIGNALS:
         if signal.getsignal(sig) is not None:  # None: a handler not set from Python; leave it
             old[sig] = signal.signal(sig, lambda signum, frame: arrived.append(signum))
     try:

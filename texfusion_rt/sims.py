@@ -237,6 +237,8 @@ class Prefetcher(Generic[_Job]):
         if self._ahead == 0:
             out = self._work(pos)
         else:
+            if self._stop:  # the worker is gone: waiting for it would be forever
+                raise RuntimeError("prefetch: get after close")
             self._submit_until(pos + 1 + self._ahead)
             got, out, exc = self._done.get()
             if got != pos:
@@ -249,12 +251,13 @@ class Prefetcher(Generic[_Job]):
 
     def close(self) -> None:
         """Stop the worker after the item it is on and wait for it; idempotent."""
+        if self._stop:
+            return
         self._stop = True
-        thread, self._thread = self._thread, None
-        if thread is not None:
+        if self._thread is not None:
             self._todo.put(None)
-            if thread.is_alive():  # False too when an interrupt cut its start short: the None stops it
-                thread.join()
+            if self._thread.is_alive():  # False too when an interrupt cut its start short: the None stops it
+                self._thread.join()
 
 
 class _PlanCache:
