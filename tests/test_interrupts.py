@@ -4,6 +4,7 @@ line's exit status and its watchdog on the cleanup."""
 
 from __future__ import annotations
 
+import gc
 import signal
 import subprocess
 import sys
@@ -89,6 +90,10 @@ def test_an_interrupt_anywhere_in_get_leaves_close_finishing(sigint_raises):
     k = 0
     while True:
         k += 1
+        # the last round's objects freed first: their finalizers (threading's WeakSet callbacks)
+        # must not run inside the gets, where a KeyboardInterrupt in them would be swallowed
+        fetch = closer = None
+        gc.collect()
         fetch = Prefetcher(_slow_double, 40, ahead=3)
         at = _SignalAtEvent(k)
         sys.setprofile(at)
