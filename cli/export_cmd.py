@@ -104,6 +104,14 @@ def _run_toy(args) -> int:
         if not args.boundary_weight >= 0:  # also refuses nan
             raise ConfigError(f"--boundary-weight {args.boundary_weight}: expected 0 or more")
         recipe = replace(recipe, boundary_weight=args.boundary_weight)
+    if args.unet_widths is not None:
+        try:
+            widths = tuple(int(w) for w in args.unet_widths.split(","))
+        except ValueError:
+            widths = ()
+        if len(widths) != 3 or min(widths) < 4 or any(w % 4 for w in widths):
+            raise ConfigError(f"--unet-widths {args.unet_widths}: expected three multiples of 4, e.g. 32,48,64")
+        recipe = replace(recipe, unet_widths=widths)
     if args.minutes is not None and args.minutes <= 0:
         raise ConfigError(f"--minutes {args.minutes}: expected a positive number")
     logging.basicConfig(level=logging.INFO, format="%(message)s")
@@ -150,6 +158,8 @@ def register(subparsers) -> None:
     t.add_argument("--split-meshes", dest="split_meshes", type=int, default=None,
                    help="procedural meshes of the VAE's plane-split pictures (0; 240 with --vae-recipe plane-split)")
     t.add_argument("--unet-steps", dest="unet_steps", type=int, default=None, help="UNet training steps (4800)")
+    t.add_argument("--unet-widths", dest="unet_widths", default=None,
+                   help="channels of the UNet's three levels, e.g. 32,48,96 (default 32,48,64)")
     t.add_argument("--boundary-weight", dest="boundary_weight", type=float, default=None,
                    help="extra UNet loss weight on the latent pixels along each two-tone split (0)")
     t.add_argument("--clip-vocab", type=Path, default=None,

@@ -108,6 +108,16 @@ class ToyRecipe:
     split_views: int = 6
     vae_split_share: float = 0.5
     vae_balance: float = 0.0
+    # channels of the UNet's three levels (16x16, 8x8, 4x4 latents); TOY["unet"]'s by default.
+    # Measured: a wider lowest level, (32, 48, 96) (2.38 M parameters against 1.37 M, 8 % more
+    # time per step; seed 0, --minutes 42 on the bundled recipe's cached VAE, all 4800 steps in
+    # 1890 s, eps MSE 0.0389), gave the views more room to place a two-tone split from the whole
+    # shape and did not use it: SIMS at 20 steps two-tone 0.86/0.93, 0.96/0.78 | 0.42/0.99,
+    # 0.84/0.46 on bunny | suzanne (bundled 0.91/0.93, 0.96/0.85 | 0.52/0.98, 0.73/0.86), the
+    # views' majority on suzanne 0.55/0.90, 0.84/0.57; held-out single views 0.77/0.91, 0.94/0.41
+    # (split follows height 0.20 and 0.11); named colours 8/8 | 8/8, gate 16/16 with 5 classes on
+    # both. Its folder is 16 MB, over the bundle's 12. Not kept
+    unet_widths: tuple = (32, 48, 64)
     unet_steps: int = 4800
     unet_batch: int = 48
     unet_lr: float = 1e-3
@@ -486,13 +496,14 @@ def region_weights(x: torch.Tensor, power: float) -> torch.Tensor:
     return w.view(len(x), 1, *x.shape[2:])
 
 
-def _build(seed: int):
+def _build(seed: int, unet_widths=TOY["unet"]["block_out_channels"]):
     from diffusers import AutoencoderKL, UNet2DConditionModel
     from transformers import CLIPTextConfig, CLIPTextModel
 
+    unet_config = dict(TOY["unet"], block_out_channels=list(unet_widths))
     mods = []
     for k, make in enumerate([lambda: CLIPTextModel(CLIPTextConfig(**TOY["text_encoder"])),
-                              lambda: UNet2DConditionModel(**TOY["unet"]),
+                              lambda: UNet2DConditionModel(**unet_config),
                               lambda: AutoencoderKL(**TOY["vae"])]):
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed + k)
@@ -803,7 +814,7 @@ def train_toy(out: str | Path, recipe: ToyRecipe = ToyRecipe(), clip_vocab: Path
     gen = torch.Generator().manual_seed(recipe.seed)
     torch.manual_seed(recipe.seed)
     tokenizer = _clip_tokenizer(clip_vocab)
-    text_encoder, unet, vae = _build(recipe.seed)
+    text_encoder, unet, vae = _build(recipe.seed, recipe.unet_widths)
     text_encoder.eval()
 
     t0 = time.perf_counter()

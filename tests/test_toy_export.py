@@ -93,14 +93,15 @@ def test_default_recipe_is_the_bundled_models():
     that came after it are off by default."""
     from dataclasses import asdict
 
-    from texfusion_rt.export.toy import PLANE_SPLIT_VAE, ToyRecipe
+    from texfusion_rt.export.toy import PLANE_SPLIT_VAE, TOY, ToyRecipe
 
     bundled = json.loads((REPO / "models" / "toy-sd2-depth" / "manifest.json").read_text())["training"]["recipe"]
     default = asdict(ToyRecipe(minutes=bundled["minutes"]))
     assert {k: default[k] for k in bundled} == bundled
     later = {k: v for k, v in default.items() if k not in bundled}
     assert later == {"vae_warmup": 0, "vae_decay": "constant", "split_meshes": 0, "split_views": 6,
-                     "vae_split_share": 0.5, "vae_balance": 0.0, "boundary_weight": 0.0, "boundary_band": 1}
+                     "vae_split_share": 0.5, "vae_balance": 0.0, "boundary_weight": 0.0, "boundary_band": 1,
+                     "unet_widths": tuple(TOY["unet"]["block_out_channels"])}
     assert set(PLANE_SPLIT_VAE) <= set(default)
 
 
@@ -210,7 +211,7 @@ def test_export_toy_writes_a_model_the_runtime_runs(tmp_path):
     # the CLIP BPE list from a model folder's tokenizer.json (no wheel needed)
     cmd = [sys.executable, "-m", "texfusion_rt.cli.main", "export", "toy", str(out), "--meshes", "3",
            "--views-per-mesh", "4", "--vae-recipe", "plane-split", "--split-meshes", "2", "--vae-steps", "2",
-           "--unet-steps", "2", "--boundary-weight", "4", "--seed", "5", "-q",
+           "--unet-steps", "2", "--boundary-weight", "4", "--unet-widths", "16,24,32", "--seed", "5", "-q",
            "--clip-vocab", str(TOKENIZER)]
     res = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
     assert res.returncode == 0, res.stderr[-2000:]
@@ -222,6 +223,12 @@ def test_export_toy_writes_a_model_the_runtime_runs(tmp_path):
     assert tr["data"]["plane_split_pictures"] == 2 * tr["recipe"]["split_views"]
     assert tr["recipe"]["vae_decay"] == "cosine" and tr["recipe"]["vae_balance"] == 0.5
     assert tr["recipe"]["boundary_weight"] == 4.0
+    # the UNet built at the widths asked for: its first convolution has 16 output channels
+    import onnx
+
+    graph = onnx.load(out / manifest["graphs"]["unet"]["file"]).graph
+    assert tr["recipe"]["unet_widths"] == [16, 24, 32]
+    assert [16, 5, 3, 3] in [list(t.dims) for t in graph.initializer]
     assert manifest["exporter"]["source"]["kind"] == "toy"
     assert manifest["sampling"]["guidance"] == "text"
     assert 0.0 < manifest["scaling_factor"] == pytest.approx(tr["vae"]["scaling_factor"], rel=1e-4)
@@ -238,7 +245,8 @@ def test_export_toy_writes_a_model_the_runtime_runs(tmp_path):
 
 @pytest.mark.parametrize("option,value", [("--unet-steps", "0"), ("--split-meshes", "-1"),
                                           ("--vae-recipe", "sharp"), ("--boundary-weight", "-1"),
-                                          ("--boundary-weight", "nan")])
+                                          ("--boundary-weight", "nan"), ("--unet-widths", "32,48"),
+                                          ("--unet-widths", "32,48,x"), ("--unet-widths", "30,48,64")])
 def test_export_toy_bad_option_is_one_line(tmp_path, option, value):
     res = subprocess.run([sys.executable, "-m", "texfusion_rt.cli.main", "export", "toy", str(tmp_path / "m"),
                           option, value], capture_output=True, text=True, timeout=120)

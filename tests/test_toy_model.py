@@ -79,7 +79,8 @@ def test_named_colours_land_on_their_colour(model, mesh):
 # (bench_toy.py --two-tone-views), so the lower colour climbs on surfaces nearer the camera than
 # its target; a UNet loss weighted along the split (export toy --boundary-weight) made it read
 # depth more but sit higher, or, on this model's VAE recipe, lose yellow/purple's lower colour
-# (export.toy.boundary_weights). The shortfall is in the views, not the fusion: the split the
+# (export.toy.boundary_weights); a wider UNet bottleneck (--unet-widths 32,48,96) placed it no
+# better (export.toy.ToyRecipe.unet_widths). The shortfall is in the views, not the fusion: the split the
 # final views' majority paints (bench_toy.py --two-tone-by-view) is short too, suzanne red/blue
 # 0.64/0.93, yellow/purple 0.73/0.83, bunny yellow/purple 0.94/0.74.
 TWO_TONE_SHORTFALL = {
