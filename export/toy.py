@@ -91,6 +91,11 @@ class ToyRecipe:
     cut short by it says so in the manifest."""
 
     seed: int = 0
+    # Measured: twice the shapes at half the views each (--meshes 1280 --views-per-mesh 6, the
+    # same 7680 pictures; seed 0, --minutes 42, all 4800 UNet steps, VAE 22.32 dB, eps MSE 0.0371)
+    # split suzanne's single views better (0.84/0.89, 0.81/0.93) but not its texture: SIMS at 20
+    # steps two-tone 0.90/0.75, 0.97/0.83 | 0.77/0.53, 0.69/0.93 on bunny | suzanne, named colours
+    # 4/8 | 5/8 (chroma 56), gate 15 and 16 of 16 clean. Not kept
     meshes: int = 640
     views_per_mesh: int = 12
     image_size: int = 128
