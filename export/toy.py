@@ -113,7 +113,7 @@ class ToyRecipe:
     split_views: int = 6
     vae_split_share: float = 0.5
     vae_balance: float = 0.0
-    # channels of the UNet's three levels (16x16, 8x8, 4x4 latents); TOY["unet"]'s by default.
+    # channels of the UNet's three levels (16x16, 8x8, 4x4 latents), TOY["unet"]'s by default.
     # Measured: a wider lowest level, (32, 48, 96) (2.38 M parameters against 1.37 M, 8 % more
     # time per step; seed 0, --minutes 42 on the bundled recipe's cached VAE, all 4800 steps in
     # 1890 s, eps MSE 0.0389), gave the views more room to place a two-tone split from the whole
@@ -122,7 +122,7 @@ class ToyRecipe:
     # views' majority on suzanne 0.55/0.90, 0.84/0.57; held-out single views 0.77/0.91, 0.94/0.41
     # (split follows height 0.20 and 0.11); named colours 8/8 | 8/8, gate 16/16 with 5 classes on
     # both. Its folder is 16 MB, over the bundle's 12. Not kept
-    unet_widths: tuple = (32, 48, 64)
+    unet_widths: tuple = tuple(TOY["unet"]["block_out_channels"])
     unet_steps: int = 4800
     unet_batch: int = 48
     unet_lr: float = 1e-3
@@ -501,7 +501,7 @@ def region_weights(x: torch.Tensor, power: float) -> torch.Tensor:
     return w.view(len(x), 1, *x.shape[2:])
 
 
-def _build(seed: int, unet_widths=TOY["unet"]["block_out_channels"]):
+def _build(seed: int, unet_widths=ToyRecipe.unet_widths):
     from diffusers import AutoencoderKL, UNet2DConditionModel
     from transformers import CLIPTextConfig, CLIPTextModel
 
