@@ -501,7 +501,7 @@ def region_weights(x: torch.Tensor, power: float) -> torch.Tensor:
     return w.view(len(x), 1, *x.shape[2:])
 
 
-def _build(seed: int, unet_widths=ToyRecipe.unet_widths):
+def _build(seed: int, unet_widths: tuple):
     from diffusers import AutoencoderKL, UNet2DConditionModel
     from transformers import CLIPTextConfig, CLIPTextModel
 
