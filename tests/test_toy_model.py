@@ -83,6 +83,8 @@ def test_named_colours_land_on_their_colour(model, mesh):
 # better (export.toy.ToyRecipe.unet_widths). The shortfall is in the views, not the fusion: the split the
 # final views' majority paints (bench_toy.py --two-tone-by-view) is short too, suzanne red/blue
 # 0.64/0.93, yellow/purple 0.73/0.83, bunny yellow/purple 0.94/0.74.
+# Nor is it the guidance weight: at 3, 7.5 and 10 (default 5) one colour still takes the middle,
+# the lower one the more the stronger the guidance (models/README.md).
 TWO_TONE_SHORTFALL = {
     ("bunny.ply", "yellow"): "toy model: purple climbs above mid-height on bunny (0.85 below)",
     ("suzanne.ply", "red"): "toy model: blue climbs above mid-height on suzanne (0.52 above)",
