@@ -80,11 +80,49 @@ def test_known_colour_on_bunny_gives_psnr_above_30_db_at_held_out_points(bunny_v
 
 def test_ssim_structure_term_also_fits(bunny_views):
     xyz, rgb, mask, held = bunny_views
+    # every hit pixel: the structure term on exact views, where the silhouette margin can only
+    # drop exact samples (it costs this fit 3.3 dB, the default fit 4.3: colorfield module doc)
     config = ColorFieldConfig(structure="ssim", patch=8, ssim_window=8, perceptual_weight=0.2, iterations=60,
-                              log2_table=16)
+                              log2_table=16, silhouette_margin=0)
     field = fit_color_field(xyz, rgb, mask, config, np.random.default_rng(1))
     assert field.structure_history[-1] < field.structure_history[0]
     assert _psnr(field.query(held), known_colour(held)) >= 30.0
+
+
+def test_silhouette_interior_drops_the_margin_along_the_background_only():
+    mask = np.zeros((10, 12), bool)
+    mask[:, :7] = True  # touches the frame's top, bottom and left edges; background from column 7
+    mask[4, 7] = True  # a one-pixel bump into the background
+    inner = cf.silhouette_interior(mask, 2)
+    expect = np.zeros_like(mask)
+    expect[:, :5] = True  # columns 5 and 6 are within 2 steps of column 7; the frame is not background
+    expect[4, 5] = True  # the bump itself is 1 step from the background; behind it, column 5 is 3
+    assert np.array_equal(inner, expect)
+    assert np.array_equal(cf.silhouette_interior(mask, 0), mask)
+    blob = np.zeros((9, 9), bool)
+    blob[3:6, 3:6] = True  # no pixel is 3 steps inside: the view keeps all of it
+    assert np.array_equal(cf.silhouette_interior(blob, 2), blob)
+    assert cf.silhouette_interior(blob, 1).sum() == 1
+
+
+def test_silhouette_margin_keeps_the_background_tint_out_of_the_field(bunny_views):
+    """Views whose pixels next to the background are blended half-way to white, as a decoder
+    blends them: fitted with the margin, the field keeps the surface's own colour where those
+    pixels land; fitted with every hit pixel (the paper's fit), it is paler there."""
+    xyz, rgb, mask, held = bunny_views
+    tinted = []
+    for c, m in zip(rgb, mask):
+        edge = m & ~cf.silhouette_interior(m, 1)
+        t = c.copy()
+        t[edge] = 0.5 * t[edge] + 0.5
+        tinted.append(t)
+    edge_points = np.concatenate([x[m & ~cf.silhouette_interior(m, 1)] for x, m in zip(xyz, mask)])
+    psnr = {}
+    for margin in (0, 2):
+        field = fit_color_field(xyz, tinted, mask, ColorFieldConfig(silhouette_margin=margin), np.random.default_rng(0))
+        psnr[margin] = (_psnr(field.query(held), known_colour(held)),
+                        _psnr(field.query(edge_points), known_colour(edge_points)))
+    assert psnr[2][0] >= 30.0 and psnr[2][1] >= psnr[0][1] + 3.0, psnr
 
 
 # ------------------------------------------------------------------ encoding properties
@@ -335,7 +373,7 @@ def test_sparse_row_adam_corrects_each_row_by_its_own_step_count():
     {"levels": 0}, {"features": 0}, {"log2_table": 30}, {"finest_resolution": 8}, {"lr": 0.0},
     {"lr": float("nan")}, {"perceptual_weight": -1.0}, {"batch": 0}, {"iterations": 1.5},
     {"structure": "vgg"}, {"structure": "ssim", "patch": 12, "ssim_window": 8}, {"layers": -1},
-    {"hidden": True},
+    {"hidden": True}, {"silhouette_margin": -1}, {"silhouette_margin": 1.5},
 ])
 def test_bad_config_raises_config_error(kw):
     with pytest.raises(ConfigError, match="colorfield"):

@@ -46,6 +46,28 @@ sensitive to pixel-level noise in low-contrast windows, and the few Adam steps t
 hash row receives leave exactly such noise -- while the gradient term does not, and costs little
 against L2 alone on a colour that no view contradicts (where a structure term can only cost).
 
+Pixels left out: the silhouette margin (beyond the paper)
+---------------------------------------------------------
+The paper discards background pixels and fits every pixel whose ray hits the mesh. A decoded
+view's pixels just inside its silhouette are not the object's colour: the decoder blends the
+background into them (each latent pixel carries an 8 x 8 patch), and they see the surface at
+grazing angles, so each covers much surface. Fitted, they paint the places where one view's
+silhouette runs over the surface with dotted arcs of background-tinted texels, the views' pixel
+grids interleaving there. ``silhouette_margin=2`` leaves out the hit pixels within 2 pixels
+(4-neighbour steps) of a background pixel; the frame's edge is not background, and a view whose
+margin would leave none keeps all its hit pixels. The texels only those pixels saw still take
+the field's value, from the neighbouring surface. Measured on the bundled toy model (128-pixel
+views, "a red / blue / green object" at 20 steps on the example vase, bunny and suzanne): the
+share of texels more than 10 L* lighter than the texture's median falls from 0.018-0.051 to
+0.002-0.013, and the single-colour fraction (Delta E 25) rises from 0.91-0.98 to 0.95-1.00
+(margin 1: 0.008-0.024 lighter, 0.93-0.99; margin 3: 0.000-0.006 lighter, 0.96-1.00). Not 3:
+a part under 7 pixels wide in a view would give that view no pixel of it; 2 keeps 5.
+On exact views the margin can only drop exact samples: the known-colour bunny fit (9 views at
+160 pixels, ``tests/test_colorfield.py``) gives 36.7 dB at held-out points against 41.0 without
+it (margin 1: 39.2); at 512 pixels, a real model's view size, 40.4 against 40.7
+(``bench/bench_colorfield.py --ablations``). Decoded views are never exact; ``silhouette_margin=0``
+is the paper's fit.
+
 Training batches
 ----------------
 Each iteration draws ``batch // patch^2`` patches of ``patch x patch`` pixels around random
@@ -98,7 +120,7 @@ from .errors import TexFusionError
 from .hashgrid import encode, encode_backward, hash_corners, init_table
 from .optim import Adam, SparseRowAdam
 
-__all__ = ["ColorFieldConfig", "ColorField", "fit_color_field", "hash_corners"]
+__all__ = ["ColorFieldConfig", "ColorField", "fit_color_field", "hash_corners", "silhouette_interior"]
 
 _SSIM_C1 = 0.01**2  # (K1 L)^2 with K1 = 0.01 and data range L = 1 (Wang et al. 2004)
 _SSIM_C2 = 0.03**2  # (K2 L)^2 with K2 = 0.03
@@ -377,6 +399,18 @@ class ColorField:
         return out
 
 
+def silhouette_interior(mask: np.ndarray, margin: int) -> np.ndarray:
+    """(h, w) bool: the True pixels of ``mask`` more than ``margin`` 4-neighbour steps from a
+    False pixel (the frame's edge does not count as False); all of ``mask`` when that would
+    leave none, or when ``margin`` is 0."""
+    mask = np.asarray(mask, bool)
+    inner = mask
+    for _ in range(margin):
+        padded = np.pad(inner, 1, mode="edge")
+        inner = (inner & padded[:-2, 1:-1] & padded[2:, 1:-1] & padded[1:-1, :-2] & padded[1:-1, 2:])
+    return inner if inner.any() else mask
+
+
 def _check_views(xyz, rgb, mask) -> None:
     if not (len(xyz) == len(rgb) == len(mask)) or len(xyz) == 0:
         raise TexFusionError(
@@ -479,7 +513,8 @@ def fit_color_field(
 
     xyz : per view (h, w, 3) float32, surface point of each pixel in the normalized mesh frame.
     rgb : per view (h, w, 3) float32 in [0, 1], the decoded view ``x_0,n``.
-    mask : per view (h, w) bool, pixels whose ray hit the mesh (the others are dropped).
+    mask : per view (h, w) bool, pixels whose ray hit the mesh (the others are dropped, and so
+        are those within ``config.silhouette_margin`` of them: :func:`silhouette_interior`).
     config : :class:`ColorFieldConfig`. rng : draws the initial parameters and the patches.
     callback : called as ``callback(iteration, loss)`` after each Adam step (iteration from 0).
 
@@ -491,7 +526,7 @@ def fit_color_field(
     steps (instant-NGP section 4), dense on the MLP.
     """
     _check_views(xyz, rgb, mask)
-    views = _Views(xyz, rgb, mask, config)
+    views = _Views(xyz, rgb, [silhouette_interior(m, config.silhouette_margin) for m in mask], config)
     params = _init_params(config, rng)
     # sparse Adam on the table rows with a non-zero gradient (instant-NGP section 4), dense on the MLP
     table_opt = SparseRowAdam(params.table, lr=config.lr, betas=_ADAM_BETAS, eps=_ADAM_EPS,

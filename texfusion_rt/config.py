@@ -223,6 +223,9 @@ class ColorFieldConfig:
     patch : patch side in pixels (shrunk to fit the smallest view).
     ssim_window : SSIM window side; with ``structure="ssim"``, ``patch`` must be a multiple of it.
     query_chunk : points per chunk in :meth:`~texfusion_rt.colorfield.ColorField.query`, bounding its memory.
+    silhouette_margin : hit pixels within this many pixels of the background are left out of the
+        fit (2; 0 fits every hit pixel, as the paper does): the decoder tints them with the
+        background (colorfield module doc, "the silhouette margin").
     """
 
     levels: int = 8
@@ -240,6 +243,7 @@ class ColorFieldConfig:
     ssim_window: int = 8
     structure: Literal["gradient", "ssim"] = "gradient"
     query_chunk: int = 65536
+    silhouette_margin: int = 2
 
     def __post_init__(self) -> None:
         positive = ("levels", "features", "base_resolution", "finest_resolution", "hidden",
@@ -266,6 +270,8 @@ class ColorFieldConfig:
             raise ConfigError(
                 f"colorfield.finest_resolution = {self.finest_resolution} is below base_resolution = "
                 f"{self.base_resolution}")
+        if self.silhouette_margin < 0:
+            raise ConfigError(f"colorfield.silhouette_margin = {self.silhouette_margin}; expected 0 or more")
         if self.layers < 0 or self.iterations < 0:
             raise ConfigError(f"colorfield.layers = {self.layers}, iterations = {self.iterations}; "
                               "expected values >= 0")
