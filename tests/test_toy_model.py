@@ -57,8 +57,10 @@ def test_named_colours_land_on_their_colour(model, mesh):
 # Known shortfalls of the bundled model, kept as strict expected failures so that the suite says
 # when a better model fixes one (then drop it). Measured at 20 steps, SIMS, the model's text
 # guidance, share of seen texels above mid-height nearer the first colour / below nearer the
-# second: bunny red/blue 0.91/0.93 (passes), yellow/purple 0.96/0.85; suzanne 0.52/0.98,
-# 0.73/0.86 (before the round-2 start dropped sub-pixel rays past the silhouette: 0.95/0.85 and
+# second: bunny red/blue 0.91/0.94 (passes), yellow/purple 0.96/0.87; suzanne 0.51/0.98,
+# 0.71/0.83 (before the colour field's silhouette margin: 0.91/0.93, 0.96/0.85; 0.52/0.98,
+# 0.73/0.86, the figures the recipes below are compared with; before the round-2 start dropped
+# sub-pixel rays past the silhouette: 0.95/0.85 and
 # 0.53/0.98; with Algorithm 1's nearest-texel write: 0.87/0.97, 0.96/0.83; 0.49/0.99, 0.73/0.78;
 # the sampler settings before the lead view's background: 0.84/0.92, 0.97/0.71; 0.56/0.95,
 # 0.71/0.72). The split is right way up, but one colour spreads across mid-height.
@@ -86,9 +88,9 @@ def test_named_colours_land_on_their_colour(model, mesh):
 # Nor is it the guidance weight: at 3, 7.5 and 10 (default 5) one colour still takes the middle,
 # the lower one the more the stronger the guidance (models/README.md).
 TWO_TONE_SHORTFALL = {
-    ("bunny.ply", "yellow"): "toy model: purple climbs above mid-height on bunny (0.85 below)",
-    ("suzanne.ply", "red"): "toy model: blue climbs above mid-height on suzanne (0.52 above)",
-    ("suzanne.ply", "yellow"): "toy model: purple climbs above mid-height on suzanne (0.73 above)",
+    ("bunny.ply", "yellow"): "toy model: purple climbs above mid-height on bunny (0.87 below)",
+    ("suzanne.ply", "red"): "toy model: blue climbs above mid-height on suzanne (0.51 above)",
+    ("suzanne.ply", "yellow"): "toy model: purple climbs above mid-height on suzanne (0.71 above)",
 }
 
 
