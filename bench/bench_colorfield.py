@@ -55,18 +55,18 @@ TARGET_S = 10.0
 # alternative configurations against the default, with the known-colour PSNR (dB) last quoted for
 # each at 9 views of 512x512 and 100 iterations (re-measured with the silhouette margin, all rows)
 ABLATIONS = (
-    ("default: gradient term, weight 1", {}, 40.4),
+    ("default: gradient term, weight 1", {}, 41.0),
     ("silhouette_margin=0 (every hit pixel, the paper)", dict(silhouette_margin=0), 40.7),
     ("structure=ssim, 8x8 windows, weight 0.2", dict(structure="ssim", patch=8, ssim_window=8,
-                                                     perceptual_weight=0.2), 35.2),
-    ("L2 only (perceptual_weight=0, uniform pixels)", dict(perceptual_weight=0.0), 44.1),
-    ("log2_table=19 (twice the rows)", dict(log2_table=19), 40.8),
-    ("layers=2", dict(layers=2), 41.0),
-    ("hidden=32", dict(hidden=32), 38.4),
-    ("batch=16384, 4x4 patches", dict(batch=16384), 42.0),
-    ("batch=16384, 8x8 patches", dict(batch=16384, patch=8), 38.2),
-    ("batch=16384, 32x32 patches", dict(batch=16384, patch=32), 29.0),
-    ("batch=16384, uniform pixels (L2 only)", dict(batch=16384, perceptual_weight=0.0), 44.6),
+                                                     perceptual_weight=0.2), 34.4),
+    ("L2 only (perceptual_weight=0, uniform pixels)", dict(perceptual_weight=0.0), 44.5),
+    ("log2_table=19 (twice the rows)", dict(log2_table=19), 41.3),
+    ("layers=2", dict(layers=2), 41.6),
+    ("hidden=32", dict(hidden=32), 38.5),
+    ("batch=16384, 4x4 patches", dict(batch=16384), 43.0),
+    ("batch=16384, 8x8 patches", dict(batch=16384, patch=8), 38.9),
+    ("batch=16384, 32x32 patches", dict(batch=16384, patch=32), 29.7),
+    ("batch=16384, uniform pixels (L2 only)", dict(batch=16384, perceptual_weight=0.0), 45.1),
 )
 QUOTED_NS_PER_ELEMENT = (10, 20)  # numpy gathers and bincount, one core
 QUOTED_BLAS_SLOWDOWN = (5, 20)  # one threaded OpenBLAS call against single-threaded row blocks

@@ -81,7 +81,7 @@ def test_known_colour_on_bunny_gives_psnr_above_30_db_at_held_out_points(bunny_v
 def test_ssim_structure_term_also_fits(bunny_views):
     xyz, rgb, mask, held = bunny_views
     # every hit pixel: the structure term on exact views, where the silhouette margin can only
-    # drop exact samples (it costs this fit 3.3 dB, the default fit 4.3: colorfield module doc)
+    # drop exact samples (margin 1 costs this fit 2.3 dB, the default fit 1.8: colorfield module doc)
     config = ColorFieldConfig(structure="ssim", patch=8, ssim_window=8, perceptual_weight=0.2, iterations=60,
                               log2_table=16, silhouette_margin=0)
     field = fit_color_field(xyz, rgb, mask, config, np.random.default_rng(1))
@@ -118,11 +118,11 @@ def test_silhouette_margin_keeps_the_background_tint_out_of_the_field(bunny_view
         tinted.append(t)
     edge_points = np.concatenate([x[m & ~cf.silhouette_interior(m, 1)] for x, m in zip(xyz, mask)])
     psnr = {}
-    for margin in (0, 2):
-        field = fit_color_field(xyz, tinted, mask, ColorFieldConfig(silhouette_margin=margin), np.random.default_rng(0))
-        psnr[margin] = (_psnr(field.query(held), known_colour(held)),
-                        _psnr(field.query(edge_points), known_colour(edge_points)))
-    assert psnr[2][0] >= 30.0 and psnr[2][1] >= psnr[0][1] + 3.0, psnr
+    for name, config in (("paper", ColorFieldConfig(silhouette_margin=0)), ("default", ColorFieldConfig())):
+        field = fit_color_field(xyz, tinted, mask, config, np.random.default_rng(0))
+        psnr[name] = (_psnr(field.query(held), known_colour(held)),
+                      _psnr(field.query(edge_points), known_colour(edge_points)))
+    assert psnr["default"][0] >= 30.0 and psnr["default"][1] >= psnr["paper"][1] + 3.0, psnr
 
 
 # ------------------------------------------------------------------ encoding properties

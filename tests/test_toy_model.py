@@ -57,8 +57,8 @@ def test_named_colours_land_on_their_colour(model, mesh):
 # Known shortfalls of the bundled model, kept as strict expected failures so that the suite says
 # when a better model fixes one (then drop it). Measured at 20 steps, SIMS, the model's text
 # guidance, share of seen texels above mid-height nearer the first colour / below nearer the
-# second: bunny red/blue 0.91/0.94 (passes), yellow/purple 0.96/0.87; suzanne 0.51/0.98,
-# 0.71/0.83 (before the colour field's silhouette margin: 0.91/0.93, 0.96/0.85; 0.52/0.98,
+# second: bunny red/blue 0.91/0.94 (passes), yellow/purple 0.96/0.87; suzanne 0.52/0.98,
+# 0.72/0.75 (before the colour field's silhouette margin: 0.91/0.93, 0.96/0.85; 0.52/0.98,
 # 0.73/0.86, the figures the recipes below are compared with; before the round-2 start dropped
 # sub-pixel rays past the silhouette: 0.95/0.85 and
 # 0.53/0.98; with Algorithm 1's nearest-texel write: 0.87/0.97, 0.96/0.83; 0.49/0.99, 0.73/0.78;
@@ -89,8 +89,8 @@ def test_named_colours_land_on_their_colour(model, mesh):
 # the lower one the more the stronger the guidance (models/README.md).
 TWO_TONE_SHORTFALL = {
     ("bunny.ply", "yellow"): "toy model: purple climbs above mid-height on bunny (0.87 below)",
-    ("suzanne.ply", "red"): "toy model: blue climbs above mid-height on suzanne (0.51 above)",
-    ("suzanne.ply", "yellow"): "toy model: purple climbs above mid-height on suzanne (0.71 above)",
+    ("suzanne.ply", "red"): "toy model: blue climbs above mid-height on suzanne (0.52 above)",
+    ("suzanne.ply", "yellow"): "toy model: purple climbs above mid-height on suzanne (0.72 above)",
 }
 
 

@@ -53,20 +53,34 @@ view's pixels just inside its silhouette are not the object's colour: the decode
 background into them (each latent pixel carries an 8 x 8 patch), and they see the surface at
 grazing angles, so each covers much surface. Fitted, they paint the places where one view's
 silhouette runs over the surface with dotted arcs of background-tinted texels, the views' pixel
-grids interleaving there. ``silhouette_margin=2`` leaves out the hit pixels within 2 pixels
-(4-neighbour steps) of a background pixel; the frame's edge is not background, and a view whose
-margin would leave none keeps all its hit pixels. The texels only those pixels saw still take
-the field's value, from the neighbouring surface. Measured on the bundled toy model (128-pixel
-views, "a red / blue / green object" at 20 steps on the example vase, bunny and suzanne): the
-share of texels more than 10 L* lighter than the texture's median falls from 0.018-0.051 to
-0.002-0.013, and the single-colour fraction (Delta E 25) rises from 0.91-0.98 to 0.95-1.00
-(margin 1: 0.008-0.024 lighter, 0.93-0.99; margin 3: 0.000-0.006 lighter, 0.96-1.00). Not 3:
-a part under 7 pixels wide in a view would give that view no pixel of it; 2 keeps 5.
-On exact views the margin can only drop exact samples: the known-colour bunny fit (9 views at
-160 pixels, ``tests/test_colorfield.py``) gives 36.7 dB at held-out points against 41.0 without
-it (margin 1: 39.2); at 512 pixels, a real model's view size, 40.4 against 40.7
-(``bench/bench_colorfield.py --ablations``). Decoded views are never exact; ``silhouette_margin=0``
-is the paper's fit.
+grids interleaving there. ``silhouette_margin=1`` leaves out the hit pixels next to a background
+pixel (4-neighbours; ``n`` leaves out those within ``n`` steps); the frame's edge is not
+background, and a view whose margin would leave none keeps all its hit pixels. The texels only
+those pixels saw still take the field's value, from the neighbouring surface, and that is the
+cost. Measured on the bundled toy model (128-pixel views; "a red / blue / green object" at 20
+steps on the example vase, bunny and suzanne, 9 textures), the share of texels more than 10 L*
+lighter than the texture's median, and the single-colour fraction (Delta E 25):
+
+==========  ===============  ======================
+margin      lighter texels   single-colour fraction
+==========  ===============  ======================
+0 (paper)   0.018-0.051      0.91-0.98
+1           0.008-0.024      0.93-0.99
+2           0.002-0.013      0.95-1.00
+3           0.000-0.006      0.96-1.00
+==========  ===============  ======================
+
+and what is lost where a surface is seen near silhouettes only: suzanne's lower half, a sliver
+at grazing angles in all nine views, baked from the exact two-tone views keeps the lower colour
+on 0.955 of its texels at margin 0, 0.916 at 1 and 0.812 at 2 (``tests/test_toy_model.py``, the
+exact-split bake, whose bar is 0.9; bunny 0.994-0.998 at all three). Hence 1: half the lighter
+texels, and the sliver kept. Weighing the margin's pixels down (0.05 in the L2 term) instead of
+leaving them out keeps the chin (0.953) but not the texture clean (lighter texels 0.012-0.036):
+where those pixels are a fine hash cell's only samples, their weight does not matter. On
+exact views the margin can only drop exact samples: the known-colour bunny fit (9 views at 160
+pixels, ``tests/test_colorfield.py``) gives 39.2 dB at held-out points at margin 1 against 41.0
+at 0 (36.7 at 2); at 512 pixels, a real model's view size, 41.0 against 40.7, within a run's noise
+(``bench/bench_colorfield.py --ablations``). ``silhouette_margin=0`` is the paper's fit.
 
 Training batches
 ----------------

@@ -224,7 +224,7 @@ class ColorFieldConfig:
     ssim_window : SSIM window side; with ``structure="ssim"``, ``patch`` must be a multiple of it.
     query_chunk : points per chunk in :meth:`~texfusion_rt.colorfield.ColorField.query`, bounding its memory.
     silhouette_margin : hit pixels within this many pixels of the background are left out of the
-        fit (2; 0 fits every hit pixel, as the paper does): the decoder tints them with the
+        fit (1; 0 fits every hit pixel, as the paper does): the decoder tints them with the
         background (colorfield module doc, "the silhouette margin").
     """
 
@@ -243,7 +243,7 @@ class ColorFieldConfig:
     ssim_window: int = 8
     structure: Literal["gradient", "ssim"] = "gradient"
     query_chunk: int = 65536
-    silhouette_margin: int = 2
+    silhouette_margin: int = 1
 
     def __post_init__(self) -> None:
         positive = ("levels", "features", "base_resolution", "finest_resolution", "hidden",
