@@ -68,7 +68,8 @@ def test_named_colours_land_on_their_colour(model, mesh):
 # views, azimuth 0 and 135, elevation 30, 20 steps), the model gives 0.83/0.91 (red/blue) and
 # 0.91/0.68 (yellow/purple), and none of the 16 views per pair reaches 0.9 on both halves.
 # The model's VAE is part of it (bench_toy.py --two-tone-ceiling): the exact split as the run's
-# cameras see it bakes to 0.99/1.00, 1.00/1.00 | 1.00/0.99, 1.00/0.95, but through the VAE (encode,
+# cameras see it bakes to 0.99/1.00, 1.00/1.00 | 1.00/0.99, 1.00/0.95 (suzanne's purple 0.92 with
+# the colour field's silhouette margin), but through the VAE (encode,
 # decode) to 0.80/1.00, 1.00/0.67 | 0.95/0.61, 1.00/0.00. Suzanne's seen lower half is a sliver at
 # grazing angles (3480 pixels of the nine 128-pixel views against 34498 above mid-height, 71 % of
 # them in 8 x 8 latent blocks shared with the upper half or the background), and the toy VAE
@@ -114,7 +115,8 @@ def test_colour_field_and_bake_keep_an_exact_two_tone_split(model, mesh):
     """The decoded views of a run replaced by the exact split as each of its cameras sees it
     bake to the two-tone bar: the colour field and the bake are not what a texture's shortfall
     comes from. Yellow over purple, whose exact bake is the tighter of the two pairs (suzanne's
-    lower half 0.95, the rest 0.99-1.00). Its VAE round trip is the model's own ceiling, which
+    lower half 0.92, 0.95 without the colour field's silhouette margin, 0.81 at margin 2; the rest
+    0.99-1.00). Its VAE round trip is the model's own ceiling, which
     the bench reports (bench_toy.py --two-tone-ceiling)."""
     from texfusion_rt.evaluation import texture_figures, two_tone_ceiling
 
