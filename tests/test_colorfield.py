@@ -110,13 +110,13 @@ def test_silhouette_margin_keeps_the_background_tint_out_of_the_field(bunny_view
     blends them: fitted with the margin, the field keeps the surface's own colour where those
     pixels land; fitted with every hit pixel (the paper's fit), it is paler there."""
     xyz, rgb, mask, held = bunny_views
+    edges = [m & ~cf.silhouette_interior(m, 1) for m in mask]
     tinted = []
-    for c, m in zip(rgb, mask):
-        edge = m & ~cf.silhouette_interior(m, 1)
+    for c, edge in zip(rgb, edges):
         t = c.copy()
         t[edge] = 0.5 * t[edge] + 0.5
         tinted.append(t)
-    edge_points = np.concatenate([x[m & ~cf.silhouette_interior(m, 1)] for x, m in zip(xyz, mask)])
+    edge_points = np.concatenate([x[edge] for x, edge in zip(xyz, edges)])
     psnr = {}
     for name, config in (("paper", ColorFieldConfig(silhouette_margin=0)), ("default", ColorFieldConfig())):
         field = fit_color_field(xyz, tinted, mask, config, np.random.default_rng(0))
