@@ -112,6 +112,8 @@ def _run_toy(args) -> int:
         if len(widths) != 3 or min(widths) < 4 or any(w % 4 for w in widths):
             raise ConfigError(f"--unet-widths {args.unet_widths}: expected three multiples of 4, e.g. 32,48,64")
         recipe = replace(recipe, unet_widths=widths)
+    if args.depth_normalize is not None:
+        recipe = replace(recipe, depth_normalize=args.depth_normalize)
     if args.minutes is not None and args.minutes <= 0:
         raise ConfigError(f"--minutes {args.minutes}: expected a positive number")
     logging.basicConfig(level=logging.INFO, format="%(message)s")
@@ -162,6 +164,9 @@ def register(subparsers) -> None:
                    help="channels of the UNet's three levels, e.g. 32,48,96 (default 32,48,64)")
     t.add_argument("--boundary-weight", dest="boundary_weight", type=float, default=None,
                    help="extra UNet loss weight on the latent pixels along each two-tone split (0)")
+    t.add_argument("--depth-normalize", dest="depth_normalize", choices=("view", "object"), default=None,
+                   help="depth maps normalized per view (view, SD2-depth's) or over the camera's fixed "
+                        "range around the normalized object (object: absolute depth)")
     t.add_argument("--clip-vocab", type=Path, default=None,
                    help="CLIP BPE vocabulary (the clip-anytorch wheel, or TEXFUSION_CLIP_VOCAB)")
     t.add_argument("--keep-diffusers", type=Path, default=None,

@@ -56,6 +56,7 @@ import trimesh
 
 from texfusion_rt.cameras import fit_fov, orbit_camera, sphere_fov
 from texfusion_rt.consistency import NAMED_COLOURS, two_tone_views
+from texfusion_rt.depth import DepthOptions
 from texfusion_rt.mesh import normalize_transform
 from texfusion_rt.raycast import RayCaster
 from texfusion_rt.schedule import alphas_cumprod
@@ -150,6 +151,10 @@ class ToyRecipe:
     # from one training run to the next
     unet_caption_mix: dict = field(default_factory=lambda: {"named": 0.3, "two_tone": 0.2, "free": 0.5})
     text_lr: float = 3e-4
+    # how the depth maps map inverse depth to [-1, 1] (:data:`texfusion_rt.depth.NORMALIZATIONS`);
+    # the manifest's ``depth.normalize`` tells the runtime. "view" is SD2-depth's per-image
+    # normalization; "object" fixes the range by the camera distance, so depth is absolute
+    depth_normalize: str = "view"
     minutes: float | None = None
 
     @property
@@ -356,12 +361,12 @@ def random_camera(vertices: np.ndarray, rng: np.random.Generator):
 
 
 def render_view(caster: RayCaster, camera, size: int, latent: int, upper: np.ndarray, lower: np.ndarray,
-                ss: int = 2) -> tuple[np.ndarray, np.ndarray]:
+                ss: int = 2, normalize: str = "view") -> tuple[np.ndarray, np.ndarray]:
     """Flat-albedo picture (size, size, 3) uint8 (2x2 supersampled, white background; colour
     ``upper`` where world y > 0, ``lower`` below) and the SD2-depth map (latent, latent) float32
-    of the runtime's convention."""
+    of the runtime's convention (``normalize``: :class:`~texfusion_rt.depth.DepthOptions`)."""
     img = two_tone_views(caster, [camera], size, upper, lower, supersample=ss, background=BACKGROUND)[0]
-    depth = caster.buffers(camera, (8, 8), latent).depth
+    depth = caster.buffers(camera, (8, 8), latent, depth=DepthOptions(normalize=normalize)).depth
     return np.round(img * 255).astype(np.uint8), depth.astype(np.float32)
 
 
@@ -391,7 +396,7 @@ def make_dataset(recipe: ToyRecipe, rng: np.random.Generator, progress: Callable
         for _ in range(recipe.views_per_mesh):
             cam = random_camera(v, rng)
             text, upper, lower = random_caption(rng, recipe.caption_mix)
-            images[k], depth[k] = render_view(caster, cam, S, h, upper, lower)
+            images[k], depth[k] = render_view(caster, cam, S, h, upper, lower, normalize=recipe.depth_normalize)
             if recipe.boundary_weight > 0 and caption_kind(text) == "two_tone":
                 boundary[k] = split_blocks(caster, cam, S, h)
             captions.append(f"{text}, {cam.label} view")
@@ -881,6 +886,7 @@ def train_toy(out: str | Path, recipe: ToyRecipe = ToyRecipe(), clip_vocab: Path
     training["export_s"] = round(time.perf_counter() - t0, 1)
     training["wall_s"] = round(time.perf_counter() - t_all, 1)
     manifest = json.loads(mpath.read_text(encoding="utf-8"))
+    manifest["depth"]["normalize"] = recipe.depth_normalize
     manifest["sampling"] = dict(TOY_SAMPLING)
     manifest["training"] = training
     mpath.write_text(json.dumps(manifest, indent=2) + "\n", encoding="utf-8")

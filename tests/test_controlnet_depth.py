@@ -57,7 +57,7 @@ def test_depth_image_is_the_depth_map_cast_at_image_resolution(bunny):
         blocks = buf.depth_image.reshape(16, 8, 16, 8)
         spread = blocks.max(axis=(1, 3)) - blocks.min(axis=(1, 3))
         assert (spread[buf.hit] > 1e-3).mean() > 0.5  # detail inside most object blocks
-    assert caster.with_depth_scale(1).buffers(cam, lay.tex_shape1, 16).depth_image is None
+    assert caster.with_depth(1).buffers(cam, lay.tex_shape1, 16).depth_image is None
     with pytest.raises(ValueError, match="positive integer"):
         RayCaster.from_mesh(m, depth_scale=0)
 

@@ -156,6 +156,41 @@ def test_guidance_mode_comes_from_the_model(model, prepared, tmp_path):
     assert a.texture.tobytes() != b.texture.tobytes()
 
 
+def test_depth_normalization_comes_from_the_model(model, prepared, tmp_path, monkeypatch):
+    """A folder whose manifest says depth.normalize = "object" gets depth maps on that fixed map
+    in every SIMS view (no surface of suzanne comes within 0.8 of the camera target's distance, so
+    none reaches 0.5), where the per-view default maps each view's nearest surface to 1."""
+    import shutil
+
+    from texfusion_rt.models import load_model
+    from texfusion_rt.models.model import Model
+    from texfusion_rt.pipeline import texture_mesh
+
+    folder = tmp_path / "mobject"
+    shutil.copytree(MODEL, folder)
+    manifest = json.loads((folder / "manifest.json").read_text())
+    manifest["depth"]["normalize"] = "object"
+    (folder / "manifest.json").write_text(json.dumps(manifest))
+    seen: dict[str, list] = {}
+    make = Model.make_denoiser
+
+    def recording(self, *args, **kwargs):
+        den = make(self, *args, **kwargs)
+
+        def call(x, t, depth, prompts, *a, **k):
+            seen.setdefault(self.depth_options.normalize, []).append(depth.reshape(len(depth), -1).max(axis=1))
+            return den(x, t, depth, prompts, *a, **k)
+        return call
+
+    monkeypatch.setattr(Model, "make_denoiser", recording)
+    mesh = prepared("suzanne.ply")
+    texture_mesh(mesh, "a toy", load_model(folder), config=_fast_config_from(FAST), seed=4)
+    texture_mesh(mesh, "a toy", model, config=_fast_config_from(FAST), seed=4)
+    per_view, absolute = np.concatenate(seen["view"]), np.concatenate(seen["object"])
+    assert len(per_view) == len(absolute) > 0
+    assert per_view.min() > 0.9 and absolute.max() < 0.5  # (a nearest pixel at an edge is averaged)
+
+
 def _fast_config_from(items):
     from texfusion_rt.config import load_config
 

@@ -28,6 +28,7 @@ from texfusion_rt.cameras import (
     view_label,
 )
 from texfusion_rt import raycast
+from texfusion_rt.depth import DepthOptions
 from texfusion_rt.raycast import EmbreeBackend, NumpyBackend, RayCaster
 from texfusion_rt.texsize import round_layout
 
@@ -214,6 +215,46 @@ def test_depth_of_a_plane_is_exact_without_supersampling():
     buf = rc.buffers(cam, (64, 64), 16)
     assert buf.hit.all()
     assert np.allclose(buf.depth, 1.0)
+
+
+
+def _object_depth(z: np.ndarray, distance: float, gap: float = 0.1) -> np.ndarray:
+    """The "object" normalization written out: inverse z-depth over [distance -+ sqrt(3) / 2]."""
+    r = np.sqrt(3.0) / 2.0
+    lo, hi = 1.0 / (distance + r), 1.0 / (distance - r)
+    return -1.0 + 2.0 * gap + (2.0 - 2.0 * gap) * (1.0 / z - lo) / (hi - lo)
+
+
+def test_object_depth_normalization_is_absolute(prepared):
+    """depth normalize "object": a pixel's value is its z-depth through one fixed map, the same in
+    every view and for every mesh (the toy model reads depth this way); the per-view default maps
+    each view's own nearest surface to 1."""
+    # a plane through the target, facing the camera: z = 1.5 everywhere, 1.0 per view
+    v = np.array([[0, -1, -1], [0, 1, -1], [0, 1, 1], [0, -1, 1]], float)
+    quad = RayCaster(v, np.array([[0, 1, 2], [0, 2, 3]]), np.array([[0, 0], [1, 0], [1, 1], [0, 1]], float))
+    cam = orbit_camera(0, 0, 40.0)
+    absolute = quad.buffers(cam, (64, 64), 16, depth=DepthOptions(normalize="object")).depth
+    assert np.allclose(absolute, _object_depth(1.5, 1.5), atol=1e-6) and absolute.max() < 0.5
+    assert np.allclose(quad.buffers(cam, (64, 64), 16).depth, 1.0)
+    # bunny from the ring and from above: every interior pixel (no supersampling there) is the map
+    # of its own z-depth; the caster's own options apply unless a call says otherwise
+    m = prepared("bunny.ply")
+    rc = RayCaster.from_mesh(m, depth_options=DepthOptions(normalize="object"))
+    for cam in (object_cameras(55.0)[0], object_cameras(55.0)[-1]):
+        buf = rc.buffers(cam, (8, 8), 64)
+        z = np.einsum("hwc,c->hw", buf.xyz - np.asarray(cam.eye), cam.basis()[2])
+        inner = buf.hit.copy()
+        inner[1:-1, 1:-1] &= buf.hit[:-2, 1:-1] & buf.hit[2:, 1:-1] & buf.hit[1:-1, :-2] & buf.hit[1:-1, 2:]
+        inner[[0, -1], :] = inner[:, [0, -1]] = False
+        want = _object_depth(z, 1.5)
+        close = np.abs(buf.depth - want) < 1e-4
+        assert close[inner].mean() > 0.9  # the rest: depth discontinuities, supersampled
+        assert np.all(buf.depth[~buf.hit & (buf.depth > -1)] < buf.depth[buf.hit].max())
+        assert np.allclose(rc.depth_map(cam, 64), buf.depth, atol=1e-4)  # float32 hits there
+        per_view = rc.buffers(cam, (8, 8), 64, depth=DepthOptions()).depth
+        assert np.isclose(per_view.max(), 1.0, atol=0.05) and buf.depth.max() < 0.5
+    with pytest.raises(ValueError, match="depth normalize 'far' must be one of 'view', 'object'"):
+        DepthOptions(normalize="far")
 
 
 # ---------------------------------------------------------------- buffers of the object preset

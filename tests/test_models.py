@@ -404,6 +404,19 @@ def test_sampling_guidance_comes_from_manifest(folder_copy, model):
     assert load_model(folder_copy, provider="cpu").guidance == "text"
 
 
+def test_depth_normalization_comes_from_manifest(folder_copy, model):
+    assert model.depth_options.normalize == "view"  # no key: SD2-depth's per-view normalization
+    _edit_manifest(folder_copy, lambda d: d["depth"].__setitem__("normalize", "object"))
+    assert load_model(folder_copy, provider="cpu").depth_options.normalize == "object"
+
+
+@pytest.mark.parametrize("bad", ["absolute", 1, None])
+def test_bad_depth_normalization(folder_copy, bad):
+    _edit_manifest(folder_copy, lambda d: d["depth"].__setitem__("normalize", bad))
+    with pytest.raises(ModelError, match=r"manifest.json: 'depth.normalize' is .*; expected one of view, object"):
+        read_manifest(folder_copy, verify_checksums=False)
+
+
 @pytest.mark.parametrize("bad, message", [
     ({"guidance": "both"}, r"'sampling.guidance' is 'both'; expected one of joint, text, joint\+text"),
     ("text", r"'sampling' should be an object, got str"),

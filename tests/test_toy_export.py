@@ -19,6 +19,7 @@ pytest.importorskip("torch")
 pytest.importorskip("diffusers")
 
 from texfusion_rt.consistency import NAMED_COLOURS  # noqa: E402
+from texfusion_rt.depth import DepthOptions  # noqa: E402
 
 pytestmark = pytest.mark.export
 REPO = Path(__file__).resolve().parents[1]
@@ -61,6 +62,11 @@ def test_pictures_follow_the_runtime_conventions():
     blue = np.linalg.norm(px - lower, axis=1) < 0.05
     assert red.sum() > 50 and blue.sum() > 50
     assert rows[red].mean() < rows[blue].mean()
+    # depth normalized over the camera's fixed range ("object"): the runtime's map, the same picture
+    img_o, depth_o = render_view(caster, cam, 128, 16, upper, lower, normalize="object")
+    want = caster.buffers(cam, (8, 8), 16, depth=DepthOptions(normalize="object")).depth
+    assert np.array_equal(img_o, img) and np.array_equal(depth_o, want) and not np.allclose(depth_o, depth)
+    assert np.array_equal(depth_o == -1.0, depth == -1.0) and depth_o.max() < 0.5
 
 
 def test_caption_grammar():
@@ -101,7 +107,7 @@ def test_default_recipe_is_the_bundled_models():
     later = {k: v for k, v in default.items() if k not in bundled}
     assert later == {"vae_warmup": 0, "vae_decay": "constant", "split_meshes": 0, "split_views": 6,
                      "vae_split_share": 0.5, "vae_balance": 0.0, "boundary_weight": 0.0, "boundary_band": 1,
-                     "unet_widths": tuple(TOY["unet"]["block_out_channels"])}
+                     "unet_widths": tuple(TOY["unet"]["block_out_channels"]), "depth_normalize": "view"}
     assert set(PLANE_SPLIT_VAE) <= set(default)
 
 
@@ -212,6 +218,7 @@ def test_export_toy_writes_a_model_the_runtime_runs(tmp_path):
     cmd = [sys.executable, "-m", "texfusion_rt.cli.main", "export", "toy", str(out), "--meshes", "3",
            "--views-per-mesh", "4", "--vae-recipe", "plane-split", "--split-meshes", "2", "--vae-steps", "2",
            "--unet-steps", "2", "--boundary-weight", "4", "--unet-widths", "16,24,32", "--seed", "5", "-q",
+           "--depth-normalize", "object",
            "--clip-vocab", str(TOKENIZER)]
     res = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
     assert res.returncode == 0, res.stderr[-2000:]
@@ -231,9 +238,10 @@ def test_export_toy_writes_a_model_the_runtime_runs(tmp_path):
     assert [16, 5, 3, 3] in [list(t.dims) for t in graph.initializer]
     assert manifest["exporter"]["source"]["kind"] == "toy"
     assert manifest["sampling"]["guidance"] == "text"
+    assert manifest["depth"]["normalize"] == tr["recipe"]["depth_normalize"] == "object"
     assert 0.0 < manifest["scaling_factor"] == pytest.approx(tr["vae"]["scaling_factor"], rel=1e-4)
     model = load_model(out)
-    assert model.guidance == "text"
+    assert model.guidance == "text" and model.depth_options.normalize == "object"
     rng = np.random.default_rng(0)
     x = rng.standard_normal((1, 4, 16, 16)).astype(np.float32)
     depth = np.zeros((1, 1, 16, 16), np.float32)
@@ -246,7 +254,8 @@ def test_export_toy_writes_a_model_the_runtime_runs(tmp_path):
 @pytest.mark.parametrize("option,value", [("--unet-steps", "0"), ("--split-meshes", "-1"),
                                           ("--vae-recipe", "sharp"), ("--boundary-weight", "-1"),
                                           ("--boundary-weight", "nan"), ("--unet-widths", "32,48"),
-                                          ("--unet-widths", "32,48,x"), ("--unet-widths", "30,48,64")])
+                                          ("--unet-widths", "32,48,x"), ("--unet-widths", "30,48,64"),
+                                          ("--depth-normalize", "far")])
 def test_export_toy_bad_option_is_one_line(tmp_path, option, value):
     res = subprocess.run([sys.executable, "-m", "texfusion_rt.cli.main", "export", "toy", str(tmp_path / "m"),
                           option, value], capture_output=True, text=True, timeout=120)

@@ -6,6 +6,15 @@ normalized per view to [-1, 1]. Per view, the nearest surface maps to 1, the far
 ``-1 + 2 * gap`` and background to -1 (a gap keeps the far side of the object apart from the
 background, as monocular depth of a rendered object on an empty background would).
 
+A model folder may declare ``depth.normalize = "object"`` instead (our toy model does): inverse
+depth is then mapped over a range fixed by the camera, not by what the view shows. The runtime
+normalizes every mesh to a bounding box centred on the cameras' target with largest side 1, so
+every surface point lies within ``OBJECT_RADIUS`` = sqrt(3) / 2 of it; z-depths
+``[distance - OBJECT_RADIUS, distance + OBJECT_RADIUS]`` map to ``[-1 + 2 * gap, 1]``. The map then
+says how far each pixel is, not only which pixel is nearer, and so, with the camera's elevation,
+at what world height a pixel lies (from the top view, height is depth alone). SD2-depth was trained
+on per-image normalized monocular depth, so exported checkpoints keep ``"view"``.
+
 Supersampling is adaptive: inverse depth is linear in screen space on a plane, so a pixel that one
 plane covers has its exact pixel mean at the center; only pixels at silhouettes and depth
 discontinuities (a 4-neighbour differs in hit, or the second difference of inverse depth is
@@ -17,6 +26,7 @@ works with any ray backend (:class:`~texfusion_rt.raycast.RayCaster` passes its 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import lru_cache
 from typing import Callable
@@ -40,6 +50,18 @@ class DepthOptions:
     supersample: int = 2
     gap: float = 0.1
     edge_jump: float = 0.1
+    normalize: str = "view"  # or "object" (module docstring)
+
+    def __post_init__(self):
+        if self.normalize not in NORMALIZATIONS:
+            raise ValueError(f"depth normalize {self.normalize!r} must be one of {', '.join(map(repr, NORMALIZATIONS))}")
+
+
+#: how inverse depth is mapped to [-1, 1] (module docstring)
+NORMALIZATIONS = ("view", "object")
+#: the largest distance of a normalized mesh's surface from the camera target (half the diagonal
+#: of a unit cube)
+OBJECT_RADIUS = math.sqrt(3.0) / 2.0
 
 
 def sd2_depth(camera: Camera, h: int, w: int, hit: np.ndarray, t: np.ndarray, cast: CastFn,
@@ -89,9 +111,16 @@ def sd2_depth(camera: Camera, h: int, w: int, hit: np.ndarray, t: np.ndarray, ca
             hi = max(hi, disp_s[hit_s].max())
         sub = (rows, cols, hit_s.reshape(len(rows), -1), disp_s.reshape(len(rows), -1))
 
+    if opt.normalize == "object":
+        dist = float(np.linalg.norm(np.subtract(camera.target, camera.eye)))
+        n_lo = 1.0 / (dist + OBJECT_RADIUS)
+        n_hi = 1.0 / max(dist - OBJECT_RADIUS, 1e-6)
+    else:
+        n_lo, n_hi = lo, hi
+
     def norm(dv, hv):
-        span = hi - lo
-        scaled = (dv - lo) / span if span > 0 else np.ones_like(dv)
+        span = n_hi - n_lo
+        scaled = np.clip((dv - n_lo) / span, 0.0, 1.0) if span > 0 else np.ones_like(dv)
         val = (-1.0 + 2.0 * opt.gap) + (2.0 - 2.0 * opt.gap) * scaled
         return np.where(hv, val, -1.0)
 

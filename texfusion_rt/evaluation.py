@@ -70,7 +70,7 @@ def single_view_samples(model, mesh, prompt: str, seeds: Sequence[int], *, steps
     the last x0 prediction is decoded. ``batch`` seeds share a denoiser call."""
     res = int(model.sample_size)
     cam = front_camera(mesh) if camera is None else camera
-    caster = RayCaster.from_mesh(mesh)
+    caster = RayCaster.from_mesh(mesh, depth_options=model.depth_options)
     depth = np.asarray(caster.buffers(cam, (8, 8), res).depth, np.float32)[None, None]
     scale = model.vae_scale_factor
     _, hit = caster.surface_points(cam, res * scale)

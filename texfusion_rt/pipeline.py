@@ -284,8 +284,9 @@ def start_job(mesh, prompt: str, model, config: TextureConfig | None = None, see
         cfg = effective_config(cfg, mdl)
         mode = cfg.guidance.mode
         # SIMS's views carry depth at the resolution the model reads it (image resolution for a
-        # ControlNet), cast by the worker thread that computes buffers ahead
-        sims_caster = caster.with_depth_scale(mdl.depth_scale)
+        # ControlNet) and normalized as it reads it, cast by the worker thread that computes
+        # buffers ahead
+        sims_caster = caster.with_depth(mdl.depth_scale, mdl.depth_options)
         abar = alphas_cumprod(mdl.scheduler_config, source=f"{mdl.folder}/manifest.json")
     return Job(mesh=prepared, caster=caster, sims_caster=sims_caster, prompt=prompt, seed=int(seed), model=mdl,
                config=cfg, guidance=mode, abar=abar, rng=rng, timer=timer, t_start=t_start)

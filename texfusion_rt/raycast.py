@@ -195,11 +195,15 @@ class RayCaster:
     backend : "embree" (default) or "numpy" (the reference).
     depth_scale : s >= 1; s > 1 makes :meth:`buffers` also cast the depth map at s times the
     view resolution (``ViewBuffers.depth_image``), e.g. the VAE scale factor for a ControlNet.
+    depth_options : the :class:`~texfusion_rt.depth.DepthOptions` of the depth maps
+    :meth:`buffers` and :meth:`depth_map` make unless told otherwise (a model's
+    ``Model.depth_options``: how it reads depth).
     """
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray | None = None,
-                 backend: str = "embree", depth_scale: int = 1):
+                 backend: str = "embree", depth_scale: int = 1, depth_options: DepthOptions = DepthOptions()):
         self.depth_scale = _depth_scale(depth_scale)
+        self.depth_options = depth_options
         self.vertices = np.asarray(vertices, np.float64)
         self.faces = np.asarray(faces, np.int64)
         self.uv = np.zeros((len(self.vertices), 2)) if uv is None else np.asarray(uv, np.float64)
@@ -223,14 +227,20 @@ class RayCaster:
         )
 
     @classmethod
-    def from_mesh(cls, mesh, backend: str = "embree", depth_scale: int = 1) -> "RayCaster":
+    def from_mesh(cls, mesh, backend: str = "embree", depth_scale: int = 1,
+                  depth_options: DepthOptions = DepthOptions()) -> "RayCaster":
         """From a :class:`~texfusion_rt.mesh.PreparedMesh`."""
-        return cls(mesh.vertices, mesh.faces, mesh.uv, backend=backend, depth_scale=depth_scale)
+        return cls(mesh.vertices, mesh.faces, mesh.uv, backend=backend, depth_scale=depth_scale,
+                   depth_options=depth_options)
 
-    def with_depth_scale(self, depth_scale: int) -> "RayCaster":
-        """This ray caster (the same scene, shared) with another ``depth_scale``."""
+    def with_depth(self, depth_scale: int, depth_options: DepthOptions | None = None) -> "RayCaster":
+        """This ray caster (the same scene, shared) with another ``depth_scale`` and, unless None,
+        other ``depth_options``: the depth maps a model reads (``Model.depth_scale``,
+        ``Model.depth_options``)."""
         other = copy.copy(self)
         other.depth_scale = _depth_scale(depth_scale)
+        if depth_options is not None:
+            other.depth_options = depth_options
         return other
 
     def intersect(self, origins: np.ndarray, directions: np.ndarray):
@@ -246,12 +256,12 @@ class RayCaster:
         camera: Camera,
         tex_shape: tuple[int, int],
         resolution: int | tuple[int, int] = 64,
-        depth: DepthOptions | None = DepthOptions(),
+        depth: DepthOptions | None | str = "own",
         within: np.ndarray | None = None,
     ) -> ViewBuffers:
         """All geometry buffers of ``camera`` at ``resolution`` for a ``tex_shape`` texture.
 
-        depth None skips the depth map (zeros, and no ``depth_image``), e.g. for decoded-view ray
+        depth : the depth map's options; ``"own"`` (default) the ray caster's ``depth_options``. None skips the depth map (zeros, and no ``depth_image``), e.g. for decoded-view ray
         casts. With ``depth_scale`` > 1 the depth map is also cast at that many times the
         resolution (``depth_image``). within : (h, w) bool, cast only these pixels' rays (the
         others are misses), e.g. a footprint write's subpixels inside the hit pixels; needs
@@ -259,6 +269,7 @@ class RayCaster:
         """
         h, w = (resolution, resolution) if np.isscalar(resolution) else tuple(resolution)
         H, W = int(tex_shape[0]), int(tex_shape[1])
+        depth = self._depth_options(depth)
         eye, dirs = camera.pixel_rays(h, w)
         if within is None:
             face, t, bu, bv = self.intersect(eye, dirs)
@@ -325,16 +336,24 @@ class RayCaster:
         )
 
     def depth_map(self, camera: Camera, resolution: int | tuple[int, int],
-                  depth: DepthOptions = DepthOptions()) -> np.ndarray:
+                  depth: DepthOptions | str = "own") -> np.ndarray:
         """The depth map alone (h, w) float32 at ``resolution``: pixel-center rays (float32 hits,
         enough for inverse depth), then :func:`~texfusion_rt.depth.sd2_depth`'s supersampling and
-        normalization."""
+        normalization (``depth``: as :meth:`buffers`)."""
+        depth = self._depth_options(depth)
         h, w = (resolution, resolution) if np.isscalar(resolution) else tuple(resolution)
         # the broadcast form of the pixel-center rays (a zero offset): at 512 x 512 it is several
         # times faster than the matrix product pixel_rays uses without offsets
         eye, dirs = camera.pixel_rays(h, w, offsets=np.zeros((1, 2)))
         face, t, _, _ = self._intersect_coarse(eye, dirs.reshape(-1, 3))
         return sd2_depth(camera, h, w, face >= 0, t, self._intersect_coarse, depth)
+
+    def _depth_options(self, depth: DepthOptions | None | str) -> DepthOptions | None:
+        if isinstance(depth, str):
+            if depth != "own":
+                raise ValueError(f"depth {depth!r}: expected DepthOptions, None or 'own'")
+            return self.depth_options
+        return depth
 
     def surface_points(
         self, camera: Camera, resolution: int | tuple[int, int], offset: tuple[float, float] | None = None

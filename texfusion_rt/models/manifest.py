@@ -16,6 +16,9 @@ get :data:`DEFAULT_SAMPLE_SIZE`); ``sampling`` (object, the settings the model w
 sampled with, used where the user's configuration leaves them open): ``sampling.guidance``, one
 of :data:`GUIDANCE_MODES`, replaces the preset's guidance mode (the paper's ``joint`` for objects)
 unless ``guidance.mode`` is set; other keys of ``sampling`` (a ``reason``, say) are kept as text.
+``depth.normalize`` (one of :data:`texfusion_rt.depth.NORMALIZATIONS`): how the model reads depth,
+``"view"`` (SD2-depth's per-view normalization) when absent, ``"object"`` for a model trained on
+depth over the camera's fixed range (the toy model may be).
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ from pathlib import Path
 from typing import Any, get_args
 
 from ..config import GuidanceMode
+from ..depth import NORMALIZATIONS
 from ..errors import ModelError
 from ..schedule import PREDICTION_TYPES, SCHEDULER_DEFAULTS
 from .graphs import CONTROLNET_ROLES, GRAPH_ROLES, GraphSpec, TensorSpec
@@ -94,6 +98,7 @@ class Manifest:
     raw: dict = field(repr=False)
     sample_size: int = DEFAULT_SAMPLE_SIZE
     guidance: str | None = None
+    depth_normalize: str = "view"
 
     def __getitem__(self, key: str) -> Any:  # dict-like access to the raw JSON
         return self.raw[key]
@@ -150,6 +155,14 @@ def _sampling_guidance(raw: dict, mpath: Path) -> str | None:
     if mode is not None and mode not in GUIDANCE_MODES:
         raise ModelError(f"{mpath}: 'sampling.guidance' is {mode!r}; expected one of {', '.join(GUIDANCE_MODES)}")
     return mode
+
+
+def _depth_normalize(depth: dict, mpath: Path) -> str:
+    """The optional ``depth.normalize`` ("view" when absent)."""
+    value = depth.get("normalize", "view")
+    if value not in NORMALIZATIONS:
+        raise ModelError(f"{mpath}: 'depth.normalize' is {value!r}; expected one of {', '.join(NORMALIZATIONS)}")
+    return value
 
 
 def _scheduler(sched: dict, prediction: str, mpath: Path) -> dict:
@@ -234,6 +247,7 @@ def read_manifest(folder: str | Path, verify_checksums: bool = True) -> Manifest
                          f"takes {DEPTH_POSITION[backbone]!r}")
     sample_size = _sample_size(raw, mpath)
     guidance = _sampling_guidance(raw, mpath)
+    depth_normalize = _depth_normalize(raw["depth"], mpath)
 
     files: dict[str, str] = {}
     for name, digest in raw["files"].items():
@@ -289,4 +303,5 @@ def read_manifest(folder: str | Path, verify_checksums: bool = True) -> Manifest
         raw=raw,
         sample_size=sample_size,
         guidance=guidance,
+        depth_normalize=depth_normalize,
     )

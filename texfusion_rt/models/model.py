@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import guidance as cfg
+from ..depth import DepthOptions
 from ..errors import ConfigError
 from ..schedule import alphas_cumprod, epsilon_from_prediction
 from .manifest import Manifest, read_manifest
@@ -83,6 +84,13 @@ class Model:
         if self.active_provider != provider:
             log.warning("%s: asked for the %s provider, onnxruntime runs the UNet on %s",
                         self.folder.name, provider, self.active_provider)
+
+    @property
+    def depth_options(self) -> DepthOptions:
+        """How the depth maps this model reads are made: the manifest's ``depth.normalize``
+        (``"view"``, SD2-depth's per-view normalization, where the folder does not say;
+        :mod:`texfusion_rt.depth`)."""
+        return DepthOptions(normalize=self.manifest.depth_normalize)
 
     @property
     def depth_scale(self) -> int:
