@@ -112,6 +112,8 @@ def _run_toy(args) -> int:
         if len(widths) != 3 or min(widths) < 4 or any(w % 4 for w in widths):
             raise ConfigError(f"--unet-widths {args.unet_widths}: expected three multiples of 4, e.g. 32,48,64")
         recipe = replace(recipe, unet_widths=widths)
+    if args.cameras is not None:
+        recipe = replace(recipe, cameras=args.cameras)
     if args.depth_normalize is not None:
         recipe = replace(recipe, depth_normalize=args.depth_normalize)
     if args.minutes is not None and args.minutes <= 0:
@@ -164,6 +166,9 @@ def register(subparsers) -> None:
                    help="channels of the UNet's three levels, e.g. 32,48,96 (default 32,48,64)")
     t.add_argument("--boundary-weight", dest="boundary_weight", type=float, default=None,
                    help="extra UNet loss weight on the latent pixels along each two-tone split (0)")
+    t.add_argument("--cameras", choices=("orbit", "rounds"), default=None,
+                   help="training cameras: orbit (elevation mostly 10-50, any FOV between the tight and "
+                        "the sphere fit) or rounds (the object preset's nine, as round 2 and round 1 place them)")
     t.add_argument("--depth-normalize", dest="depth_normalize", choices=("view", "object"), default=None,
                    help="depth maps normalized per view (view, SD2-depth's) or over the camera's fixed "
                         "range around the normalized object (object: absolute depth)")

@@ -17,9 +17,11 @@ Data (never the meshes of the test suite: shapes are made here):
   runtime normalizes a mesh (bounding box centred, largest side 1, +y up);
 * cameras: the runtime's orbit cameras, azimuth uniform, elevation mostly around the preset ring
   (30 degrees), some level and some near the top view, the FOV anywhere between the tight fit and
-  the bounding-sphere fit (round 2's and round 1's framings);
+  the bounding-sphere fit (round 2's and round 1's framings); ``--cameras rounds``: the object
+  preset's nine as the rounds place them (:func:`round_camera`);
 * pictures: flat albedo, white background, 2x supersampled; depth at the latent resolution from
-  ``RayCaster.buffers`` (near high, background -1);
+  ``RayCaster.buffers`` (near high, background -1; per view, or ``--depth-normalize object``
+  over the camera's fixed range, which the manifest's ``depth.normalize`` then says);
 * captions (each with the runtime's view suffix ``", <front|side|rear|top> view"``): ``"a <colour>
   <noun>"`` for the 8 named colours of :data:`texfusion_rt.consistency.NAMED_COLOURS`, two-tone
   ``"a <upper> and <lower> <noun>"`` split at mid-height in world up (y = 0 of the normalized
@@ -54,12 +56,13 @@ import numpy as np
 import torch
 import trimesh
 
-from texfusion_rt.cameras import fit_fov, orbit_camera, sphere_fov
+from texfusion_rt.cameras import fit_fov, jitter_cameras, orbit_camera, sphere_fov
 from texfusion_rt.consistency import NAMED_COLOURS, two_tone_views
 from texfusion_rt.depth import DepthOptions
 from texfusion_rt.mesh import normalize_transform
 from texfusion_rt.raycast import RayCaster
 from texfusion_rt.schedule import alphas_cumprod
+from texfusion_rt.texsize import round_fovs
 
 from . import configs
 
@@ -155,6 +158,16 @@ class ToyRecipe:
     # the manifest's ``depth.normalize`` tells the runtime. "view" is SD2-depth's per-image
     # normalization; "object" fixes the range by the camera distance, so depth is absolute
     depth_normalize: str = "view"
+    # where the training cameras sit: "orbit" (:func:`random_camera`), elevation mostly 10-50
+    # degrees and any FOV between the tight and the bounding-sphere fit; "rounds"
+    # (:func:`round_camera`), the object preset's nine as the rounds place them, so that a view's
+    # elevation follows from its label. Measured (seed 0, --minutes 42, all 4800 UNet steps;
+    # models/README.md has the whole record): "object" depth alone left the split on the image
+    # row (held-out single views 0.75/0.89, 0.97/0.14; SIMS at 20 steps 0.82/0.95, 0.99/0.49 |
+    # 0.50/0.98, 0.94/0.32 on bunny | suzanne); with "rounds" cameras the split reads depth more
+    # (held-out 0.86/0.92, 0.94/0.73; SIMS 0.92/0.97, 0.96/0.63 | 0.64/0.95, 0.78/0.75) but
+    # "an object" came out in 3 colour classes, under the gate's 4. Neither kept
+    cameras: str = "orbit"
     minutes: float | None = None
 
     @property
@@ -336,6 +349,19 @@ def random_caption(rng: np.random.Generator, mix: dict) -> tuple[str, np.ndarray
 # ------------------------------------------------------------------------------------ rendering
 
 
+def round_camera(vertices: np.ndarray, rng: np.random.Generator):
+    """A camera of the object preset as the runtime's rounds place them (``cameras="rounds"``):
+    one of the nine (a ring camera at elevation 30 and any azimuth, 1 in 9 the top view at
+    elevation 90), half of the time exactly as in round 2 (its tight nine-camera FOV), half
+    jittered by up to 10 degrees in azimuth and elevation as in round 1 (its bounding-sphere FOV)."""
+    fov1, fov2 = round_fovs(vertices, "object")
+    top = rng.random() < 1.0 / 9.0
+    az, el = (0.0, 90.0) if top else (float(rng.uniform(0.0, 360.0)), 30.0)
+    if rng.random() < 0.5:
+        return orbit_camera(az, el, fov2)
+    return jitter_cameras([orbit_camera(az, el, fov1)], rng, copies=1)[0]
+
+
 def random_camera(vertices: np.ndarray, rng: np.random.Generator):
     """An orbit camera as the runtime places them: distance 1.5, elevation mostly around the
     30-degree ring (some level, some near the top view), FOV between the tight fit and the
@@ -394,7 +420,7 @@ def make_dataset(recipe: ToyRecipe, rng: np.random.Generator, progress: Callable
         v, f = example_mesh() if m == 0 else procedural_mesh(rng)
         caster = RayCaster(v, f)
         for _ in range(recipe.views_per_mesh):
-            cam = random_camera(v, rng)
+            cam = round_camera(v, rng) if recipe.cameras == "rounds" else random_camera(v, rng)
             text, upper, lower = random_caption(rng, recipe.caption_mix)
             images[k], depth[k] = render_view(caster, cam, S, h, upper, lower, normalize=recipe.depth_normalize)
             if recipe.boundary_weight > 0 and caption_kind(text) == "two_tone":
@@ -797,7 +823,7 @@ def vae_cache_key(recipe: ToyRecipe) -> str:
     """What the trained VAE depends on: the data recipe, the VAE recipe and architecture, the seed."""
     import hashlib
 
-    keys = ("seed", "meshes", "views_per_mesh", "image_size", "caption_mix", "vae_steps", "vae_batch",
+    keys = ("seed", "meshes", "views_per_mesh", "image_size", "caption_mix", "cameras", "vae_steps", "vae_batch",
             "vae_crop", "vae_lr", "vae_warmup", "vae_decay", "vae_kl", "split_meshes", "split_views",
             "vae_split_share", "vae_balance")
     blob = json.dumps({"recipe": {k: getattr(recipe, k) for k in keys}, "vae": TOY["vae"]}, sort_keys=True)

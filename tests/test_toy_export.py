@@ -69,6 +69,27 @@ def test_pictures_follow_the_runtime_conventions():
     assert np.array_equal(depth_o == -1.0, depth == -1.0) and depth_o.max() < 0.5
 
 
+def test_round_cameras_are_the_object_presets_as_the_rounds_place_them():
+    from texfusion_rt.cameras import object_cameras
+    from texfusion_rt.export.toy import example_mesh, round_camera
+    from texfusion_rt.texsize import round_fovs
+
+    v, _ = example_mesh()
+    fov1, fov2 = round_fovs(v, "object")
+    rng = np.random.default_rng(0)
+    cams = [round_camera(v, rng) for _ in range(900)]
+    el = np.array([c.elevation_deg for c in cams])
+    fov = np.array([c.fov_deg for c in cams])
+    exact = np.isin(el, (30.0, 90.0))
+    # round 2: exactly the ring's elevation or the top view, at the tight FOV; round 1: jittered
+    assert 0.4 < exact.mean() < 0.6 and np.allclose(fov[exact], fov2) and np.allclose(fov[~exact], fov1)
+    assert np.all((np.abs(el - 30.0) <= 10.0) | (el >= 80.0))
+    top = object_cameras(fov2)[-1]
+    tops = [c for c in cams if c.elevation_deg == 90.0]
+    assert 0.03 < len(tops) / len(cams) < 0.09 and all(c.eye == top.eye and c.label == "top" for c in tops)
+    assert {c.label for c in cams} == {"front", "side", "rear", "top"}
+
+
 def test_caption_grammar():
     from texfusion_rt.export.toy import NOUNS, random_caption
 
@@ -107,7 +128,8 @@ def test_default_recipe_is_the_bundled_models():
     later = {k: v for k, v in default.items() if k not in bundled}
     assert later == {"vae_warmup": 0, "vae_decay": "constant", "split_meshes": 0, "split_views": 6,
                      "vae_split_share": 0.5, "vae_balance": 0.0, "boundary_weight": 0.0, "boundary_band": 1,
-                     "unet_widths": tuple(TOY["unet"]["block_out_channels"]), "depth_normalize": "view"}
+                     "unet_widths": tuple(TOY["unet"]["block_out_channels"]), "depth_normalize": "view",
+                     "cameras": "orbit"}
     assert set(PLANE_SPLIT_VAE) <= set(default)
 
 
@@ -218,7 +240,7 @@ def test_export_toy_writes_a_model_the_runtime_runs(tmp_path):
     cmd = [sys.executable, "-m", "texfusion_rt.cli.main", "export", "toy", str(out), "--meshes", "3",
            "--views-per-mesh", "4", "--vae-recipe", "plane-split", "--split-meshes", "2", "--vae-steps", "2",
            "--unet-steps", "2", "--boundary-weight", "4", "--unet-widths", "16,24,32", "--seed", "5", "-q",
-           "--depth-normalize", "object",
+           "--depth-normalize", "object", "--cameras", "rounds",
            "--clip-vocab", str(TOKENIZER)]
     res = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
     assert res.returncode == 0, res.stderr[-2000:]
@@ -239,6 +261,7 @@ def test_export_toy_writes_a_model_the_runtime_runs(tmp_path):
     assert manifest["exporter"]["source"]["kind"] == "toy"
     assert manifest["sampling"]["guidance"] == "text"
     assert manifest["depth"]["normalize"] == tr["recipe"]["depth_normalize"] == "object"
+    assert tr["recipe"]["cameras"] == "rounds"
     assert 0.0 < manifest["scaling_factor"] == pytest.approx(tr["vae"]["scaling_factor"], rel=1e-4)
     model = load_model(out)
     assert model.guidance == "text" and model.depth_options.normalize == "object"
@@ -255,7 +278,7 @@ def test_export_toy_writes_a_model_the_runtime_runs(tmp_path):
                                           ("--vae-recipe", "sharp"), ("--boundary-weight", "-1"),
                                           ("--boundary-weight", "nan"), ("--unet-widths", "32,48"),
                                           ("--unet-widths", "32,48,x"), ("--unet-widths", "30,48,64"),
-                                          ("--depth-normalize", "far")])
+                                          ("--depth-normalize", "far"), ("--cameras", "random")])
 def test_export_toy_bad_option_is_one_line(tmp_path, option, value):
     res = subprocess.run([sys.executable, "-m", "texfusion_rt.cli.main", "export", "toy", str(tmp_path / "m"),
                           option, value], capture_output=True, text=True, timeout=120)

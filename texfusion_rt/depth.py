@@ -6,8 +6,9 @@ normalized per view to [-1, 1]. Per view, the nearest surface maps to 1, the far
 ``-1 + 2 * gap`` and background to -1 (a gap keeps the far side of the object apart from the
 background, as monocular depth of a rendered object on an empty background would).
 
-A model folder may declare ``depth.normalize = "object"`` instead (our toy model does): inverse
-depth is then mapped over a range fixed by the camera, not by what the view shows. The runtime
+A model folder may declare ``depth.normalize = "object"`` instead (``export toy --depth-normalize
+object`` trains such a model; the bundled one reads depth per view): inverse depth is then mapped
+over a range fixed by the camera, not by what the view shows. The runtime
 normalizes every mesh to a bounding box centred on the cameras' target with largest side 1, so
 every surface point lies within ``OBJECT_RADIUS`` = sqrt(3) / 2 of it; z-depths
 ``[distance - OBJECT_RADIUS, distance + OBJECT_RADIUS]`` map to ``[-1 + 2 * gap, 1]``. The map then
