@@ -218,10 +218,11 @@ def test_depth_of_a_plane_is_exact_without_supersampling():
 
 
 
-def _object_depth(z: np.ndarray, distance: float, gap: float = 0.1) -> np.ndarray:
-    """The "object" normalization written out: inverse z-depth over [distance -+ sqrt(3) / 2]."""
+def _object_depth(z: np.ndarray, centre: float, gap: float = 0.1) -> np.ndarray:
+    """The "object" normalization written out: inverse z-depth over [centre -+ sqrt(3) / 2], centre
+    the z-depth of the origin."""
     r = np.sqrt(3.0) / 2.0
-    lo, hi = 1.0 / (distance + r), 1.0 / (distance - r)
+    lo, hi = 1.0 / (centre + r), 1.0 / (centre - r)
     return -1.0 + 2.0 * gap + (2.0 - 2.0 * gap) * (1.0 / z - lo) / (hi - lo)
 
 
@@ -236,6 +237,13 @@ def test_object_depth_normalization_is_absolute(prepared):
     absolute = quad.buffers(cam, (64, 64), 16, depth=DepthOptions(normalize="object")).depth
     assert np.allclose(absolute, _object_depth(1.5, 1.5), atol=1e-6) and absolute.max() < 0.5
     assert np.allclose(quad.buffers(cam, (64, 64), 16).depth, 1.0)
+    # a camera aimed above the origin (a human-preset ring's target): the map is centred on the
+    # origin's z-depth, 1.5 + 0.3 sin 30 = 1.65 (0.3 below the target), not on the target's 1.5
+    high = orbit_camera(0, 30, 40.0, target=(0.0, 0.3, 0.0))
+    buf = quad.buffers(high, (64, 64), 16, depth=DepthOptions(normalize="object"))
+    z = np.einsum("hwc,c->hw", buf.xyz - np.asarray(high.eye), high.basis()[2])
+    assert buf.hit.all()
+    assert np.allclose(buf.depth, _object_depth(z, 1.65), atol=1e-5)
     # bunny from the ring and from above: every interior pixel (no supersampling there) is the map
     # of its own z-depth; the caster's own options apply unless a call says otherwise
     m = prepared("bunny.ply")

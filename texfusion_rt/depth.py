@@ -9,9 +9,10 @@ background, as monocular depth of a rendered object on an empty background would
 A model folder may declare ``depth.normalize = "object"`` instead (``export toy --depth-normalize
 object`` trains such a model; the bundled one reads depth per view): inverse depth is then mapped
 over a range fixed by the camera, not by what the view shows. The runtime
-normalizes every mesh to a bounding box centred on the cameras' target with largest side 1, so
-every surface point lies within ``OBJECT_RADIUS`` = sqrt(3) / 2 of it; z-depths
-``[distance - OBJECT_RADIUS, distance + OBJECT_RADIUS]`` map to ``[-1 + 2 * gap, 1]``. The map then
+normalizes every mesh to a bounding box centred on the origin with largest side 1, so every
+surface point lies within ``OBJECT_RADIUS`` = sqrt(3) / 2 of it; z-depths ``[c - OBJECT_RADIUS,
+c + OBJECT_RADIUS]``, c the z-depth of the origin (the object preset's camera distance), map to
+``[-1 + 2 * gap, 1]``. The map then
 says how far each pixel is, not only which pixel is nearer, and so, with the camera's elevation,
 at what world height a pixel lies (from the top view, height is depth alone). SD2-depth was trained
 on per-image normalized monocular depth, so exported checkpoints keep ``"view"``.
@@ -113,9 +114,11 @@ def sd2_depth(camera: Camera, h: int, w: int, hit: np.ndarray, t: np.ndarray, ca
         sub = (rows, cols, hit_s.reshape(len(rows), -1), disp_s.reshape(len(rows), -1))
 
     if opt.normalize == "object":
-        dist = float(np.linalg.norm(np.subtract(camera.target, camera.eye)))
-        n_lo = 1.0 / (dist + OBJECT_RADIUS)
-        n_hi = 1.0 / max(dist - OBJECT_RADIUS, 1e-6)
+        # z-depth of the object's centre (the origin of the normalized frame; the target of the
+        # object preset's cameras, not of the human preset's rings)
+        centre = -float(np.dot(np.asarray(camera.eye, np.float64), camera.basis()[2]))
+        n_lo = 1.0 / (centre + OBJECT_RADIUS)
+        n_hi = 1.0 / max(centre - OBJECT_RADIUS, 1e-6)
     else:
         n_lo, n_hi = lo, hi
 

@@ -261,7 +261,8 @@ class RayCaster:
     ) -> ViewBuffers:
         """All geometry buffers of ``camera`` at ``resolution`` for a ``tex_shape`` texture.
 
-        depth : the depth map's options; ``"own"`` (default) the ray caster's ``depth_options``. None skips the depth map (zeros, and no ``depth_image``), e.g. for decoded-view ray
+        depth : the depth map's options, ``"own"`` (default) the ray caster's ``depth_options``;
+        None skips the depth map (zeros, and no ``depth_image``), e.g. for decoded-view ray
         casts. With ``depth_scale`` > 1 the depth map is also cast at that many times the
         resolution (``depth_image``). within : (h, w) bool, cast only these pixels' rays (the
         others are misses), e.g. a footprint write's subpixels inside the hit pixels; needs

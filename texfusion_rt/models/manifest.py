@@ -18,7 +18,7 @@ of :data:`GUIDANCE_MODES`, replaces the preset's guidance mode (the paper's ``jo
 unless ``guidance.mode`` is set; other keys of ``sampling`` (a ``reason``, say) are kept as text.
 ``depth.normalize`` (one of :data:`texfusion_rt.depth.NORMALIZATIONS`): how the model reads depth,
 ``"view"`` (SD2-depth's per-view normalization) when absent, ``"object"`` for a model trained on
-depth over the camera's fixed range (the toy model may be).
+depth over the camera's fixed range (``export toy --depth-normalize object``).
 """
 
 from __future__ import annotations
