@@ -166,7 +166,9 @@ class ToyRecipe:
     # row (held-out single views 0.75/0.89, 0.97/0.14; SIMS at 20 steps 0.82/0.95, 0.99/0.49 |
     # 0.50/0.98, 0.94/0.32 on bunny | suzanne); with "rounds" cameras the split reads depth more
     # (held-out 0.86/0.92, 0.94/0.73; SIMS 0.92/0.97, 0.96/0.63 | 0.64/0.95, 0.78/0.75) but
-    # "an object" came out in 3 colour classes, under the gate's 4. Neither kept
+    # "an object" came out in 3 colour classes, under the gate's 4; --boundary-weight 2 on top
+    # read depth more again and painted no better (SIMS 0.94/0.92, 0.96/0.61 | 0.59/0.96,
+    # 0.71/0.80; the same 3 classes). None kept
     cameras: str = "orbit"
     minutes: float | None = None
 
