@@ -351,12 +351,13 @@ def random_caption(rng: np.random.Generator, mix: dict) -> tuple[str, np.ndarray
 # ------------------------------------------------------------------------------------ rendering
 
 
-def round_camera(vertices: np.ndarray, rng: np.random.Generator):
+def round_camera(fovs: tuple[float, float], rng: np.random.Generator):
     """A camera of the object preset as the runtime's rounds place them (``cameras="rounds"``):
     one of the nine (a ring camera at elevation 30 and any azimuth, 1 in 9 the top view at
     elevation 90), half of the time exactly as in round 2 (its tight nine-camera FOV), half
-    jittered by up to 10 degrees in azimuth and elevation as in round 1 (its bounding-sphere FOV)."""
-    fov1, fov2 = round_fovs(vertices, "object")
+    jittered by up to 10 degrees in azimuth and elevation as in round 1 (its bounding-sphere FOV).
+    fovs : the mesh's ``round_fovs(vertices, "object")``."""
+    fov1, fov2 = fovs
     top = rng.random() < 1.0 / 9.0
     az, el = (0.0, 90.0) if top else (float(rng.uniform(0.0, 360.0)), 30.0)
     if rng.random() < 0.5:
@@ -421,8 +422,9 @@ def make_dataset(recipe: ToyRecipe, rng: np.random.Generator, progress: Callable
     for m in range(recipe.meshes):
         v, f = example_mesh() if m == 0 else procedural_mesh(rng)
         caster = RayCaster(v, f)
+        fovs = round_fovs(v, "object") if recipe.cameras == "rounds" else None
         for _ in range(recipe.views_per_mesh):
-            cam = round_camera(v, rng) if recipe.cameras == "rounds" else random_camera(v, rng)
+            cam = round_camera(fovs, rng) if fovs is not None else random_camera(v, rng)
             text, upper, lower = random_caption(rng, recipe.caption_mix)
             images[k], depth[k] = render_view(caster, cam, S, h, upper, lower, normalize=recipe.depth_normalize)
             if recipe.boundary_weight > 0 and caption_kind(text) == "two_tone":

@@ -77,7 +77,7 @@ def test_round_cameras_are_the_object_presets_as_the_rounds_place_them():
     v, _ = example_mesh()
     fov1, fov2 = round_fovs(v, "object")
     rng = np.random.default_rng(0)
-    cams = [round_camera(v, rng) for _ in range(900)]
+    cams = [round_camera((fov1, fov2), rng) for _ in range(900)]
     el = np.array([c.elevation_deg for c in cams])
     fov = np.array([c.fov_deg for c in cams])
     exact = np.isin(el, (30.0, 90.0))
