@@ -3,7 +3,7 @@
     OMP_WAIT_POLICY=PASSIVE python bench/bench_toy.py [--model models/toy-sd2-depth]
         [--steps 10,20,50] [--seeds 4] [--meshes bunny.ply,suzanne.ply] [--grid docs/toy-grid.png]
         [--only named,two-tone,free] [--set KEY=VALUE ...] [--ablation ROWS] [--two-tone-views]
-        [--two-tone-by-view] [--two-tone-ceiling]
+        [--two-tone-by-view] [--two-tone-ceiling] [--two-tone-pairs all|FIRST:SECOND,...]
 
 Prints, from the model's manifest, the training's wall time per phase and final losses; the model
 gate (16 single-view plain-DDIM samples of "an object": how many are one saturated colour, how
@@ -25,6 +25,10 @@ views: is a texture's shortfall every view's, or the one view's that owns those 
 ``--two-tone-ceiling`` bakes, from each two-tone SIMS run's cameras, the exact split and its VAE
 round trip (``evaluation.two_tone_ceiling``): what a perfect UNet would get, with and without
 the model's latent space.
+``--two-tone-pairs`` splits the SIMS texture (seed 0, first of ``--steps``) of every ordered pair
+of the 8 named colours (``all``: 56 prompts per mesh) or of the pairs listed, and prints how many
+reach 0.9/0.9 and the median shares: is the shortfall of the two pairs above theirs, or the
+shape's?
 """
 
 from __future__ import annotations
@@ -288,6 +292,36 @@ def two_tone_ceiling(model, meshes, steps: int, extra: list) -> None:
                   f"({time.perf_counter() - t0:.0f} s)", flush=True)
 
 
+def two_tone_pairs(model, meshes, steps: int, pairs: str, extra: list) -> None:
+    """Every pair's two-tone split (seed 0), one line per pair, then per mesh the count at
+    >= 0.9 / 0.9 and the median upper and lower shares."""
+    from texfusion_rt.consistency import NAMED_COLOURS
+    from texfusion_rt.evaluation import texture_figures
+
+    names = list(NAMED_COLOURS)
+    chosen = ([(a, b) for a in names for b in names if a != b] if pairs == "all"
+              else [tuple(p.split(":")) for p in pairs.split(",")])
+    for mesh in meshes:
+        up, lo, good = [], [], []
+        for a, b in chosen:
+            t0 = time.perf_counter()
+            f = texture_figures(mesh, f"{_article(a)} {a} and {b} object", model, seed=0,
+                                overrides=[f"rounds.steps={steps}"] + extra)
+            up.append(f.two_tone.upper)
+            lo.append(f.two_tone.lower)
+            if f.two_tone.upper >= 0.9 and f.two_tone.lower >= 0.9:
+                good.append(f"{a}/{b}")
+            print(f"two-tone pair, {Path(mesh.source).name}, {a} and {b}, steps {steps}: "
+                  f"{f.two_tone.upper:.2f}/{f.two_tone.lower:.2f} ({time.perf_counter() - t0:.0f} s)", flush=True)
+        print(f"two-tone pairs, {Path(mesh.source).name}, steps {steps}: {len(good)}/{len(chosen)} at 0.9/0.9 "
+              f"({' '.join(good) or 'none'}); median upper {np.median(up):.2f}, lower {np.median(lo):.2f}; "
+              f"both >= 0.8: {sum(u >= 0.8 and v >= 0.8 for u, v in zip(up, lo))}", flush=True)
+
+
+def _article(word: str) -> str:
+    return "an" if word[0] in "aeiou" else "a"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--model", type=Path, default=MODEL)
@@ -305,6 +339,8 @@ def main() -> None:
                     help="only the two-tone split a perfect UNet would bake, with and without the model's VAE")
     ap.add_argument("--two-tone-by-view", action="store_true",
                     help="only the two-tone split of each SIMS texture and of each of its final views (first of --steps)")
+    ap.add_argument("--two-tone-pairs", default=None,
+                    help="only the two-tone split of these ordered pairs FIRST:SECOND,... (or 'all' 56), first of --steps")
     ap.add_argument("--ablation", default=None,
                     help="comma-separated rows of ABLATION to run (or 'all') on the colour-free prompt")
     args = ap.parse_args()
@@ -322,6 +358,9 @@ def main() -> None:
         return
     if args.two_tone_ceiling:
         two_tone_ceiling(model, meshes, int(args.steps.split(",")[0]), args.overrides)
+        return
+    if args.two_tone_pairs:
+        two_tone_pairs(model, meshes, int(args.steps.split(",")[0]), args.two_tone_pairs, args.overrides)
         return
     if args.two_tone_by_view:
         two_tone_by_view(model, meshes, int(args.steps.split(",")[0]), args.overrides)

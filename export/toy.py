@@ -168,7 +168,9 @@ class ToyRecipe:
     # (held-out 0.86/0.92, 0.94/0.73; SIMS 0.92/0.97, 0.96/0.63 | 0.64/0.95, 0.78/0.75) but
     # "an object" came out in 3 colour classes, under the gate's 4; --boundary-weight 2 on top
     # read depth more again and painted no better (SIMS 0.94/0.92, 0.96/0.61 | 0.59/0.96,
-    # 0.71/0.80; the same 3 classes). None kept
+    # 0.71/0.80; the same 3 classes); "object" + "rounds" trained about twice as long (9156 UNet
+    # steps, 4565 s, over the budget) 0.93/0.97, 0.95/0.86 | 0.66/0.96, 0.73/0.93, the same 3
+    # classes. None kept
     cameras: str = "orbit"
     minutes: float | None = None
 

@@ -88,6 +88,8 @@ def test_named_colours_land_on_their_colour(model, mesh):
 # 0.64/0.93, yellow/purple 0.73/0.83, bunny yellow/purple 0.94/0.74.
 # Nor is it the guidance weight: at 3, 7.5 and 10 (default 5) one colour still takes the middle,
 # the lower one the more the stronger the guidance (models/README.md).
+# The two pairs are among the model's better ones: over all 56 ordered pairs of the 8 colours
+# (bench_toy.py --two-tone-pairs all) it reaches 0.9/0.9 on 5 pairs on bunny and none on suzanne.
 TWO_TONE_SHORTFALL = {
     ("bunny.ply", "yellow"): "toy model: purple climbs above mid-height on bunny (0.87 below)",
     ("suzanne.ply", "red"): "toy model: blue climbs above mid-height on suzanne (0.52 above)",
