@@ -27,7 +27,7 @@ round trip (``evaluation.two_tone_ceiling``): what a perfect UNet would get, wit
 the model's latent space.
 ``--two-tone-pairs`` splits the SIMS texture (seed 0, first of ``--steps``) of every ordered pair
 of the 8 named colours (``all``: 56 prompts per mesh) or of the pairs listed, and prints how many
-reach 0.9/0.9 and the median shares: is the shortfall of the two pairs above theirs, or the
+reach 0.9/0.9, the median shares and how often one colour takes both halves: is the shortfall of the two pairs above theirs, or the
 shape's?
 """
 
@@ -294,13 +294,17 @@ def two_tone_ceiling(model, meshes, steps: int, extra: list) -> None:
 
 def two_tone_pairs(model, meshes, steps: int, pairs: str, extra: list) -> None:
     """Every pair's two-tone split (seed 0), one line per pair, then per mesh the count at
-    >= 0.9 / 0.9 and the median upper and lower shares."""
+    >= 0.9 / 0.9, the median upper and lower shares, and how many pairs one colour paints over
+    both halves (the other's share under 0.2)."""
     from texfusion_rt.consistency import NAMED_COLOURS
     from texfusion_rt.evaluation import texture_figures
 
     names = list(NAMED_COLOURS)
     chosen = ([(a, b) for a in names for b in names if a != b] if pairs == "all"
               else [tuple(p.split(":")) for p in pairs.split(",")])
+    for pair in chosen:
+        if len(pair) != 2 or pair[0] == pair[1] or not set(pair) <= set(names):
+            raise SystemExit(f"--two-tone-pairs: {':'.join(pair)!r} is not two different colours of {', '.join(names)}")
     for mesh in meshes:
         up, lo, good = [], [], []
         for a, b in chosen:
@@ -315,7 +319,8 @@ def two_tone_pairs(model, meshes, steps: int, pairs: str, extra: list) -> None:
                   f"{f.two_tone.upper:.2f}/{f.two_tone.lower:.2f} ({time.perf_counter() - t0:.0f} s)", flush=True)
         print(f"two-tone pairs, {Path(mesh.source).name}, steps {steps}: {len(good)}/{len(chosen)} at 0.9/0.9 "
               f"({' '.join(good) or 'none'}); median upper {np.median(up):.2f}, lower {np.median(lo):.2f}; "
-              f"both >= 0.8: {sum(u >= 0.8 and v >= 0.8 for u, v in zip(up, lo))}", flush=True)
+              f"both >= 0.8: {sum(u >= 0.8 and v >= 0.8 for u, v in zip(up, lo))}; one colour over both halves "
+              f"(a share under 0.2): {sum(min(u, v) < 0.2 for u, v in zip(up, lo))}", flush=True)
 
 
 def _article(word: str) -> str:
