@@ -296,7 +296,7 @@ def two_tone_pairs(model, meshes, steps: int, pairs: str, extra: list) -> None:
     """Every pair's two-tone split (seed 0), one line per pair, then per mesh the count at
     >= 0.9 / 0.9, the median upper and lower shares, and how many pairs one colour paints over
     both halves (the other's share under 0.2)."""
-    from texfusion_rt.consistency import NAMED_COLOURS
+    from texfusion_rt.consistency import NAMED_COLOURS, article
     from texfusion_rt.evaluation import texture_figures
 
     names = list(NAMED_COLOURS)
@@ -309,7 +309,7 @@ def two_tone_pairs(model, meshes, steps: int, pairs: str, extra: list) -> None:
         up, lo, good = [], [], []
         for a, b in chosen:
             t0 = time.perf_counter()
-            f = texture_figures(mesh, f"{_article(a)} {a} and {b} object", model, seed=0,
+            f = texture_figures(mesh, f"{article(a)} {a} and {b} object", model, seed=0,
                                 overrides=[f"rounds.steps={steps}"] + extra)
             up.append(f.two_tone.upper)
             lo.append(f.two_tone.lower)
@@ -321,10 +321,6 @@ def two_tone_pairs(model, meshes, steps: int, pairs: str, extra: list) -> None:
               f"({' '.join(good) or 'none'}); median upper {np.median(up):.2f}, lower {np.median(lo):.2f}; "
               f"both >= 0.8: {sum(u >= 0.8 and v >= 0.8 for u, v in zip(up, lo))}; one colour over both halves "
               f"(a share under 0.2): {sum(min(u, v) < 0.2 for u, v in zip(up, lo))}", flush=True)
-
-
-def _article(word: str) -> str:
-    return "an" if word[0] in "aeiou" else "a"
 
 
 def main() -> None:

@@ -57,7 +57,7 @@ import torch
 import trimesh
 
 from texfusion_rt.cameras import fit_fov, jitter_cameras, orbit_camera, sphere_fov
-from texfusion_rt.consistency import NAMED_COLOURS, two_tone_views
+from texfusion_rt.consistency import NAMED_COLOURS, article, two_tone_views
 from texfusion_rt.depth import DepthOptions
 from texfusion_rt.mesh import normalize_transform
 from texfusion_rt.raycast import RayCaster
@@ -328,10 +328,6 @@ def _noun(rng: np.random.Generator) -> str:
     return "object" if rng.random() < 0.5 else str(rng.choice(NOUNS))
 
 
-def _article(word: str) -> str:
-    return "an" if word[0] in "aeiou" else "a"
-
-
 def random_caption(rng: np.random.Generator, mix: dict) -> tuple[str, np.ndarray, np.ndarray]:
     """(caption without view suffix, upper colour, lower colour), colours sRGB (3,) in [0, 1]."""
     names = list(NAMED_COLOURS)
@@ -341,13 +337,13 @@ def random_caption(rng: np.random.Generator, mix: dict) -> tuple[str, np.ndarray
     if kind == "named":
         name = names[rng.integers(len(names))]
         c = jitter(NAMED_COLOURS[name])
-        return f"{_article(name)} {name} {noun}", c, c
+        return f"{article(name)} {name} {noun}", c, c
     if kind == "two_tone":
         a, b = rng.choice(len(names), 2, replace=False)
-        return (f"{_article(names[a])} {names[a]} and {names[b]} {noun}",
+        return (f"{article(names[a])} {names[a]} and {names[b]} {noun}",
                 jitter(NAMED_COLOURS[names[a]]), jitter(NAMED_COLOURS[names[b]]))
     c = _hsv_to_rgb(rng.random(), rng.uniform(0.6, 1.0), rng.uniform(0.6, 0.95))
-    return f"{_article(noun)} {noun}", c, c
+    return f"{article(noun)} {noun}", c, c
 
 
 # ------------------------------------------------------------------------------------ rendering

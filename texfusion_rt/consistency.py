@@ -42,6 +42,13 @@ NAMED_COLOURS: dict[str, tuple[float, float, float]] = {
     "pink": (0.95, 0.45, 0.70),
 }
 
+
+
+def article(word: str) -> str:
+    """The indefinite article of the toy model's captions: "an" before a vowel ("an orange vase")."""
+    return "an" if word[0] in "aeiou" else "a"
+
+
 # A texel within this Delta E of the texture's median colour counts as "the same colour".
 SAME_COLOUR_DELTA_E = 25.0
 # Below this Lab chroma a colour is grey-ish: uniform grey mud is one colour but not a colour.
