@@ -264,3 +264,17 @@ def test_two_tone_split_right_way_up_and_upside_down():
     mask[:4] = True
     top_only = two_tone_split(xyz[..., 1], tex, NAMED_COLOURS["yellow"], NAMED_COLOURS["purple"], mask=mask)
     assert top_only.upper == 1.0 and top_only.n_lower == 0 and np.isnan(top_only.lower)
+    assert (right.upper_colour, right.lower_colour) == ("yellow", "purple")
+    assert (top_only.upper_colour, top_only.lower_colour) == ("yellow", "")
+
+
+def test_two_tone_split_names_the_colour_each_half_is():
+    """The shares count a pale pink over a cyan as red over blue (each is nearer the right one of
+    the two); the halves' own colours say what was painted."""
+    S = 32
+    xyz = np.zeros((S, S, 3))
+    xyz[..., 1] = np.linspace(-0.5, 0.5, S)[::-1][:, None]
+    tex = np.where(xyz[..., 1:2] > 0, [0.9, 0.6, 0.65], [0.1, 0.7, 0.85])
+    tt = two_tone_split(xyz, tex, "red", "blue")
+    assert (tt.upper, tt.lower) == (1.0, 1.0)
+    assert (tt.upper_colour, tt.lower_colour) == ("pink", "cyan")

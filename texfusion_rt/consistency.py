@@ -372,13 +372,19 @@ class TwoTone:
     upper : share of the points above mid-height (y > mid) nearer (Delta E) to ``first`` than to
     ``second``; lower : share of the points below (y < mid) nearer to ``second``. Both near 1:
     the right way up; both near 0: upside down. n_upper, n_lower : points counted (NaN shares
-    when 0).
+    when 0). upper_colour, lower_colour (:func:`two_tone_split` only, else ""): the named colour
+    nearest to each half's median (per-channel Lab), "" for a half without points. The shares
+    say only which of the two colours a point is nearer; these say whether each half is the
+    colour the prompt names at all (a pale pink over a cyan scores as red over blue in the shares,
+    and as pink over cyan here).
     """
 
     upper: float
     lower: float
     n_upper: int
     n_lower: int
+    upper_colour: str = ""
+    lower_colour: str = ""
 
 
 def nearer_first(colours: np.ndarray, first: Colour, second: Colour) -> np.ndarray:
@@ -422,7 +428,10 @@ def two_tone_split(
     n_up, n_down = int(up.sum()), int(down.sum())
     upper = float((d_first[up] < d_second[up]).mean()) if n_up else float("nan")
     lower = float((d_second[down] < d_first[down]).mean()) if n_down else float("nan")
-    return TwoTone(upper=upper, lower=lower, n_upper=n_up, n_lower=n_down)
+    up_name = _nearest_named_lab(np.median(lab[up], axis=0)) if n_up else ""
+    down_name = _nearest_named_lab(np.median(lab[down], axis=0)) if n_down else ""
+    return TwoTone(upper=upper, lower=lower, n_upper=n_up, n_lower=n_down, upper_colour=up_name,
+                   lower_colour=down_name)
 
 
 def two_tone_views(
