@@ -12,7 +12,8 @@ many colour classes); then per step count and sampler (``sims``, ``independent``
 * named colours: how many of the 8 prompts "a <colour> object" bake to a median colour nearest
   (Lab) to the named one, with the mean single-colour fraction and chroma;
 * two-tone: for "a red and blue object" and "a yellow and purple object", the share of seen
-  texels above mid-height nearer the first colour and below nearer the second;
+  texels above mid-height nearer the first colour and below nearer the second, and the named
+  colour nearest to each half's median with its chroma (are the halves the colours named at all?);
 * colour-free: "an object" over ``--seeds`` seeds: single-colour fraction, chroma, the median
   colour's name, and the cross-view disagreement of the decoded views (Delta E), with the ratio
   SIMS / independent.
@@ -27,7 +28,8 @@ round trip (``evaluation.two_tone_ceiling``): what a perfect UNet would get, wit
 the model's latent space.
 ``--two-tone-pairs`` splits the SIMS texture (seed 0, first of ``--steps``) of every ordered pair
 of the 8 named colours (``all``: 56 prompts per mesh) or of the pairs listed, and prints how many
-reach 0.9/0.9, the median shares and how often one colour takes both halves: is the shortfall of the two pairs above theirs, or the
+reach 0.9/0.9, the median shares, how often one colour takes both halves and how many pairs
+paint each half in its own named colour: is the shortfall of the two pairs above theirs, or the
 shape's?
 """
 
@@ -122,7 +124,7 @@ def measure(mesh, model, steps: int, sampler: str, seeds: int, only: set, extra:
         parts = []
         for prompt in TWO_TONE:
             f = texture_figures(mesh, prompt, model, seed=0, overrides=over)
-            parts.append(f"{f.two_tone.upper:.2f}/{f.two_tone.lower:.2f}")
+            parts.append(f"{f.two_tone.upper:.2f}/{f.two_tone.lower:.2f} ({f.two_tone.halves()})")
         row["two-tone"] = " ".join(parts)
     if "free" in only:
         fr, ch, dis, names = [], [], [], []
@@ -187,7 +189,8 @@ def two_tone_views(model, meshes, shapes: int = 8, steps: int = 20) -> None:
     elevation 30, tight FOV), no sampler involved: on each test mesh, and on ``shapes`` held-out
     procedural shapes of the training generator (``export.toy.procedural_mesh`` on its own seed;
     needs the ``export`` extra). The share of hit pixels above y = 0 nearer the first colour /
-    below nearer the second, how many views reach 0.9 on both halves, and what the split follows:
+    below nearer the second, how many views reach 0.9 on both halves, how many paint each half in
+    its own named colour (the nearest of the 8 to the half's median), and what the split follows:
     a logistic fit of the side each pixel is painted on against its world height and the height
     its image row shows at the camera target's depth (:func:`split_follows_height`), as the share
     of the fit's weight on world height (1: the split reads depth; 0: it follows the image row)."""
@@ -213,7 +216,7 @@ def two_tone_views(model, meshes, shapes: int = 8, steps: int = 20) -> None:
         parts = []
         for prompt in TWO_TONE:
             first, second = two_tone_colours(prompt)
-            shares, heights, sides = [], [], []
+            shares, heights, sides, own = [], [], [], 0
             for mesh in group:
                 caster = RayCaster.from_mesh(mesh)
                 for az in (0.0, 135.0):
@@ -222,6 +225,7 @@ def two_tone_views(model, meshes, shapes: int = 8, steps: int = 20) -> None:
                     xyz, _ = caster.surface_points(cam, view.image.shape[0])
                     tt = two_tone_split(xyz, view.image, first, second, mask=view.hit)
                     shares.append((tt.upper, tt.lower))
+                    own += tt.halves_are(first, second)
                     h, side = split_follows_height(cam, xyz[view.hit], nearer_first(view.image[view.hit], first, second))
                     heights.append(h)
                     sides.append(side)
@@ -230,6 +234,7 @@ def two_tone_views(model, meshes, shapes: int = 8, steps: int = 20) -> None:
             w = _logistic(np.concatenate([np.ones((len(h), 1)), h], 1), side)
             parts.append(f"{prompt}: {sh[:, 0].mean():.2f}/{sh[:, 1].mean():.2f}, "
                          f"{int((sh >= 0.9).all(axis=1).sum())}/{len(sh)} views >= 0.9 on both, "
+                         f"{own}/{len(sh)} with each half in its own named colour, "
                          f"split follows height {w[1] / (w[1] + w[2]):.2f}")
         print(f"two-tone single views, {label}: " + " | ".join(parts) + f" ({time.perf_counter() - t0:.0f} s)", flush=True)
 
@@ -268,7 +273,7 @@ def two_tone_by_view(model, meshes, steps: int, extra: list) -> None:
             vote = two_tone_view_vote(a.views, a.cameras, caster, *two_tone_colours(prompt),
                                       rng=np.random.default_rng(0))
             print(f"two-tone by view, {Path(mesh.source).name}, {prompt}, steps {steps}: texture "
-                  f"{f.two_tone.upper:.2f}/{f.two_tone.lower:.2f}, the views' majority "
+                  f"{f.two_tone.upper:.2f}/{f.two_tone.lower:.2f} (halves {f.two_tone.halves()}), the views' majority "
                   f"{vote.upper:.2f}/{vote.lower:.2f} ({time.perf_counter() - t0:.0f} s)")
             print("  " + " ".join(f"{c.azimuth_deg:.0f}/{c.elevation_deg:.0f}: {t.upper:.2f}/{t.lower:.2f}"
                                   for c, t in zip(a.cameras, views)))
@@ -306,7 +311,7 @@ def two_tone_pairs(model, meshes, steps: int, pairs: str, extra: list) -> None:
         if len(pair) != 2 or pair[0] == pair[1] or not set(pair) <= set(names):
             raise SystemExit(f"--two-tone-pairs: {':'.join(pair)!r} is not two different colours of {', '.join(names)}")
     for mesh in meshes:
-        up, lo, good = [], [], []
+        up, lo, good, own = [], [], [], []
         for a, b in chosen:
             t0 = time.perf_counter()
             f = texture_figures(mesh, f"{article(a)} {a} and {b} object", model, seed=0,
@@ -315,12 +320,16 @@ def two_tone_pairs(model, meshes, steps: int, pairs: str, extra: list) -> None:
             lo.append(f.two_tone.lower)
             if f.two_tone.upper >= 0.9 and f.two_tone.lower >= 0.9:
                 good.append(f"{a}/{b}")
+            if f.two_tone.halves_are(a, b):
+                own.append(f"{a}/{b}")
             print(f"two-tone pair, {Path(mesh.source).name}, {a} and {b}, steps {steps}: "
-                  f"{f.two_tone.upper:.2f}/{f.two_tone.lower:.2f} ({time.perf_counter() - t0:.0f} s)", flush=True)
+                  f"{f.two_tone.upper:.2f}/{f.two_tone.lower:.2f}, halves {f.two_tone.halves()} "
+                  f"({time.perf_counter() - t0:.0f} s)", flush=True)
         print(f"two-tone pairs, {Path(mesh.source).name}, steps {steps}: {len(good)}/{len(chosen)} at 0.9/0.9 "
               f"({' '.join(good) or 'none'}); median upper {np.median(up):.2f}, lower {np.median(lo):.2f}; "
               f"both >= 0.8: {sum(u >= 0.8 and v >= 0.8 for u, v in zip(up, lo))}; one colour over both halves "
-              f"(a share under 0.2): {sum(min(u, v) < 0.2 for u, v in zip(up, lo))}", flush=True)
+              f"(a share under 0.2): {sum(min(u, v) < 0.2 for u, v in zip(up, lo))}; each half in its own "
+              f"named colour: {len(own)}/{len(chosen)} ({' '.join(own) or 'none'})", flush=True)
 
 
 def main() -> None:

@@ -278,3 +278,10 @@ def test_two_tone_split_names_the_colour_each_half_is():
     tt = two_tone_split(xyz, tex, "red", "blue")
     assert (tt.upper, tt.lower) == (1.0, 1.0)
     assert (tt.upper_colour, tt.lower_colour) == ("pink", "cyan")
+    assert tt.halves_are("pink", "cyan") and not tt.halves_are("red", "blue")
+    # a near-white upper half: yellow over purple in the shares, no colour in its chroma
+    tex = np.where(xyz[..., 1:2] > 0, [0.99, 0.88, 0.85], [0.15, 0.7, 0.79])
+    tt = two_tone_split(xyz, tex, "yellow", "purple")
+    assert (tt.upper, tt.lower) == (1.0, 1.0)
+    assert tt.upper_chroma < COLOURFUL_CHROMA / 2 and tt.lower_chroma > COLOURFUL_CHROMA
+    assert tt.halves().startswith(f"{tt.upper_colour} C") and not tt.halves_are("yellow", "purple")

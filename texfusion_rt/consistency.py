@@ -373,10 +373,12 @@ class TwoTone:
     ``second``; lower : share of the points below (y < mid) nearer to ``second``. Both near 1:
     the right way up; both near 0: upside down. n_upper, n_lower : points counted (NaN shares
     when 0). upper_colour, lower_colour (:func:`two_tone_split` only, else ""): the named colour
-    nearest to each half's median (per-channel Lab), "" for a half without points. The shares
-    say only which of the two colours a point is nearer; these say whether each half is the
-    colour the prompt names at all (a pale pink over a cyan scores as red over blue in the shares,
-    and as pink over cyan here).
+    nearest to each half's median (per-channel Lab), "" for a half without points; upper_chroma,
+    lower_chroma: that median's Lab chroma (NaN without points; under :data:`COLOURFUL_CHROMA`
+    the half is near grey or white, whatever colour is nearest). The shares say only which of the
+    two colours a point is nearer; these say whether each half is the colour the prompt names at
+    all (a pale pink over a cyan scores as red over blue in the shares, and as pink over cyan here;
+    a near-white over a cyan scores as yellow over purple, and as an upper chroma near 10 here).
     """
 
     upper: float
@@ -385,6 +387,17 @@ class TwoTone:
     n_lower: int
     upper_colour: str = ""
     lower_colour: str = ""
+    upper_chroma: float = float("nan")
+    lower_chroma: float = float("nan")
+
+    def halves_are(self, first: str, second: str) -> bool:
+        """Is the upper half's median nearest to ``first`` and the lower half's to ``second``?"""
+        return (self.upper_colour, self.lower_colour) == (first, second)
+
+    def halves(self) -> str:
+        """The halves' colours as the bench prints them: "pink C32/cyan C37"."""
+        return "/".join(f"{name or '-'} C{chroma:.0f}" for name, chroma in
+                        ((self.upper_colour, self.upper_chroma), (self.lower_colour, self.lower_chroma)))
 
 
 def nearer_first(colours: np.ndarray, first: Colour, second: Colour) -> np.ndarray:
@@ -428,10 +441,14 @@ def two_tone_split(
     n_up, n_down = int(up.sum()), int(down.sum())
     upper = float((d_first[up] < d_second[up]).mean()) if n_up else float("nan")
     lower = float((d_second[down] < d_first[down]).mean()) if n_down else float("nan")
-    up_name = _nearest_named_lab(np.median(lab[up], axis=0)) if n_up else ""
-    down_name = _nearest_named_lab(np.median(lab[down], axis=0)) if n_down else ""
+    halves = []
+    for half, n in ((up, n_up), (down, n_down)):
+        median = np.median(lab[half], axis=0) if n else None
+        halves.append(("", float("nan")) if median is None else
+                      (_nearest_named_lab(median), float(np.hypot(median[1], median[2]))))
+    (up_name, up_chroma), (down_name, down_chroma) = halves
     return TwoTone(upper=upper, lower=lower, n_upper=n_up, n_lower=n_down, upper_colour=up_name,
-                   lower_colour=down_name)
+                   lower_colour=down_name, upper_chroma=up_chroma, lower_chroma=down_chroma)
 
 
 def two_tone_views(
