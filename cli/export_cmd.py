@@ -104,6 +104,10 @@ def _run_toy(args) -> int:
         if not args.boundary_weight >= 0:  # also refuses nan
             raise ConfigError(f"--boundary-weight {args.boundary_weight}: expected 0 or more")
         recipe = replace(recipe, boundary_weight=args.boundary_weight)
+    if args.text_lr is not None:
+        if not args.text_lr > 0:  # also refuses nan
+            raise ConfigError(f"--text-lr {args.text_lr}: expected a positive number")
+        recipe = replace(recipe, text_lr=args.text_lr)
     if args.unet_widths is not None:
         try:
             widths = tuple(int(w) for w in args.unet_widths.split(","))
@@ -166,6 +170,8 @@ def register(subparsers) -> None:
                    help="channels of the UNet's three levels, e.g. 32,48,96 (default 32,48,64)")
     t.add_argument("--boundary-weight", dest="boundary_weight", type=float, default=None,
                    help="extra UNet loss weight on the latent pixels along each two-tone split (0)")
+    t.add_argument("--text-lr", dest="text_lr", type=float, default=None,
+                   help="learning rate of the text encoder, trained with the UNet (3e-4)")
     t.add_argument("--cameras", choices=("orbit", "rounds"), default=None,
                    help="training cameras: orbit (elevation mostly 10-50, any FOV between the tight and "
                         "the sphere fit) or rounds (the object preset's nine, as round 2 and round 1 place them)")

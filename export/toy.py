@@ -153,6 +153,17 @@ class ToyRecipe:
     # 0.91/0.93, 0.95/0.85 | 8/8, 0.53/0.98, 0.73/0.86): which colour takes the middle changes
     # from one training run to the next
     unet_caption_mix: dict = field(default_factory=lambda: {"named": 0.3, "two_tone": 0.2, "free": 0.5})
+    # learning rate of the text encoder, trained with the UNet from its random initialisation.
+    # Measured: at 1e-3 (seed 0, --minutes 42 on a slower machine, which cut the VAE at 1087 steps,
+    # 22.59 dB, and the UNet at 2949, eps MSE 0.0409) the two-tone pairs stay as unbound as with
+    # the default, the halves the same colours (TwoTone.halves): SIMS at 20 steps 0.85/0.96 pink
+    # over cyan, 0.92/0.91 cyan over cyan | 0.53/0.97, 0.72/0.95, cyan over cyan both, on bunny |
+    # suzanne (the default's model: 0.91/0.94 pink/cyan, 0.96/0.87 cyan/cyan | 0.52/0.98
+    # pink/cyan, 0.72/0.75 cyan/cyan). Its text encoder tells the second colour of a pair apart
+    # less, not more: the mean cosine between the second colour token's states (averaged over the
+    # first colours) is 0.79 (the default's 0.61; the first colour's, 0.23 and 0.21), though the
+    # tokens after the pair encode its order more ("a X and Y" against "a Y and X": cosine 0.84,
+    # the default's 0.92)
     text_lr: float = 3e-4
     # how the depth maps map inverse depth to [-1, 1] (:data:`texfusion_rt.depth.NORMALIZATIONS`);
     # the manifest's ``depth.normalize`` tells the runtime. "view" is SD2-depth's per-image

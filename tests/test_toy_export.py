@@ -239,7 +239,8 @@ def test_export_toy_writes_a_model_the_runtime_runs(tmp_path):
     # the CLIP BPE list from a model folder's tokenizer.json (no wheel needed)
     cmd = [sys.executable, "-m", "texfusion_rt.cli.main", "export", "toy", str(out), "--meshes", "3",
            "--views-per-mesh", "4", "--vae-recipe", "plane-split", "--split-meshes", "2", "--vae-steps", "2",
-           "--unet-steps", "2", "--boundary-weight", "4", "--unet-widths", "16,24,32", "--seed", "5", "-q",
+           "--unet-steps", "2", "--boundary-weight", "4", "--unet-widths", "16,24,32", "--text-lr", "2e-3",
+           "--seed", "5", "-q",
            "--depth-normalize", "object", "--cameras", "rounds",
            "--clip-vocab", str(TOKENIZER)]
     res = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
@@ -251,7 +252,7 @@ def test_export_toy_writes_a_model_the_runtime_runs(tmp_path):
     # the plane-split VAE recipe, its step count and plane-split meshes overridden
     assert tr["data"]["plane_split_pictures"] == 2 * tr["recipe"]["split_views"]
     assert tr["recipe"]["vae_decay"] == "cosine" and tr["recipe"]["vae_balance"] == 0.5
-    assert tr["recipe"]["boundary_weight"] == 4.0
+    assert tr["recipe"]["boundary_weight"] == 4.0 and tr["recipe"]["text_lr"] == 2e-3
     # the UNet built at the widths asked for: its first convolution has 16 output channels
     import onnx
 
@@ -278,7 +279,8 @@ def test_export_toy_writes_a_model_the_runtime_runs(tmp_path):
                                           ("--vae-recipe", "sharp"), ("--boundary-weight", "-1"),
                                           ("--boundary-weight", "nan"), ("--unet-widths", "32,48"),
                                           ("--unet-widths", "32,48,x"), ("--unet-widths", "30,48,64"),
-                                          ("--depth-normalize", "far"), ("--cameras", "random")])
+                                          ("--depth-normalize", "far"), ("--cameras", "random"),
+                                          ("--text-lr", "0"), ("--text-lr", "nan")])
 def test_export_toy_bad_option_is_one_line(tmp_path, option, value):
     res = subprocess.run([sys.executable, "-m", "texfusion_rt.cli.main", "export", "toy", str(tmp_path / "m"),
                           option, value], capture_output=True, text=True, timeout=120)
