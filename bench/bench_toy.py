@@ -26,6 +26,9 @@ views: is a texture's shortfall every view's, or the one view's that owns those 
 ``--two-tone-ceiling`` bakes, from each two-tone SIMS run's cameras, the exact split and its VAE
 round trip (``evaluation.two_tone_ceiling``): what a perfect UNet would get, with and without
 the model's latent space.
+``--two-tone-reading`` asks the UNet without a sampler: the x0 its conditional branch predicts
+from noised training-renderer pictures of held-out shapes, for every pair caption, and how often
+each half comes out nearest the colour the caption names there (:func:`two_tone_reading`).
 ``--two-tone-pairs`` splits the SIMS texture (seed 0, first of ``--steps``) of every ordered pair
 of the 8 named colours (``all``: 56 prompts per mesh) or of the pairs listed, and prints how many
 reach 0.9/0.9, the median shares, how often one colour takes both halves and how many pairs
@@ -239,6 +242,70 @@ def two_tone_views(model, meshes, shapes: int = 8, steps: int = 20) -> None:
         print(f"two-tone single views, {label}: " + " | ".join(parts) + f" ({time.perf_counter() - t0:.0f} s)", flush=True)
 
 
+def two_tone_reading(model, shapes: int = 12, levels: tuple = (500, 800, 950)) -> None:
+    """Does the UNet read both colours of a pair? No sampler: held-out procedural shapes of the
+    training generator (``export.toy``, its own seed; needs the ``export`` extra), each rendered by
+    the training renderer in one of the 56 ordered pairs (in turn) from a training camera, noised
+    to each of ``levels`` (one draw), and the x0 the conditional branch predicts (the model's
+    guidance at weight 1) decoded for every caption "a <X> and <Y> object" (all 56, view suffix)
+    and "a <X> object" (8). Printed per level: how often the x0's upper half (surface above y = 0)
+    has its median nearest X ("first colour read"), the lower half nearest Y ("second"), both, and
+    how often a named caption's whole object is nearest X; chance is 1 in 8. At a low level the
+    picture under the noise holds the x0 to its own colours (the figures count the captions that
+    move it); at 950 the caption and depth decide."""
+    from itertools import permutations
+
+    from texfusion_rt.consistency import NAMED_COLOURS, article, single_colour_fraction, two_tone_split
+    from texfusion_rt.export.toy import procedural_mesh, random_camera, render_view
+    from texfusion_rt.raycast import RayCaster
+    from texfusion_rt.schedule import alphas_cumprod
+
+    names = list(NAMED_COLOURS)
+    pairs = list(permutations(names, 2))
+    captions = [f"{article(a)} {a} and {b} object" for a, b in pairs] + [f"{article(a)} {a} object" for a in names]
+    wants = pairs + [(a, a) for a in names]
+    abar = alphas_cumprod(model.scheduler_config)
+    denoiser = model.make_denoiser(guidance=model.guidance or "text", w_joint=1.0)
+    rng = np.random.default_rng(12345)  # not the training seed's stream
+    noise_rng = np.random.default_rng(0)
+    res, S = int(model.sample_size), int(model.sample_size) * model.vae_scale_factor
+    read = {t: np.zeros((4,), int) for t in levels}
+    count = {t: np.zeros((2,), int) for t in levels}
+    t0 = time.perf_counter()
+    for k in range(shapes):
+        v, f = procedural_mesh(rng)
+        caster = RayCaster(v, f)
+        cam = random_camera(v, rng)
+        a, b = pairs[(k * 13) % len(pairs)]
+        img, depth = render_view(caster, cam, S, res, np.asarray(NAMED_COLOURS[a]), np.asarray(NAMED_COLOURS[b]),
+                                 normalize=model.depth_options.normalize)
+        xyz, hit = caster.surface_points(cam, S)
+        if min(int((hit & (xyz[..., 1] > 0)).sum()), int((hit & (xyz[..., 1] < 0)).sum())) < 200:
+            continue  # a view that hardly sees one half
+        z0 = model.vae_encode((img.astype(np.float32) / 127.5 - 1.0).transpose(2, 0, 1)[None], None)
+        texts = [f"{c}, {cam.label} view" for c in captions]
+        d = np.repeat(np.asarray(depth, np.float32)[None, None], len(texts), axis=0)
+        for t in levels:
+            zt = np.sqrt(abar[t]) * z0 + np.sqrt(1 - abar[t]) * noise_rng.standard_normal(z0.shape, dtype=np.float32)
+            zt = np.repeat(zt.astype(np.float32), len(texts), axis=0)
+            eps = denoiser(zt, int(t), d, texts)
+            x0 = model.decode_views((zt - np.sqrt(1 - abar[t]) * eps) / np.sqrt(abar[t]))
+            for image, (x, y), caption in zip(x0, wants, captions):
+                if " and " in caption:
+                    tt = two_tone_split(xyz, image, x, y, mask=hit)
+                    read[t] += [tt.upper_colour == x, tt.lower_colour == y, tt.halves_are(x, y), 0]
+                    count[t][0] += 1
+                else:
+                    read[t][3] += single_colour_fraction(image, hit).name == x
+                    count[t][1] += 1
+    for t in levels:
+        n, m = count[t]
+        print(f"two-tone reading, level {t}: first colour read {read[t][0] / max(n, 1):.2f}, second "
+              f"{read[t][1] / max(n, 1):.2f}, both {read[t][2] / max(n, 1):.2f} of {n} pair captions; "
+              f"a named colour {read[t][3] / max(m, 1):.2f} of {m} (chance 0.12; "
+              f"{time.perf_counter() - t0:.0f} s)", flush=True)
+
+
 def ablation(model, meshes, args) -> None:
     """One line per candidate: "an object" over ``--seeds`` seeds on each mesh, SIMS only."""
     rows = list(ABLATION) if args.ablation == "all" else args.ablation.split(";")
@@ -351,6 +418,8 @@ def main() -> None:
                     help="only the two-tone split of each SIMS texture and of each of its final views (first of --steps)")
     ap.add_argument("--two-tone-pairs", default=None,
                     help="only the two-tone split of these ordered pairs FIRST:SECOND,... (or 'all' 56), first of --steps")
+    ap.add_argument("--two-tone-reading", action="store_true",
+                    help="only how often the UNet's x0 paints each colour a pair caption names (held-out shapes)")
     ap.add_argument("--ablation", default=None,
                     help="comma-separated rows of ABLATION to run (or 'all') on the colour-free prompt")
     args = ap.parse_args()
@@ -365,6 +434,9 @@ def main() -> None:
         return
     if args.two_tone_views:
         two_tone_views(model, meshes)
+        return
+    if args.two_tone_reading:
+        two_tone_reading(model)
         return
     if args.two_tone_ceiling:
         two_tone_ceiling(model, meshes, int(args.steps.split(",")[0]), args.overrides)
