@@ -82,6 +82,25 @@ def _run_random(args) -> int:
     return 0
 
 
+def _caption_mix(text: str) -> dict:
+    """"named=0.25,two_tone=0.35,free=0.4" -> the UNet rows' share of each caption kind."""
+    kinds = ("named", "two_tone", "free")
+    mix = {}
+    for part in text.split(","):
+        key, _, value = part.partition("=")
+        try:
+            share = float(value)
+        except ValueError:
+            share = float("nan")
+        if key.strip() not in kinds or key.strip() in mix or not share >= 0:  # also refuses nan
+            mix = {}
+            break
+        mix[key.strip()] = share
+    if set(mix) != set(kinds) or sum(mix.values()) <= 0:
+        raise ConfigError(f"--unet-caption-mix {text}: expected named=S,two_tone=S,free=S with shares of 0 or more")
+    return mix
+
+
 def _run_toy(args) -> int:
     _exporter()
     _quiet()
@@ -108,6 +127,8 @@ def _run_toy(args) -> int:
         if not args.text_lr > 0:  # also refuses nan
             raise ConfigError(f"--text-lr {args.text_lr}: expected a positive number")
         recipe = replace(recipe, text_lr=args.text_lr)
+    if args.unet_caption_mix is not None:
+        recipe = replace(recipe, unet_caption_mix=_caption_mix(args.unet_caption_mix))
     if args.unet_widths is not None:
         try:
             widths = tuple(int(w) for w in args.unet_widths.split(","))
@@ -170,6 +191,8 @@ def register(subparsers) -> None:
                    help="channels of the UNet's three levels, e.g. 32,48,96 (default 32,48,64)")
     t.add_argument("--boundary-weight", dest="boundary_weight", type=float, default=None,
                    help="extra UNet loss weight on the latent pixels along each two-tone split (0)")
+    t.add_argument("--unet-caption-mix", dest="unet_caption_mix", default=None,
+                   help="share of each caption kind in UNet batches, e.g. named=0.3,two_tone=0.2,free=0.5 (the default)")
     t.add_argument("--text-lr", dest="text_lr", type=float, default=None,
                    help="learning rate of the text encoder, trained with the UNet (3e-4)")
     t.add_argument("--cameras", choices=("orbit", "rounds"), default=None,

@@ -145,7 +145,8 @@ class ToyRecipe:
     drop_text: float = 0.05
     drop_depth: float = 0.05
     caption_mix: dict = field(default_factory=lambda: {"named": 0.35, "two_tone": 0.25, "free": 0.40})
-    # share of each caption kind in UNet batches (pictures are drawn with these weights): the
+    # share of each caption kind in UNet batches (pictures are drawn with these weights;
+    # ``export toy --unet-caption-mix``): the
     # colour-free mode needs the most (its colour comes from the noise alone). Measured: more
     # two-tone (pictures 0.30/0.30/0.40, UNet rows 0.2/0.3/0.5, seed 0, --minutes 42, 4117 UNet
     # steps) did not sharpen the split: SIMS at 20 steps gave named colours 6/8 | 7/8 and two-tone

@@ -240,7 +240,7 @@ def test_export_toy_writes_a_model_the_runtime_runs(tmp_path):
     cmd = [sys.executable, "-m", "texfusion_rt.cli.main", "export", "toy", str(out), "--meshes", "3",
            "--views-per-mesh", "4", "--vae-recipe", "plane-split", "--split-meshes", "2", "--vae-steps", "2",
            "--unet-steps", "2", "--boundary-weight", "4", "--unet-widths", "16,24,32", "--text-lr", "2e-3",
-           "--seed", "5", "-q",
+           "--unet-caption-mix", "named=1,two_tone=1,free=2", "--seed", "5", "-q",
            "--depth-normalize", "object", "--cameras", "rounds",
            "--clip-vocab", str(TOKENIZER)]
     res = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
@@ -253,6 +253,7 @@ def test_export_toy_writes_a_model_the_runtime_runs(tmp_path):
     assert tr["data"]["plane_split_pictures"] == 2 * tr["recipe"]["split_views"]
     assert tr["recipe"]["vae_decay"] == "cosine" and tr["recipe"]["vae_balance"] == 0.5
     assert tr["recipe"]["boundary_weight"] == 4.0 and tr["recipe"]["text_lr"] == 2e-3
+    assert tr["recipe"]["unet_caption_mix"] == {"named": 1.0, "two_tone": 1.0, "free": 2.0}
     # the UNet built at the widths asked for: its first convolution has 16 output channels
     import onnx
 
@@ -280,7 +281,11 @@ def test_export_toy_writes_a_model_the_runtime_runs(tmp_path):
                                           ("--boundary-weight", "nan"), ("--unet-widths", "32,48"),
                                           ("--unet-widths", "32,48,x"), ("--unet-widths", "30,48,64"),
                                           ("--depth-normalize", "far"), ("--cameras", "random"),
-                                          ("--text-lr", "0"), ("--text-lr", "nan")])
+                                          ("--text-lr", "0"), ("--text-lr", "nan"),
+                                          ("--unet-caption-mix", "named=0.5,free=0.5"),
+                                          ("--unet-caption-mix", "named=1,two_tone=-1,free=1"),
+                                          ("--unet-caption-mix", "named=1,two_tone=1,free=1,named=2"),
+                                          ("--unet-caption-mix", "named=0,two_tone=0,free=0")])
 def test_export_toy_bad_option_is_one_line(tmp_path, option, value):
     res = subprocess.run([sys.executable, "-m", "texfusion_rt.cli.main", "export", "toy", str(tmp_path / "m"),
                           option, value], capture_output=True, text=True, timeout=120)
