@@ -4,8 +4,8 @@
 * named colours: "a <colour> object" bakes to a texture whose median colour is nearest (Lab) to
   that colour among the 8 the model knows;
 * two-tone: "a <first> and <second> object" puts the first colour above mid-height (world up) and
-  the second below, on at least 90 % of the seen texels each: the depth channel is read the right
-  way up;
+  the second below, on at least 90 % of the seen texels each (the depth channel is read the right
+  way up), and each half's median colour is nearest to the colour it is named for;
 * model gate: single views of the colour-free "an object" (plain DDIM, the runtime's guidance)
   are one saturated colour and cover several colour classes, so the model can judge a sampler's
   3D consistency;
@@ -57,7 +57,7 @@ def test_named_colours_land_on_their_colour(model, mesh):
 # Known shortfalls of the bundled model, kept as strict expected failures so that the suite says
 # when a better model fixes one (then drop it). Measured at 20 steps, SIMS, the model's text
 # guidance, share of seen texels above mid-height nearer the first colour / below nearer the
-# second: bunny red/blue 0.91/0.94 (passes), yellow/purple 0.96/0.87; suzanne 0.52/0.98,
+# second: bunny red/blue 0.91/0.94 (passes the shares), yellow/purple 0.96/0.87; suzanne 0.52/0.98,
 # 0.72/0.75 (before the colour field's silhouette margin: 0.91/0.93, 0.96/0.85; 0.52/0.98,
 # 0.73/0.86, the figures the recipes below are compared with; before the round-2 start dropped
 # sub-pixel rays past the silhouette: 0.95/0.85 and
@@ -90,15 +90,29 @@ def test_named_colours_land_on_their_colour(model, mesh):
 # the lower one the more the stronger the guidance (models/README.md).
 # The two pairs are among the model's better ones: over all 56 ordered pairs of the 8 colours
 # (bench_toy.py --two-tone-pairs all) it reaches 0.9/0.9 on 5 pairs on bunny and none on suzanne.
+# Nor are the halves the colours named: the shares say only which of the two colours a texel is
+# nearer, and the bundled model paints both pairs as a pale top over a cyan bottom (the halves'
+# median colours, TwoTone.halves): red/blue pink C32 over cyan C37 on bunny (0.92, 0.60, 0.64 over
+# 0.04, 0.71, 0.86 in sRGB), a lavender pink over cyan on suzanne; yellow/purple a near-white
+# (0.99, 0.88, 0.85; chroma 9) over cyan on both. So bunny red/blue's 0.91/0.94 passed the shares
+# with neither half red or blue. The same in single views of held-out procedural shapes (none of
+# 16 per pair with each half in its own colour, bench_toy.py --two-tone-views), and in bunny's
+# single views at every guidance weight from 2 to 7.5 (at 1, the conditional branch alone, they are
+# mottled orange/green and yellow/green): the model does not bind a pair's colours to the halves,
+# on the shapes it was trained on either; its training pictures do show them (models/README.md).
 TWO_TONE_SHORTFALL = {
-    ("bunny.ply", "yellow"): "toy model: purple climbs above mid-height on bunny (0.87 below)",
-    ("suzanne.ply", "red"): "toy model: blue climbs above mid-height on suzanne (0.52 above)",
-    ("suzanne.ply", "yellow"): "toy model: purple climbs above mid-height on suzanne (0.72 above)",
+    ("bunny.ply", "red"): "toy model: the halves are pink over cyan on bunny (shares 0.91/0.94)",
+    ("bunny.ply", "yellow"): "toy model: purple climbs above mid-height on bunny (0.87 below), the "
+                             "halves near-white over cyan",
+    ("suzanne.ply", "red"): "toy model: blue climbs above mid-height on suzanne (0.52 above), the "
+                            "halves pink over cyan",
+    ("suzanne.ply", "yellow"): "toy model: purple climbs above mid-height on suzanne (0.72 above), the "
+                               "halves near-white over cyan",
 }
 
 
 @pytest.mark.parametrize("first,second", TWO_TONE)
-def test_two_tone_comes_out_the_right_way_up(model, mesh, first, second, request):
+def test_two_tone_paints_its_colours_the_right_way_up(model, mesh, first, second, request):
     from pathlib import Path
 
     from texfusion_rt.evaluation import texture_figures
@@ -111,6 +125,7 @@ def test_two_tone_comes_out_the_right_way_up(model, mesh, first, second, request
     assert tt.n_upper > 100 and tt.n_lower > 100
     assert tt.upper >= 0.9 and tt.lower >= 0.9, (
         f"{first} above / {second} below: {tt.upper:.3f} / {tt.lower:.3f} of the seen texels")
+    assert tt.halves_are(first, second), f"{first} above / {second} below: the halves are {tt.halves()}"
 
 
 def test_colour_field_and_bake_keep_an_exact_two_tone_split(model, mesh):
