@@ -84,19 +84,15 @@ def _run_random(args) -> int:
 
 def _caption_mix(text: str) -> dict:
     """"named=0.25,two_tone=0.35,free=0.4" -> the UNet rows' share of each caption kind."""
-    kinds = ("named", "two_tone", "free")
-    mix = {}
-    for part in text.split(","):
-        key, _, value = part.partition("=")
-        try:
-            share = float(value)
-        except ValueError:
-            share = float("nan")
-        if key.strip() not in kinds or key.strip() in mix or not share >= 0:  # also refuses nan
-            mix = {}
-            break
-        mix[key.strip()] = share
-    if set(mix) != set(kinds) or sum(mix.values()) <= 0:
+    parts = [part.partition("=") for part in text.split(",")]
+    mix = {key.strip(): value for key, _, value in parts}
+    try:
+        mix = {key: float(value) for key, value in mix.items()}
+    except ValueError:
+        mix = {}
+    # three kinds, each once, shares of 0 or more (nan refused), not all 0
+    if (len(parts) != 3 or set(mix) != {"named", "two_tone", "free"}
+            or not all(v >= 0 for v in mix.values()) or sum(mix.values()) <= 0):
         raise ConfigError(f"--unet-caption-mix {text}: expected named=S,two_tone=S,free=S with shares of 0 or more")
     return mix
 

@@ -441,14 +441,12 @@ def two_tone_split(
     n_up, n_down = int(up.sum()), int(down.sum())
     upper = float((d_first[up] < d_second[up]).mean()) if n_up else float("nan")
     lower = float((d_second[down] < d_first[down]).mean()) if n_down else float("nan")
-    halves = []
-    for half, n in ((up, n_up), (down, n_down)):
-        median = np.median(lab[half], axis=0) if n else None
-        halves.append(("", float("nan")) if median is None else
-                      (_nearest_named_lab(median), float(np.hypot(median[1], median[2]))))
-    (up_name, up_chroma), (down_name, down_chroma) = halves
-    return TwoTone(upper=upper, lower=lower, n_upper=n_up, n_lower=n_down, upper_colour=up_name,
-                   lower_colour=down_name, upper_chroma=up_chroma, lower_chroma=down_chroma)
+    up_median = np.median(lab[up], axis=0) if n_up else np.full(3, np.nan)
+    down_median = np.median(lab[down], axis=0) if n_down else np.full(3, np.nan)
+    return TwoTone(upper=upper, lower=lower, n_upper=n_up, n_lower=n_down,
+                   upper_colour=_nearest_named_lab(up_median) if n_up else "",
+                   lower_colour=_nearest_named_lab(down_median) if n_down else "",
+                   upper_chroma=float(chroma(up_median)), lower_chroma=float(chroma(down_median)))
 
 
 def two_tone_views(
