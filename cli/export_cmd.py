@@ -123,6 +123,10 @@ def _run_toy(args) -> int:
         if not args.text_lr > 0:  # also refuses nan
             raise ConfigError(f"--text-lr {args.text_lr}: expected a positive number")
         recipe = replace(recipe, text_lr=args.text_lr)
+    if args.text_layers is not None:
+        if args.text_layers < 1:
+            raise ConfigError(f"--text-layers {args.text_layers}: expected at least 1")
+        recipe = replace(recipe, text_layers=args.text_layers)
     if args.unet_caption_mix is not None:
         recipe = replace(recipe, unet_caption_mix=_caption_mix(args.unet_caption_mix))
     if args.unet_widths is not None:
@@ -191,6 +195,8 @@ def register(subparsers) -> None:
                    help="share of each caption kind in UNet batches, e.g. named=0.3,two_tone=0.2,free=0.5 (the default)")
     t.add_argument("--text-lr", dest="text_lr", type=float, default=None,
                    help="learning rate of the text encoder, trained with the UNet (3e-4)")
+    t.add_argument("--text-layers", dest="text_layers", type=int, default=None,
+                   help="transformer layers of the text encoder (2)")
     t.add_argument("--cameras", choices=("orbit", "rounds"), default=None,
                    help="training cameras: orbit (elevation mostly 10-50, any FOV between the tight and "
                         "the sphere fit) or rounds (the object preset's nine, as round 2 and round 1 place them)")

@@ -166,6 +166,10 @@ class ToyRecipe:
     # tokens after the pair encode its order more ("a X and Y" against "a Y and X": cosine 0.84,
     # the default's 0.92)
     text_lr: float = 3e-4
+    # transformer layers of the text encoder (TOY["text_encoder"]'s by default). A layer at width
+    # 16 is about 2,000 parameters beside the token embedding's 790,000, so depth costs the folder
+    # almost nothing where width doubles its largest graph
+    text_layers: int = TOY["text_encoder"]["num_hidden_layers"]
     # how the depth maps map inverse depth to [-1, 1] (:data:`texfusion_rt.depth.NORMALIZATIONS`);
     # the manifest's ``depth.normalize`` tells the runtime. "view" is SD2-depth's per-image
     # normalization; "object" fixes the range by the camera distance, so depth is absolute
@@ -548,13 +552,14 @@ def region_weights(x: torch.Tensor, power: float) -> torch.Tensor:
     return w.view(len(x), 1, *x.shape[2:])
 
 
-def _build(seed: int, unet_widths: tuple):
+def _build(seed: int, unet_widths: tuple, text_layers: int = TOY["text_encoder"]["num_hidden_layers"]):
     from diffusers import AutoencoderKL, UNet2DConditionModel
     from transformers import CLIPTextConfig, CLIPTextModel
 
     unet_config = dict(TOY["unet"], block_out_channels=list(unet_widths))
+    text_config = dict(TOY["text_encoder"], num_hidden_layers=text_layers)
     mods = []
-    for k, make in enumerate([lambda: CLIPTextModel(CLIPTextConfig(**TOY["text_encoder"])),
+    for k, make in enumerate([lambda: CLIPTextModel(CLIPTextConfig(**text_config)),
                               lambda: UNet2DConditionModel(**unet_config),
                               lambda: AutoencoderKL(**TOY["vae"])]):
         with torch.random.fork_rng(devices=[]):
@@ -866,7 +871,7 @@ def train_toy(out: str | Path, recipe: ToyRecipe = ToyRecipe(), clip_vocab: Path
     gen = torch.Generator().manual_seed(recipe.seed)
     torch.manual_seed(recipe.seed)
     tokenizer = _clip_tokenizer(clip_vocab)
-    text_encoder, unet, vae = _build(recipe.seed, recipe.unet_widths)
+    text_encoder, unet, vae = _build(recipe.seed, recipe.unet_widths, recipe.text_layers)
     text_encoder.eval()
 
     t0 = time.perf_counter()

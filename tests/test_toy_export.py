@@ -240,6 +240,7 @@ def test_export_toy_writes_a_model_the_runtime_runs(tmp_path):
     cmd = [sys.executable, "-m", "texfusion_rt.cli.main", "export", "toy", str(out), "--meshes", "3",
            "--views-per-mesh", "4", "--vae-recipe", "plane-split", "--split-meshes", "2", "--vae-steps", "2",
            "--unet-steps", "2", "--boundary-weight", "4", "--unet-widths", "16,24,32", "--text-lr", "2e-3",
+           "--text-layers", "3",
            "--unet-caption-mix", "named=1,two_tone=1,free=2", "--seed", "5", "-q",
            "--depth-normalize", "object", "--cameras", "rounds",
            "--clip-vocab", str(TOKENIZER)]
@@ -254,12 +255,16 @@ def test_export_toy_writes_a_model_the_runtime_runs(tmp_path):
     assert tr["recipe"]["vae_decay"] == "cosine" and tr["recipe"]["vae_balance"] == 0.5
     assert tr["recipe"]["boundary_weight"] == 4.0 and tr["recipe"]["text_lr"] == 2e-3
     assert tr["recipe"]["unet_caption_mix"] == {"named": 1.0, "two_tone": 1.0, "free": 2.0}
+    assert tr["recipe"]["text_layers"] == 3
     # the UNet built at the widths asked for: its first convolution has 16 output channels
     import onnx
 
     graph = onnx.load(out / manifest["graphs"]["unet"]["file"]).graph
     assert tr["recipe"]["unet_widths"] == [16, 24, 32]
     assert [16, 5, 3, 3] in [list(t.dims) for t in graph.initializer]
+    # and the text encoder at the depth asked for: three transformer layers' weights
+    text = onnx.load(out / manifest["graphs"]["text_encoder"]["file"]).graph
+    assert {n.name.split(".layers.")[1].split(".")[0] for n in text.initializer if ".layers." in n.name} == {"0", "1", "2"}
     assert manifest["exporter"]["source"]["kind"] == "toy"
     assert manifest["sampling"]["guidance"] == "text"
     assert manifest["depth"]["normalize"] == tr["recipe"]["depth_normalize"] == "object"
@@ -281,7 +286,7 @@ def test_export_toy_writes_a_model_the_runtime_runs(tmp_path):
                                           ("--boundary-weight", "nan"), ("--unet-widths", "32,48"),
                                           ("--unet-widths", "32,48,x"), ("--unet-widths", "30,48,64"),
                                           ("--depth-normalize", "far"), ("--cameras", "random"),
-                                          ("--text-lr", "0"), ("--text-lr", "nan"),
+                                          ("--text-lr", "0"), ("--text-lr", "nan"), ("--text-layers", "0"),
                                           ("--unet-caption-mix", "named=0.5,free=0.5"),
                                           ("--unet-caption-mix", "named=1,two_tone=-1,free=1"),
                                           ("--unet-caption-mix", "named=1,two_tone=1,free=1,named=2"),
