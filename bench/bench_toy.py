@@ -249,8 +249,9 @@ def two_tone_reading(model, shapes: int = 12, levels: tuple = (500, 800, 950)) -
     to each of ``levels`` (one draw), and the x0 the conditional branch predicts (the model's
     guidance at weight 1) decoded for every caption "a <X> and <Y> object" (all 56, view suffix)
     and "a <X> object" (8). Printed per level: how often the x0's upper half (surface above y = 0)
-    has its median nearest X ("first colour read"), the lower half nearest Y ("second"), both, and
-    how often a named caption's whole object is nearest X; chance is 1 in 8. At a low level the
+    has its median nearest X ("first colour read"), the lower half nearest Y ("second"), both, how
+    often the lower half is nearest X instead (the pair read as "a <X> object"), and how often a
+    named caption's whole object is nearest X; chance is 1 in 8. At a low level the
     picture under the noise holds the x0 to its own colours (the figures count the captions that
     move it); at 950 the caption and depth decide."""
     from itertools import permutations
@@ -269,7 +270,7 @@ def two_tone_reading(model, shapes: int = 12, levels: tuple = (500, 800, 950)) -
     rng = np.random.default_rng(12345)  # not the training seed's stream
     noise_rng = np.random.default_rng(0)
     res, S = int(model.sample_size), int(model.sample_size) * model.vae_scale_factor
-    read = {t: np.zeros((4,), int) for t in levels}
+    read = {t: np.zeros((5,), int) for t in levels}
     count = {t: np.zeros((2,), int) for t in levels}
     t0 = time.perf_counter()
     for k in range(shapes):
@@ -293,7 +294,7 @@ def two_tone_reading(model, shapes: int = 12, levels: tuple = (500, 800, 950)) -
             for image, (x, y), caption in zip(x0, wants, captions):
                 if " and " in caption:
                     tt = two_tone_split(xyz, image, x, y, mask=hit)
-                    read[t] += [tt.upper_colour == x, tt.lower_colour == y, tt.halves_are(x, y), 0]
+                    read[t] += [tt.upper_colour == x, tt.lower_colour == y, tt.halves_are(x, y), 0, tt.lower_colour == x]
                     count[t][0] += 1
                 else:
                     read[t][3] += single_colour_fraction(image, hit).name == x
@@ -301,7 +302,8 @@ def two_tone_reading(model, shapes: int = 12, levels: tuple = (500, 800, 950)) -
     for t in levels:
         n, m = count[t]
         print(f"two-tone reading, level {t}: first colour read {read[t][0] / max(n, 1):.2f}, second "
-              f"{read[t][1] / max(n, 1):.2f}, both {read[t][2] / max(n, 1):.2f} of {n} pair captions; "
+              f"{read[t][1] / max(n, 1):.2f}, both {read[t][2] / max(n, 1):.2f}, lower half in the first "
+              f"{read[t][4] / max(n, 1):.2f} of {n} pair captions; "
               f"a named colour {read[t][3] / max(m, 1):.2f} of {m} (chance 0.12; "
               f"{time.perf_counter() - t0:.0f} s)", flush=True)
 
