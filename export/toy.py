@@ -168,7 +168,16 @@ class ToyRecipe:
     text_lr: float = 3e-4
     # transformer layers of the text encoder (TOY["text_encoder"]'s by default). A layer at width
     # 16 is about 2,000 parameters beside the token embedding's 790,000, so depth costs the folder
-    # almost nothing where width doubles its largest graph
+    # almost nothing where width doubles its largest graph. Measured: 4 layers together with more
+    # two-tone UNet rows (unet_caption_mix named 0.25, two_tone 0.35, free 0.40; seed 0, no
+    # --minutes on a slow machine: all 1200 VAE steps, 22.67 dB, all 4800 UNet steps in 4333 s,
+    # eps MSE 0.0394) read a pair as the default does: --two-tone-reading at level 950 first colour
+    # 0.74, second 0.23, both 0.17, the lower half in the first colour 0.32, named 0.99 (the
+    # bundled model: 0.73, 0.21, 0.14, 0.36, 0.96); the second colour's token states are told
+    # apart less (mean cosine 0.83 between two second colours; the bundled model's 0.66 by the
+    # same count, the first colour's 0.21 in both). SIMS at 20 steps: named 8/8 | 8/8, two-tone
+    # 0.88/0.97 pink over cyan, 1.00/0.62 cyan over cyan | 0.46/0.99 pink over cyan, 0.75/0.69
+    # cyan over cyan on bunny | suzanne. Not kept
     text_layers: int = TOY["text_encoder"]["num_hidden_layers"]
     # how the depth maps map inverse depth to [-1, 1] (:data:`texfusion_rt.depth.NORMALIZATIONS`);
     # the manifest's ``depth.normalize`` tells the runtime. "view" is SD2-depth's per-image
