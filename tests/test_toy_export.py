@@ -129,7 +129,7 @@ def test_default_recipe_is_the_bundled_models():
     assert later == {"vae_warmup": 0, "vae_decay": "constant", "split_meshes": 0, "split_views": 6,
                      "vae_split_share": 0.5, "vae_balance": 0.0, "boundary_weight": 0.0, "boundary_band": 1,
                      "unet_widths": tuple(TOY["unet"]["block_out_channels"]), "depth_normalize": "view",
-                     "cameras": "orbit"}
+                     "cameras": "orbit", "text_layers": TOY["text_encoder"]["num_hidden_layers"]}
     assert set(PLANE_SPLIT_VAE) <= set(default)
 
 
