@@ -561,7 +561,7 @@ def region_weights(x: torch.Tensor, power: float) -> torch.Tensor:
     return w.view(len(x), 1, *x.shape[2:])
 
 
-def _build(seed: int, unet_widths: tuple, text_layers: int = TOY["text_encoder"]["num_hidden_layers"]):
+def _build(seed: int, unet_widths: tuple, text_layers: int):
     from diffusers import AutoencoderKL, UNet2DConditionModel
     from transformers import CLIPTextConfig, CLIPTextModel
 
