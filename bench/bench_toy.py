@@ -4,6 +4,7 @@
         [--steps 10,20,50] [--seeds 4] [--meshes bunny.ply,suzanne.ply] [--grid docs/toy-grid.png]
         [--only named,two-tone,free] [--set KEY=VALUE ...] [--ablation ROWS] [--two-tone-views]
         [--two-tone-by-view] [--two-tone-ceiling] [--two-tone-pairs all|FIRST:SECOND,...]
+        [--two-tone-reading] [--text-probe]
 
 Prints, from the model's manifest, the training's wall time per phase and final losses; the model
 gate (16 single-view plain-DDIM samples of "an object": how many are one saturated colour, how
@@ -29,6 +30,8 @@ the model's latent space.
 ``--two-tone-reading`` asks the UNet without a sampler: the x0 its conditional branch predicts
 from noised training-renderer pictures of held-out shapes, for every pair caption, and how often
 each half comes out nearest the colour the caption names there (:func:`two_tone_reading`).
+``--text-probe`` asks the text encoder alone: can a linear map read each colour of a pair caption
+from the states the UNet attends to (:func:`text_probe`)?
 ``--two-tone-pairs`` splits the SIMS texture (seed 0, first of ``--steps``) of every ordered pair
 of the 8 named colours (``all``: 56 prompts per mesh) or of the pairs listed, and prints how many
 reach 0.9/0.9, the median shares, how often one colour takes both halves and how many pairs
@@ -308,6 +311,48 @@ def two_tone_reading(model, shapes: int = 12, levels: tuple = (500, 800, 950)) -
               f"{time.perf_counter() - t0:.0f} s)", flush=True)
 
 
+def text_probe(model) -> None:
+    """Can the UNet find both colours of a pair in the text encoder's states? For every ordered
+    pair caption "a <X> and <Y> <noun>, <view> view" (56 pairs, the 8 training nouns, 2 views), a
+    least-squares linear map from one token's state to the 8 colours, fitted on 6 nouns and scored
+    on the other 2: how often it reads X and Y from X's token, Y's token, the token after Y (the
+    noun), EOS and the last padding token. A state that holds a colour for the UNet's linear
+    cross-attention to take reads it near 1.00; chance is 0.12."""
+    from itertools import permutations
+
+    from texfusion_rt.consistency import NAMED_COLOURS, article
+    from texfusion_rt.export.toy import NOUNS
+
+    names = list(NAMED_COLOURS)
+    rows, cols = [], []
+    for a, b in permutations(range(len(names)), 2):
+        for n, noun in enumerate(NOUNS):
+            for view in ("front", "back"):
+                rows.append(f"{article(names[a])} {names[a]} and {names[b]} {noun}, {view} view")
+                cols.append((a, b, n))
+    first, second, noun = (np.array(c) for c in zip(*cols))
+    ids = np.asarray(model.tokenizer.encode(rows))
+    states = model.encode_text(rows)
+    # a colour's state is its last sub-word's ("cyan" is two): BOS, article, X, "and", Y, noun
+    eos = model.manifest.text["eos_id"]
+    length = {c: int(np.argmax(model.tokenizer.encode([c])[0] == eos)) - 1 for c in names}  # between BOS, EOS
+    at = np.arange(len(rows))
+    pos_x = 1 + np.array([length[names[a]] for a in first])
+    pos_y = pos_x + 1 + np.array([length[names[b]] for b in second])
+    pos_eos = np.argmax(ids == eos, axis=1)
+    fit = noun < len(NOUNS) - 2
+
+    def read(feats: np.ndarray, target: np.ndarray) -> float:
+        f = np.c_[feats, np.ones(len(feats))]
+        w = np.linalg.lstsq(f[fit], np.eye(len(names))[target[fit]], rcond=None)[0]
+        return float((np.argmax(f[~fit] @ w, axis=1) == target[~fit]).mean())
+
+    for label, pos in (("X's token", pos_x), ("Y's token", pos_y), ("the noun", pos_y + 1), ("EOS", pos_eos),
+                       ("last padding", np.full(len(rows), ids.shape[1] - 1))):
+        feats = states[at, pos]
+        print(f"text probe, {label:12s}: first colour {read(feats, first):.2f}, second {read(feats, second):.2f}")
+
+
 def ablation(model, meshes, args) -> None:
     """One line per candidate: "an object" over ``--seeds`` seeds on each mesh, SIMS only."""
     rows = list(ABLATION) if args.ablation == "all" else args.ablation.split(";")
@@ -422,6 +467,8 @@ def main() -> None:
                     help="only the two-tone split of these ordered pairs FIRST:SECOND,... (or 'all' 56), first of --steps")
     ap.add_argument("--two-tone-reading", action="store_true",
                     help="only how often the UNet's x0 paints each colour a pair caption names (held-out shapes)")
+    ap.add_argument("--text-probe", action="store_true",
+                    help="only how well a linear map reads each colour of a pair from the text encoder's states")
     ap.add_argument("--ablation", default=None,
                     help="comma-separated rows of ABLATION to run (or 'all') on the colour-free prompt")
     args = ap.parse_args()
@@ -439,6 +486,9 @@ def main() -> None:
         return
     if args.two_tone_reading:
         two_tone_reading(model)
+        return
+    if args.text_probe:
+        text_probe(model)
         return
     if args.two_tone_ceiling:
         two_tone_ceiling(model, meshes, int(args.steps.split(",")[0]), args.overrides)
