@@ -127,6 +127,10 @@ def _run_toy(args) -> int:
         if args.text_layers < 1:
             raise ConfigError(f"--text-layers {args.text_layers}: expected at least 1")
         recipe = replace(recipe, text_layers=args.text_layers)
+    if args.text_identity is not None:
+        if not args.text_identity >= 0:  # also refuses nan
+            raise ConfigError(f"--text-identity {args.text_identity}: expected 0 or more")
+        recipe = replace(recipe, text_identity=args.text_identity)
     if args.unet_caption_mix is not None:
         recipe = replace(recipe, unet_caption_mix=_caption_mix(args.unet_caption_mix))
     if args.unet_widths is not None:
@@ -197,6 +201,9 @@ def register(subparsers) -> None:
                    help="learning rate of the text encoder, trained with the UNet (3e-4)")
     t.add_argument("--text-layers", dest="text_layers", type=int, default=None,
                    help="transformer layers of the text encoder (2)")
+    t.add_argument("--text-identity", dest="text_identity", type=float, default=None,
+                   help="weight of the token-identity loss: a head (not exported) recovers each caption "
+                        "token from the text encoder's state at its position (0: off)")
     t.add_argument("--cameras", choices=("orbit", "rounds"), default=None,
                    help="training cameras: orbit (elevation mostly 10-50, any FOV between the tight and "
                         "the sphere fit) or rounds (the object preset's nine, as round 2 and round 1 place them)")

@@ -179,6 +179,13 @@ class ToyRecipe:
     # 0.88/0.97 pink over cyan, 1.00/0.62 cyan over cyan | 0.46/0.99 pink over cyan, 0.75/0.69
     # cyan over cyan on bunny | suzanne. Not kept
     text_layers: int = TOY["text_encoder"]["num_hidden_layers"]
+    # weight of the token-identity loss (:func:`token_identity_loss`; 0: off): a linear head,
+    # trained with the text encoder and not exported, recovers each caption token from the text
+    # encoder's state at its position. Why: in the bundled model's text encoder a pair's second
+    # colour is linearly decodable from its own token's state for 0.77 of held-out captions (the
+    # first colour from its own, 1.00); the states after the first colour are mostly the first
+    # colour (bench_toy.py --text-probe)
+    text_identity: float = 0.0
     # how the depth maps map inverse depth to [-1, 1] (:data:`texfusion_rt.depth.NORMALIZATIONS`);
     # the manifest's ``depth.normalize`` tells the runtime. "view" is SD2-depth's per-image
     # normalization; "object" fixes the range by the camera distance, so depth is absolute
@@ -705,6 +712,28 @@ def caption_kind(caption: str) -> str:
     return "named" if len(words) > 1 and words[1] in NAMED_COLOURS else "free"
 
 
+class TokenIdentity(torch.nn.Module):
+    """The head of the token-identity loss: a linear map from a text encoder state to the caption
+    vocabulary (the distinct tokens of ``token_ids`` other than BOS, EOS and padding), and the
+    cross-entropy of recovering each such token from the state at its own position."""
+
+    def __init__(self, token_ids: torch.Tensor, hidden: int, skip: tuple[int, ...], seed: int):
+        super().__init__()
+        vocab = torch.unique(token_ids)
+        vocab = vocab[~torch.isin(vocab, torch.tensor(skip))]
+        lookup = torch.full((int(token_ids.max()) + 1,), -1, dtype=torch.long)
+        lookup[vocab] = torch.arange(len(vocab))
+        self.register_buffer("lookup", lookup)
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            self.head = torch.nn.Linear(hidden, len(vocab))
+
+    def forward(self, states: torch.Tensor, ids: torch.Tensor) -> torch.Tensor:
+        target = self.lookup[ids]
+        keep = target >= 0
+        return torch.nn.functional.cross_entropy(self.head(states[keep]), target[keep])
+
+
 def train_unet(unet, text_encoder, token_ids: torch.Tensor, caption_ids: torch.Tensor, empty_ids: torch.Tensor,
                kinds: list[str], means: torch.Tensor, stds: torch.Tensor, depth: torch.Tensor, scale: float,
                recipe: ToyRecipe, gen: torch.Generator, deadline: float | None,
@@ -714,21 +743,28 @@ def train_unet(unet, text_encoder, token_ids: torch.Tensor, caption_ids: torch.T
     output, which a toy UNet did not learn to tell apart in 4000 steps); returns (EMA UNet, EMA text
     encoder, record). Pictures are drawn with ``recipe.unet_caption_mix`` weights per kind; where
     ``recipe.boundary_weight`` > 0, ``boundary`` (:attr:`Dataset.boundary`) weighs the latent
-    pixels along each two-tone split (:func:`boundary_weights`)."""
+    pixels along each two-tone split (:func:`boundary_weights`); where ``recipe.text_identity`` > 0,
+    the token-identity loss (:class:`TokenIdentity`) is added with that weight."""
     abar = torch.from_numpy(alphas_cumprod(configs.SCHEDULER)).float()
     both = torch.nn.ModuleDict({"unet": unet, "text": text_encoder}).train()
     ema = copy.deepcopy(both).eval()
     for p in ema.parameters():
         p.requires_grad_(False)
-    opt = torch.optim.AdamW([{"params": unet.parameters(), "lr": recipe.unet_lr},
-                             {"params": text_encoder.parameters(), "lr": recipe.text_lr}], weight_decay=1e-2)
+    groups = [{"params": list(unet.parameters()), "lr": recipe.unet_lr},
+              {"params": list(text_encoder.parameters()), "lr": recipe.text_lr}]
+    identity = None
+    if recipe.text_identity > 0:  # the empty caption's tokens: BOS, EOS, then padding
+        skip = tuple(int(i) for i in (empty_ids[0], empty_ids[1], empty_ids[-1]))
+        identity = TokenIdentity(token_ids, text_encoder.config.hidden_size, skip, recipe.seed + 3)
+        groups.append({"params": list(identity.parameters()), "lr": recipe.unet_lr})
+    opt = torch.optim.AdamW(groups, weight_decay=1e-2)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: min(1.0, (s + 1) / recipe.warmup))
     counts = {k: kinds.count(k) for k in set(kinds)}
     weights = torch.tensor([recipe.unet_caption_mix.get(k, 0.0) / counts[k] for k in kinds], dtype=torch.float64)
     is_free = torch.tensor([k == "free" for k in kinds])
     B = recipe.unet_batch
     t0 = time.perf_counter()
-    losses, step = [], 0
+    losses, id_losses, step = [], [], 0
     for step in range(1, recipe.unet_steps + 1):
         idx = torch.multinomial(weights, B, replacement=True, generator=gen)
         z0 = (means[idx] + stds[idx] * torch.randn(means[idx].shape, generator=gen)) * scale
@@ -761,9 +797,13 @@ def train_unet(unet, text_encoder, token_ids: torch.Tensor, caption_ids: torch.T
             loss = (w * (pix * (pred - eps) ** 2).mean(dim=(1, 2, 3))).mean()
         else:  # the plain loss, literally
             loss = (w * ((pred - eps) ** 2).mean(dim=(1, 2, 3))).mean()
+        if identity is not None:
+            id_loss = identity(ctx, ids)
+            id_losses.append(id_loss.item())
+            loss = loss + recipe.text_identity * id_loss
         opt.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(both.parameters(), 1.0)
+        torch.nn.utils.clip_grad_norm_([p for g in groups for p in g["params"]], 1.0)
         opt.step()
         sched.step()
         with torch.no_grad():
@@ -772,12 +812,15 @@ def train_unet(unet, text_encoder, token_ids: torch.Tensor, caption_ids: torch.T
                 pe.mul_(decay).add_(p.detach(), alpha=1 - decay)
         losses.append(((pred.detach() - eps) ** 2).mean().item())
         if step % 200 == 0:
-            progress(f"unet {step}/{recipe.unet_steps}: eps mse {np.mean(losses[-200:]):.4f}")
+            ident = f", token identity {np.mean(id_losses[-200:]):.3f}" if id_losses else ""
+            progress(f"unet {step}/{recipe.unet_steps}: eps mse {np.mean(losses[-200:]):.4f}{ident}")
         if deadline is not None and time.perf_counter() > deadline:
             break
-    return ema["unet"], ema["text"], {"steps": step, "final_eps_mse": float(np.mean(losses[-100:])),
-                                      "wall_s": round(time.perf_counter() - t0, 1),
-                                      "cut_by_minutes": step < recipe.unet_steps}
+    record = {"steps": step, "final_eps_mse": float(np.mean(losses[-100:])),
+              "wall_s": round(time.perf_counter() - t0, 1), "cut_by_minutes": step < recipe.unet_steps}
+    if id_losses:
+        record["final_token_identity"] = float(np.mean(id_losses[-100:]))
+    return ema["unet"], ema["text"], record
 
 
 # --------------------------------------------------------------------------------------- driver

@@ -129,7 +129,8 @@ def test_default_recipe_is_the_bundled_models():
     assert later == {"vae_warmup": 0, "vae_decay": "constant", "split_meshes": 0, "split_views": 6,
                      "vae_split_share": 0.5, "vae_balance": 0.0, "boundary_weight": 0.0, "boundary_band": 1,
                      "unet_widths": tuple(TOY["unet"]["block_out_channels"]), "depth_normalize": "view",
-                     "cameras": "orbit", "text_layers": TOY["text_encoder"]["num_hidden_layers"]}
+                     "cameras": "orbit", "text_layers": TOY["text_encoder"]["num_hidden_layers"],
+                     "text_identity": 0.0}
     assert set(PLANE_SPLIT_VAE) <= set(default)
 
 
@@ -231,6 +232,35 @@ def test_boundary_weights_move_loss_to_the_split_band():
     assert torch.equal(boundary_weights(b, 3.0, 0)[0, 0] > 1, b[0])
 
 
+def test_token_identity_recovers_each_caption_token_from_its_own_state():
+    """The head scores the caption tokens only (not BOS, EOS or padding), each from the state at
+    its position: states that hold their token's identity train to a loss near 0; states that
+    hold the same vector everywhere stay at the entropy of the tokens' frequencies."""
+    import torch
+
+    from texfusion_rt.export.toy import TokenIdentity
+
+    bos, eos, pad = 49406, 49407, 0
+    ids = torch.tensor([[bos, 320, 736, 537, 1746, eos, pad, pad],
+                        [bos, 320, 1746, 537, 736, eos, pad, pad],
+                        [bos, 320, 736, eos, pad, pad, pad, pad]])
+    head = TokenIdentity(ids, 8, (bos, eos, pad), seed=0)
+    assert sorted(head.lookup[head.lookup >= 0].tolist()) == [0, 1, 2, 3]  # 320, 537, 736, 1746
+    table = torch.randn(50000, 8, generator=torch.Generator().manual_seed(0))
+    for states, expect in [(table[ids], "low"), (torch.ones(3, 8, 8), "high")]:
+        opt = torch.optim.Adam(head.parameters(), lr=0.1)
+        for _ in range(300):
+            loss = head(states, ids)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        if expect == "low":
+            assert loss.item() < 0.05
+        else:  # the best constant guess: the tokens' frequencies (320 x3, 736 x3, 537 x2, 1746 x2)
+            p = torch.tensor([3, 3, 2, 2]) / 10
+            assert loss.item() == pytest.approx(float(-(p * p.log()).sum()), abs=0.02)
+
+
 def test_export_toy_writes_a_model_the_runtime_runs(tmp_path):
     from texfusion_rt.models import load_model
 
@@ -240,7 +270,7 @@ def test_export_toy_writes_a_model_the_runtime_runs(tmp_path):
     cmd = [sys.executable, "-m", "texfusion_rt.cli.main", "export", "toy", str(out), "--meshes", "3",
            "--views-per-mesh", "4", "--vae-recipe", "plane-split", "--split-meshes", "2", "--vae-steps", "2",
            "--unet-steps", "2", "--boundary-weight", "4", "--unet-widths", "16,24,32", "--text-lr", "2e-3",
-           "--text-layers", "3",
+           "--text-layers", "3", "--text-identity", "0.5",
            "--unet-caption-mix", "named=1,two_tone=1,free=2", "--seed", "5", "-q",
            "--depth-normalize", "object", "--cameras", "rounds",
            "--clip-vocab", str(TOKENIZER)]
@@ -255,7 +285,8 @@ def test_export_toy_writes_a_model_the_runtime_runs(tmp_path):
     assert tr["recipe"]["vae_decay"] == "cosine" and tr["recipe"]["vae_balance"] == 0.5
     assert tr["recipe"]["boundary_weight"] == 4.0 and tr["recipe"]["text_lr"] == 2e-3
     assert tr["recipe"]["unet_caption_mix"] == {"named": 1.0, "two_tone": 1.0, "free": 2.0}
-    assert tr["recipe"]["text_layers"] == 3
+    assert tr["recipe"]["text_layers"] == 3 and tr["recipe"]["text_identity"] == 0.5
+    assert np.isfinite(tr["unet"]["final_token_identity"])
     # the UNet built at the widths asked for: its first convolution has 16 output channels
     import onnx
 
@@ -287,6 +318,7 @@ def test_export_toy_writes_a_model_the_runtime_runs(tmp_path):
                                           ("--unet-widths", "32,48,x"), ("--unet-widths", "30,48,64"),
                                           ("--depth-normalize", "far"), ("--cameras", "random"),
                                           ("--text-lr", "0"), ("--text-lr", "nan"), ("--text-layers", "0"),
+                                          ("--text-identity", "-1"), ("--text-identity", "nan"),
                                           ("--unet-caption-mix", "named=0.5,free=0.5"),
                                           ("--unet-caption-mix", "named=1,two_tone=-1,free=1"),
                                           ("--unet-caption-mix", "named=1,two_tone=1,free=1,named=2"),
