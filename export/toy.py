@@ -184,7 +184,14 @@ class ToyRecipe:
     # encoder's state at its position. Why: in the bundled model's text encoder a pair's second
     # colour is linearly decodable from its own token's state for 0.77 of held-out captions (the
     # first colour from its own, 1.00); the states after the first colour are mostly the first
-    # colour (bench_toy.py --text-probe)
+    # colour (bench_toy.py --text-probe). Measured: weight 0.1 (seed 0, the bundled recipe's
+    # cached VAE, 22.67 dB; no --minutes on a slow machine, all 4800 UNet steps in 4770 s, eps
+    # MSE 0.0390, token identity 0.0005) made the second colour readable from its token (text
+    # probe 1.00) and the UNet read it no better: --two-tone-reading at level 950 first colour
+    # 0.69, second 0.18, both 0.12, the lower half in the first colour 0.43, named 0.97 (the
+    # bundled model: 0.73, 0.21, 0.14, 0.36, 0.96); SIMS at 20 steps named 8/8 | 7/8, two-tone
+    # 0.89/0.94, 0.88/0.83 | 0.52/0.97, 0.66/0.84 on bunny | suzanne, the halves pink or cyan over
+    # cyan as before. The pair's shortfall is the UNet's, not the text encoder's. Not kept
     text_identity: float = 0.0
     # how the depth maps map inverse depth to [-1, 1] (:data:`texfusion_rt.depth.NORMALIZATIONS`);
     # the manifest's ``depth.normalize`` tells the runtime. "view" is SD2-depth's per-image
