@@ -100,6 +100,9 @@ def test_named_colours_land_on_their_colour(model, mesh):
 # single views at every guidance weight from 2 to 7.5 (at 1, the conditional branch alone, they are
 # mottled orange/green and yellow/green): the model does not bind a pair's colours to the halves,
 # on the shapes it was trained on either; its training pictures do show them (models/README.md).
+# Nor is the text encoder where the second colour is lost: made readable from its own token's
+# state (bench_toy.py --text-probe 0.82 -> 1.00, export toy --text-identity), it was read by the
+# UNet no better (export.toy.ToyRecipe.text_identity).
 TWO_TONE_SHORTFALL = {
     ("bunny.ply", "red"): "toy model: the halves are pink over cyan on bunny (shares 0.91/0.94)",
     ("bunny.ply", "yellow"): "toy model: purple climbs above mid-height on bunny (0.87 below), the "
