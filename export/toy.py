@@ -179,10 +179,10 @@ class ToyRecipe:
     # 0.88/0.97 pink over cyan, 1.00/0.62 cyan over cyan | 0.46/0.99 pink over cyan, 0.75/0.69
     # cyan over cyan on bunny | suzanne. Not kept
     text_layers: int = TOY["text_encoder"]["num_hidden_layers"]
-    # weight of the token-identity loss (:func:`token_identity_loss`; 0: off): a linear head,
+    # weight of the token-identity loss (:class:`TokenIdentity`; 0: off): a linear head,
     # trained with the text encoder and not exported, recovers each caption token from the text
     # encoder's state at its position. Why: in the bundled model's text encoder a pair's second
-    # colour is linearly decodable from its own token's state for 0.77 of held-out captions (the
+    # colour is linearly decodable from its own token's state for 0.82 of held-out captions (the
     # first colour from its own, 1.00); the states after the first colour are mostly the first
     # colour (bench_toy.py --text-probe). Measured: weight 0.1 (seed 0, the bundled recipe's
     # cached VAE, 22.67 dB; no --minutes on a slow machine, all 4800 UNet steps in 4770 s, eps
