@@ -141,6 +141,12 @@ def _run_toy(args) -> int:
         if len(widths) != 3 or min(widths) < 4 or any(w % 4 for w in widths):
             raise ConfigError(f"--unet-widths {args.unet_widths}: expected three multiples of 4, e.g. 32,48,64")
         recipe = replace(recipe, unet_widths=widths)
+    if args.unet_heads is not None:
+        if args.unet_heads < 1 or any(w % args.unet_heads for w in recipe.unet_widths):
+            widths = ",".join(str(w) for w in recipe.unet_widths)
+            raise ConfigError(f"--unet-heads {args.unet_heads}: expected a positive number that divides "
+                              f"every UNet width ({widths})")
+        recipe = replace(recipe, unet_heads=args.unet_heads)
     if args.cameras is not None:
         recipe = replace(recipe, cameras=args.cameras)
     if args.depth_normalize is not None:
@@ -193,6 +199,8 @@ def register(subparsers) -> None:
     t.add_argument("--unet-steps", dest="unet_steps", type=int, default=None, help="UNet training steps (4800)")
     t.add_argument("--unet-widths", dest="unet_widths", default=None,
                    help="channels of the UNet's three levels, e.g. 32,48,96 (default 32,48,64)")
+    t.add_argument("--unet-heads", dest="unet_heads", type=int, default=None,
+                   help="attention heads of every UNet transformer; divides every width (4)")
     t.add_argument("--boundary-weight", dest="boundary_weight", type=float, default=None,
                    help="extra UNet loss weight on the latent pixels along each two-tone split (0)")
     t.add_argument("--unet-caption-mix", dest="unet_caption_mix", default=None,

@@ -129,6 +129,10 @@ class ToyRecipe:
     # (split follows height 0.20 and 0.11); named colours 8/8 | 8/8, gate 16/16 with 5 classes on
     # both. Its folder is 16 MB, over the bundle's 12. Not kept
     unet_widths: tuple = tuple(TOY["unet"]["block_out_channels"])
+    # attention heads of every UNet transformer (diffusers' ``attention_head_dim``, which sets the
+    # number of heads; TOY["unet"]'s 4 by default: heads of 12 and 16 channels at the 8x8 and 4x4
+    # levels). Each width must divide by it
+    unet_heads: int = TOY["unet"]["attention_head_dim"]
     unet_steps: int = 4800
     unet_batch: int = 48
     unet_lr: float = 1e-3
@@ -575,11 +579,11 @@ def region_weights(x: torch.Tensor, power: float) -> torch.Tensor:
     return w.view(len(x), 1, *x.shape[2:])
 
 
-def _build(seed: int, unet_widths: tuple, text_layers: int):
+def _build(seed: int, unet_widths: tuple, text_layers: int, unet_heads: int = TOY["unet"]["attention_head_dim"]):
     from diffusers import AutoencoderKL, UNet2DConditionModel
     from transformers import CLIPTextConfig, CLIPTextModel
 
-    unet_config = dict(TOY["unet"], block_out_channels=list(unet_widths))
+    unet_config = dict(TOY["unet"], block_out_channels=list(unet_widths), attention_head_dim=unet_heads)
     text_config = dict(TOY["text_encoder"], num_hidden_layers=text_layers)
     mods = []
     for k, make in enumerate([lambda: CLIPTextModel(CLIPTextConfig(**text_config)),
@@ -930,7 +934,7 @@ def train_toy(out: str | Path, recipe: ToyRecipe = ToyRecipe(), clip_vocab: Path
     gen = torch.Generator().manual_seed(recipe.seed)
     torch.manual_seed(recipe.seed)
     tokenizer = _clip_tokenizer(clip_vocab)
-    text_encoder, unet, vae = _build(recipe.seed, recipe.unet_widths, recipe.text_layers)
+    text_encoder, unet, vae = _build(recipe.seed, recipe.unet_widths, recipe.text_layers, recipe.unet_heads)
     text_encoder.eval()
 
     t0 = time.perf_counter()

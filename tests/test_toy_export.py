@@ -129,6 +129,7 @@ def test_default_recipe_is_the_bundled_models():
     assert later == {"vae_warmup": 0, "vae_decay": "constant", "split_meshes": 0, "split_views": 6,
                      "vae_split_share": 0.5, "vae_balance": 0.0, "boundary_weight": 0.0, "boundary_band": 1,
                      "unet_widths": tuple(TOY["unet"]["block_out_channels"]), "depth_normalize": "view",
+                     "unet_heads": TOY["unet"]["attention_head_dim"],
                      "cameras": "orbit", "text_layers": TOY["text_encoder"]["num_hidden_layers"],
                      "text_identity": 0.0}
     assert set(PLANE_SPLIT_VAE) <= set(default)
@@ -270,7 +271,7 @@ def test_export_toy_writes_a_model_the_runtime_runs(tmp_path):
     cmd = [sys.executable, "-m", "texfusion_rt.cli.main", "export", "toy", str(out), "--meshes", "3",
            "--views-per-mesh", "4", "--vae-recipe", "plane-split", "--split-meshes", "2", "--vae-steps", "2",
            "--unet-steps", "2", "--boundary-weight", "4", "--unet-widths", "16,24,32", "--text-lr", "2e-3",
-           "--text-layers", "3", "--text-identity", "0.5",
+           "--unet-heads", "8", "--text-layers", "3", "--text-identity", "0.5",
            "--unet-caption-mix", "named=1,two_tone=1,free=2", "--seed", "5", "-q",
            "--depth-normalize", "object", "--cameras", "rounds",
            "--clip-vocab", str(TOKENIZER)]
@@ -291,7 +292,7 @@ def test_export_toy_writes_a_model_the_runtime_runs(tmp_path):
     import onnx
 
     graph = onnx.load(out / manifest["graphs"]["unet"]["file"]).graph
-    assert tr["recipe"]["unet_widths"] == [16, 24, 32]
+    assert tr["recipe"]["unet_widths"] == [16, 24, 32] and tr["recipe"]["unet_heads"] == 8
     assert [16, 5, 3, 3] in [list(t.dims) for t in graph.initializer]
     # and the text encoder at the depth asked for: three transformer layers' weights
     text = onnx.load(out / manifest["graphs"]["text_encoder"]["file"]).graph
@@ -316,6 +317,7 @@ def test_export_toy_writes_a_model_the_runtime_runs(tmp_path):
                                           ("--vae-recipe", "sharp"), ("--boundary-weight", "-1"),
                                           ("--boundary-weight", "nan"), ("--unet-widths", "32,48"),
                                           ("--unet-widths", "32,48,x"), ("--unet-widths", "30,48,64"),
+                                          ("--unet-heads", "0"), ("--unet-heads", "5"),
                                           ("--depth-normalize", "far"), ("--cameras", "random"),
                                           ("--text-lr", "0"), ("--text-lr", "nan"), ("--text-layers", "0"),
                                           ("--text-identity", "-1"), ("--text-identity", "nan"),
