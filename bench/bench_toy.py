@@ -317,7 +317,8 @@ def text_probe(model) -> None:
     least-squares linear map from one token's state to the 8 colours, fitted on 6 nouns and scored
     on the other 2: how often it reads X and Y from X's token, Y's token, the token after Y (the
     noun), EOS and the last padding token. A state that holds a colour for the UNet's linear
-    cross-attention to take reads it near 1.00; chance is 0.12."""
+    cross-attention to take reads it near 1.00; chance is 0.12. Needs the ``export`` extra (the
+    training nouns, ``export.toy.NOUNS``)."""
     from itertools import permutations
 
     from texfusion_rt.consistency import NAMED_COLOURS, article

@@ -742,6 +742,8 @@ class TokenIdentity(torch.nn.Module):
     def forward(self, states: torch.Tensor, ids: torch.Tensor) -> torch.Tensor:
         target = self.lookup[ids]
         keep = target >= 0
+        if not keep.any():  # every row's text dropped: nothing to recover (cross-entropy of none is nan)
+            return states.sum() * 0.0
         return torch.nn.functional.cross_entropy(self.head(states[keep]), target[keep])
 
 
@@ -769,6 +771,7 @@ def train_unet(unet, text_encoder, token_ids: torch.Tensor, caption_ids: torch.T
         identity = TokenIdentity(token_ids, text_encoder.config.hidden_size, skip, recipe.seed + 3)
         groups.append({"params": list(identity.parameters()), "lr": recipe.unet_lr})
     opt = torch.optim.AdamW(groups, weight_decay=1e-2)
+    clipped = [p for g in groups for p in g["params"]]
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: min(1.0, (s + 1) / recipe.warmup))
     counts = {k: kinds.count(k) for k in set(kinds)}
     weights = torch.tensor([recipe.unet_caption_mix.get(k, 0.0) / counts[k] for k in kinds], dtype=torch.float64)
@@ -814,7 +817,7 @@ def train_unet(unet, text_encoder, token_ids: torch.Tensor, caption_ids: torch.T
             loss = loss + recipe.text_identity * id_loss
         opt.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_([p for g in groups for p in g["params"]], 1.0)
+        torch.nn.utils.clip_grad_norm_(clipped, 1.0)
         opt.step()
         sched.step()
         with torch.no_grad():

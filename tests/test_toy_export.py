@@ -260,6 +260,12 @@ def test_token_identity_recovers_each_caption_token_from_its_own_state():
         else:  # the best constant guess: the tokens' frequencies (320 x3, 736 x3, 537 x2, 1746 x2)
             p = torch.tensor([3, 3, 2, 2]) / 10
             assert loss.item() == pytest.approx(float(-(p * p.log()).sum()), abs=0.02)
+    # a batch whose text was all dropped (only BOS, EOS and padding) has nothing to score: 0, not nan
+    empty = torch.tensor([[bos, eos, pad, pad, pad, pad, pad, pad]] * 3)
+    states = torch.randn(3, 8, 8, requires_grad=True)
+    loss = head(states, empty)
+    loss.backward()
+    assert loss.item() == 0.0 and torch.isfinite(states.grad).all()
 
 
 def test_export_toy_writes_a_model_the_runtime_runs(tmp_path):
