@@ -4,7 +4,7 @@
         [--steps 10,20,50] [--seeds 4] [--meshes bunny.ply,suzanne.ply] [--grid docs/toy-grid.png]
         [--only named,two-tone,free] [--set KEY=VALUE ...] [--ablation ROWS] [--two-tone-views]
         [--two-tone-by-view] [--two-tone-ceiling] [--two-tone-pairs all|FIRST:SECOND,...]
-        [--two-tone-reading] [--text-probe]
+        [--two-tone-reading] [--text-probe] [--cross-attention]
 
 Prints, from the model's manifest, the training's wall time per phase and final losses; the model
 gate (16 single-view plain-DDIM samples of "an object": how many are one saturated colour, how
@@ -30,6 +30,8 @@ the model's latent space.
 ``--two-tone-reading`` asks the UNet without a sampler: the x0 its conditional branch predicts
 from noised training-renderer pictures of held-out shapes, for every pair caption, and how often
 each half comes out nearest the colour the caption names there (:func:`two_tone_reading`).
+``--cross-attention`` asks where the UNet looks: the attention mass each half's queries put on
+each part of a pair caption, per cross-attention layer (:func:`cross_attention`).
 ``--text-probe`` asks the text encoder alone: can a linear map read each colour of a pair caption
 from the states the UNet attends to (:func:`text_probe`)?
 ``--two-tone-pairs`` splits the SIMS texture (seed 0, first of ``--steps``) of every ordered pair
@@ -245,37 +247,20 @@ def two_tone_views(model, meshes, shapes: int = 8, steps: int = 20) -> None:
         print(f"two-tone single views, {label}: " + " | ".join(parts) + f" ({time.perf_counter() - t0:.0f} s)", flush=True)
 
 
-def two_tone_reading(model, shapes: int = 12, levels: tuple = (500, 800, 950)) -> None:
-    """Does the UNet read both colours of a pair? No sampler: held-out procedural shapes of the
-    training generator (``export.toy``, its own seed; needs the ``export`` extra), each rendered by
-    the training renderer in one of the 56 ordered pairs (in turn) from a training camera, noised
-    to each of ``levels`` (one draw), and the x0 the conditional branch predicts (the model's
-    guidance at weight 1) decoded for every caption "a <X> and <Y> object" (all 56, view suffix)
-    and "a <X> object" (8). Printed per level: how often the x0's upper half (surface above y = 0)
-    has its median nearest X ("first colour read"), the lower half nearest Y ("second"), both, how
-    often the lower half is nearest X instead (the pair read as "a <X> object"), and how often a
-    named caption's whole object is nearest X; chance is 1 in 8. At a low level the
-    picture under the noise holds the x0 to its own colours (the figures count the captions that
-    move it); at 950 the caption and depth decide."""
+def _held_out_pair_views(model, shapes: int):
+    """Held-out procedural shapes of the training generator (``export.toy``, its own seed; needs
+    the ``export`` extra), each rendered by the training renderer in one of the 56 ordered pairs
+    (in turn) from a training camera; views that hardly see one half are skipped. Yields
+    (camera, surface points, hit mask, clean latent, depth) per view."""
     from itertools import permutations
 
-    from texfusion_rt.consistency import NAMED_COLOURS, article, single_colour_fraction, two_tone_split
+    from texfusion_rt.consistency import NAMED_COLOURS
     from texfusion_rt.export.toy import procedural_mesh, random_camera, render_view
     from texfusion_rt.raycast import RayCaster
-    from texfusion_rt.schedule import alphas_cumprod
 
-    names = list(NAMED_COLOURS)
-    pairs = list(permutations(names, 2))
-    captions = [f"{article(a)} {a} and {b} object" for a, b in pairs] + [f"{article(a)} {a} object" for a in names]
-    wants = pairs + [(a, a) for a in names]
-    abar = alphas_cumprod(model.scheduler_config)
-    denoiser = model.make_denoiser(guidance=model.guidance or "text", w_joint=1.0)
+    pairs = list(permutations(NAMED_COLOURS, 2))
     rng = np.random.default_rng(12345)  # not the training seed's stream
-    noise_rng = np.random.default_rng(0)
     res, S = int(model.sample_size), int(model.sample_size) * model.vae_scale_factor
-    read = {t: np.zeros((5,), int) for t in levels}
-    count = {t: np.zeros((2,), int) for t in levels}
-    t0 = time.perf_counter()
     for k in range(shapes):
         v, f = procedural_mesh(rng)
         caster = RayCaster(v, f)
@@ -287,8 +272,38 @@ def two_tone_reading(model, shapes: int = 12, levels: tuple = (500, 800, 950)) -
         if min(int((hit & (xyz[..., 1] > 0)).sum()), int((hit & (xyz[..., 1] < 0)).sum())) < 200:
             continue  # a view that hardly sees one half
         z0 = model.vae_encode((img.astype(np.float32) / 127.5 - 1.0).transpose(2, 0, 1)[None], None)
+        yield cam, xyz, hit, z0, np.asarray(depth, np.float32)
+
+
+def two_tone_reading(model, shapes: int = 12, levels: tuple = (500, 800, 950)) -> None:
+    """Does the UNet read both colours of a pair? No sampler: held-out shapes
+    (:func:`_held_out_pair_views`), noised to each of ``levels`` (one draw), and the x0 the
+    conditional branch predicts (the model's guidance at weight 1) decoded for every caption
+    "a <X> and <Y> object" (all 56, view suffix) and "a <X> object" (8). Printed per level: how
+    often the x0's upper half (surface above y = 0) has its median nearest X ("first colour
+    read"), the lower half nearest Y ("second"), both, how often the lower half is nearest X
+    instead (the pair read as "a <X> object"), and how often a named caption's whole object is
+    nearest X; chance is 1 in 8. At a low level the picture under the noise holds the x0 to its
+    own colours (the figures count the captions that move it); at 950 the caption and depth
+    decide."""
+    from itertools import permutations
+
+    from texfusion_rt.consistency import NAMED_COLOURS, article, single_colour_fraction, two_tone_split
+    from texfusion_rt.schedule import alphas_cumprod
+
+    names = list(NAMED_COLOURS)
+    pairs = list(permutations(names, 2))
+    captions = [f"{article(a)} {a} and {b} object" for a, b in pairs] + [f"{article(a)} {a} object" for a in names]
+    wants = pairs + [(a, a) for a in names]
+    abar = alphas_cumprod(model.scheduler_config)
+    denoiser = model.make_denoiser(guidance=model.guidance or "text", w_joint=1.0)
+    noise_rng = np.random.default_rng(0)
+    read = {t: np.zeros((5,), int) for t in levels}
+    count = {t: np.zeros((2,), int) for t in levels}
+    t0 = time.perf_counter()
+    for cam, xyz, hit, z0, depth in _held_out_pair_views(model, shapes):
         texts = [f"{c}, {cam.label} view" for c in captions]
-        d = np.repeat(np.asarray(depth, np.float32)[None, None], len(texts), axis=0)
+        d = np.repeat(depth[None, None], len(texts), axis=0)
         for t in levels:
             zt = np.sqrt(abar[t]) * z0 + np.sqrt(1 - abar[t]) * noise_rng.standard_normal(z0.shape, dtype=np.float32)
             zt = np.repeat(zt.astype(np.float32), len(texts), axis=0)
@@ -309,6 +324,91 @@ def two_tone_reading(model, shapes: int = 12, levels: tuple = (500, 800, 950)) -
               f"{read[t][4] / max(n, 1):.2f} of {n} pair captions; "
               f"a named colour {read[t][3] / max(m, 1):.2f} of {m} (chance 0.12; "
               f"{time.perf_counter() - t0:.0f} s)", flush=True)
+
+
+CROSS_ATTENTION_SLOTS = ("start", "X", "and", "Y", "noun", "suffix", "padding")
+
+
+def cross_attention(model, shapes: int = 12, level: int = 950) -> None:
+    """Where do the UNet's cross-attention queries of each half look, for a pair caption? The
+    SD2-depth UNet graph with every softmax as an extra output (needs the ``onnx`` package, in the
+    ``export`` extra), run on the held-out views (:func:`_held_out_pair_views`) noised to
+    ``level`` for all 56 captions "a <X> and <Y> object, <view> view". The softmaxes over the 77
+    text positions are the cross-attentions, in the graph's order (down, mid, up). For each, over
+    the query cells whose pixels are mostly upper-half (surface above y = 0) or lower-half
+    surface, the attention mass on: ``start`` (BOS and the article), X's sub-words, "and", Y's,
+    the noun, ``suffix`` (", <view> view" and EOS), the padding after EOS; the heads' mean, and the
+    head that binds most: the largest (Y's mass below - above) + (X's above - below). A UNet that
+    paints each half its own colour has a head where the upper cells take X and the lower ones Y;
+    one that reads the pair as a whole has halves that look alike."""
+    from itertools import permutations
+
+    import onnx
+    import onnxruntime as ort
+
+    from texfusion_rt.consistency import NAMED_COLOURS, article
+    from texfusion_rt.schedule import alphas_cumprod
+
+    if model.manifest.backbone != "sd2-depth":
+        raise SystemExit(f"--cross-attention reads an SD2-depth UNet graph; {model.folder} is {model.manifest.backbone}")
+    graph = onnx.load(str(model.manifest.path_of(model.manifest.graphs["unet"].file)))
+    softmaxes = [n.output[0] for n in graph.graph.node if n.op_type == "Softmax"]
+    for name in softmaxes:
+        graph.graph.output.append(onnx.helper.make_tensor_value_info(name, onnx.TensorProto.FLOAT, None))
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = 2
+    session = ort.InferenceSession(graph.SerializeToString(), opts, providers=["CPUExecutionProvider"])
+    names = list(NAMED_COLOURS)
+    pairs = list(permutations(names, 2))
+    eos = model.manifest.text["eos_id"]
+    length = {c: int(np.argmax(model.tokenizer.encode([c])[0] == eos)) - 1 for c in names}  # between BOS, EOS
+    abar = alphas_cumprod(model.scheduler_config)
+    noise_rng = np.random.default_rng(0)
+    S = int(model.sample_size) * model.vae_scale_factor
+    mass: dict = {}  # (layer, cells) -> half -> list of (heads, slots)
+    views, t0 = 0, time.perf_counter()
+    for cam, xyz, hit, z0, depth in _held_out_pair_views(model, shapes):
+        texts = [f"{article(x)} {x} and {y} object, {cam.label} view" for x, y in pairs]
+        ids = np.asarray(model.tokenizer.encode(texts))
+        n, width = ids.shape
+        zt = (np.sqrt(abar[level]) * z0 + np.sqrt(1 - abar[level]) * noise_rng.standard_normal(z0.shape)).astype(np.float32)
+        sample = np.concatenate([np.repeat(zt, n, 0), np.repeat(depth[None, None], n, 0)], axis=1)
+        outs = session.run(None, {"sample": sample, "timestep": np.full((n,), level, np.int64),
+                                  "encoder_hidden_states": model.encode_text(texts)})[1:]
+        end_x = 1 + np.array([length[x] for x, _ in pairs])      # last sub-word of X
+        end_y = end_x + 1 + np.array([length[y] for _, y in pairs])
+        at_eos = np.argmax(ids == eos, axis=1)
+        slot = np.empty((n, width), int)  # each caption's positions -> CROSS_ATTENTION_SLOTS index
+        for i in range(n):
+            bounds = [0, 2, end_x[i] + 1, end_x[i] + 2, end_y[i] + 1, end_y[i] + 2, at_eos[i] + 1, width]
+            for j in range(7):
+                slot[i, bounds[j]:bounds[j + 1]] = j
+        onehot = np.eye(7)[slot]  # (n, 77, 7)
+        cross = [a for a in outs if a.shape[-1] == width]
+        for layer, att in enumerate(cross):
+            att = att.reshape(n, -1, att.shape[-2], width)  # (captions, heads, cells, 77)
+            side = int(round(np.sqrt(att.shape[2])))
+            step = S // side
+            for half, mask in (("upper", hit & (xyz[..., 1] > 0)), ("lower", hit & (xyz[..., 1] < 0))):
+                cells = mask.reshape(side, step, side, step).mean(axis=(1, 3)).ravel() > 0.5
+                if cells.any():
+                    per = np.einsum("nhk,nks->nhs", att[:, :, cells].mean(axis=2), onehot)
+                    mass.setdefault((layer, side), {}).setdefault(half, []).append(per.mean(axis=0))
+        views += 1
+    print(f"cross-attention at level {level}, {views} held-out views x {len(pairs)} pair captions; mass on "
+          f"{', '.join(CROSS_ATTENTION_SLOTS)} ({time.perf_counter() - t0:.0f} s)")
+    X, Y = CROSS_ATTENTION_SLOTS.index("X"), CROSS_ATTENTION_SLOTS.index("Y")
+    for (layer, side), halves in sorted(mass.items()):
+        if len(halves) < 2:
+            continue
+        up, lo = (np.mean(halves[h], axis=0) for h in ("upper", "lower"))  # (heads, slots)
+        bind = (lo[:, Y] - up[:, Y]) + (up[:, X] - lo[:, X])
+        h = int(np.argmax(bind))
+        print(f"cross-attention #{layer} ({side}x{side}): heads' mean above "
+              + " ".join(f"{v:.2f}" for v in up.mean(axis=0)) + " | below "
+              + " ".join(f"{v:.2f}" for v in lo.mean(axis=0))
+              + f"; binding head {h}: X {up[h, X]:.2f} above / {lo[h, X]:.2f} below, "
+              f"Y {up[h, Y]:.2f} / {lo[h, Y]:.2f} (binding {bind[h]:+.2f})", flush=True)
 
 
 def text_probe(model) -> None:
@@ -468,6 +568,8 @@ def main() -> None:
                     help="only the two-tone split of these ordered pairs FIRST:SECOND,... (or 'all' 56), first of --steps")
     ap.add_argument("--two-tone-reading", action="store_true",
                     help="only how often the UNet's x0 paints each colour a pair caption names (held-out shapes)")
+    ap.add_argument("--cross-attention", action="store_true",
+                    help="only where the UNet's cross-attention looks from each half, for pair captions (held-out shapes)")
     ap.add_argument("--text-probe", action="store_true",
                     help="only how well a linear map reads each colour of a pair from the text encoder's states")
     ap.add_argument("--ablation", default=None,
@@ -490,6 +592,9 @@ def main() -> None:
         return
     if args.text_probe:
         text_probe(model)
+        return
+    if args.cross_attention:
+        cross_attention(model)
         return
     if args.two_tone_ceiling:
         two_tone_ceiling(model, meshes, int(args.steps.split(",")[0]), args.overrides)
