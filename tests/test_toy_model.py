@@ -102,7 +102,10 @@ def test_named_colours_land_on_their_colour(model, mesh):
 # on the shapes it was trained on either; its training pictures do show them (models/README.md).
 # Nor is the text encoder where the second colour is lost: made readable from its own token's
 # state (bench_toy.py --text-probe 0.82 -> 1.00, export toy --text-identity), it was read by the
-# UNet no better (export.toy.ToyRecipe.text_identity).
+# UNet no better (export.toy.ToyRecipe.text_identity). Its cross-attention does not bind either
+# (bench_toy.py --cross-attention): in the bundled model no head takes the second colour's token
+# and both halves look at the padding alike; with the token-identity loss one head binds X above
+# and Y below, but its lower half takes X as much as Y (models/README.md).
 TWO_TONE_SHORTFALL = {
     ("bunny.ply", "red"): "toy model: the halves are pink over cyan on bunny (shares 0.91/0.94)",
     ("bunny.ply", "yellow"): "toy model: purple climbs above mid-height on bunny (0.87 below), the "
