@@ -131,7 +131,16 @@ class ToyRecipe:
     unet_widths: tuple = tuple(TOY["unet"]["block_out_channels"])
     # attention heads of every UNet transformer (diffusers' ``attention_head_dim``, which sets the
     # number of heads; TOY["unet"]'s 4 by default: heads of 12 and 16 channels at the 8x8 and 4x4
-    # levels). Each width must divide by it
+    # levels). Each width must divide by it. Why try more: with the token-identity loss one head of
+    # four bound a pair's colours to its halves, weakly (bench_toy.py --cross-attention). Measured:
+    # 8 heads with --text-identity 0.1 (seed 0, the bundled recipe's cached VAE, 22.67 dB; no
+    # --minutes, all 4800 UNet steps in 5292 s on a slow machine, 20 % more time per step, eps MSE
+    # 0.0392) bound less, not more (the best head +0.17 against +0.56 with 4 heads; one 4x4 head
+    # takes Y, 0.48 above and 0.54 below, from both halves alike) and read pairs no better:
+    # --two-tone-reading at level 950 first colour 0.69, second 0.17, both 0.10, the lower half in
+    # the first colour 0.44, named 0.96 (4 heads with the same loss: 0.69, 0.18, 0.12, 0.43, 0.97);
+    # SIMS at 20 steps named 7/8 | 7/8, two-tone 0.92/0.93 pink over cyan, 0.98/0.55 cyan over
+    # cyan | 0.57/0.95 pink over cyan, 0.85/0.38 cyan over cyan on bunny | suzanne. Not kept
     unet_heads: int = TOY["unet"]["attention_head_dim"]
     unet_steps: int = 4800
     unet_batch: int = 48
