@@ -300,6 +300,16 @@ def test_export_toy_writes_a_model_the_runtime_runs(tmp_path):
     graph = onnx.load(out / manifest["graphs"]["unet"]["file"]).graph
     assert tr["recipe"]["unet_widths"] == [16, 24, 32] and tr["recipe"]["unet_heads"] == 8
     assert [16, 5, 3, 3] in [list(t.dims) for t in graph.initializer]
+    # with the heads asked for: every attention softmax is (batch, 8 heads, queries, keys)
+    import onnxruntime as ort
+
+    probe = onnx.load(out / manifest["graphs"]["unet"]["file"])
+    for node in [n for n in probe.graph.node if n.op_type == "Softmax"]:
+        probe.graph.output.append(onnx.helper.make_tensor_value_info(node.output[0], onnx.TensorProto.FLOAT, None))
+    session = ort.InferenceSession(probe.SerializeToString(), providers=["CPUExecutionProvider"])
+    attention = session.run(None, {"sample": np.zeros((1, 5, 16, 16), np.float32), "timestep": np.array([500]),
+                                   "encoder_hidden_states": np.zeros((1, 77, 16), np.float32)})[1:]
+    assert attention and {a.shape[1] for a in attention} == {8}
     # and the text encoder at the depth asked for: three transformer layers' weights
     text = onnx.load(out / manifest["graphs"]["text_encoder"]["file"]).graph
     assert {n.name.split(".layers.")[1].split(".")[0] for n in text.initializer if ".layers." in n.name} == {"0", "1", "2"}
