@@ -381,9 +381,9 @@ def cross_attention(model, shapes: int = 12, level: int = 950) -> None:
         slot = np.empty((n, width), int)  # each caption's positions -> CROSS_ATTENTION_SLOTS index
         for i in range(n):
             bounds = [0, 2, end_x[i] + 1, end_x[i] + 2, end_y[i] + 1, end_y[i] + 2, at_eos[i] + 1, width]
-            for j in range(7):
+            for j in range(len(CROSS_ATTENTION_SLOTS)):
                 slot[i, bounds[j]:bounds[j + 1]] = j
-        onehot = np.eye(7)[slot]  # (n, 77, 7)
+        onehot = np.eye(len(CROSS_ATTENTION_SLOTS))[slot]  # (n, 77, slots)
         cross = [a for a in outs if a.shape[-1] == width]
         for layer, att in enumerate(cross):
             att = att.reshape(n, -1, att.shape[-2], width)  # (captions, heads, cells, 77)

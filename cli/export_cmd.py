@@ -131,6 +131,10 @@ def _run_toy(args) -> int:
         if not args.text_identity >= 0:  # also refuses nan
             raise ConfigError(f"--text-identity {args.text_identity}: expected 0 or more")
         recipe = replace(recipe, text_identity=args.text_identity)
+    if args.attention_binding is not None:
+        if not args.attention_binding >= 0:  # also refuses nan
+            raise ConfigError(f"--attention-binding {args.attention_binding}: expected 0 or more")
+        recipe = replace(recipe, attention_binding=args.attention_binding)
     if args.unet_caption_mix is not None:
         recipe = replace(recipe, unet_caption_mix=_caption_mix(args.unet_caption_mix))
     if args.unet_widths is not None:
@@ -151,6 +155,10 @@ def _run_toy(args) -> int:
         recipe = replace(recipe, cameras=args.cameras)
     if args.depth_normalize is not None:
         recipe = replace(recipe, depth_normalize=args.depth_normalize)
+    if args.init is not None:
+        if not (args.init / "manifest.json").is_file():
+            raise ConfigError(f"--init {args.init}: not a model folder (no manifest.json)")
+        recipe = replace(recipe, init=str(args.init))
     if args.minutes is not None and args.minutes <= 0:
         raise ConfigError(f"--minutes {args.minutes}: expected a positive number")
     logging.basicConfig(level=logging.INFO, format="%(message)s")
@@ -212,6 +220,12 @@ def register(subparsers) -> None:
     t.add_argument("--text-identity", dest="text_identity", type=float, default=None,
                    help="weight of the token-identity loss: a head (not exported) recovers each caption "
                         "token from the text encoder's state at its position (0: off)")
+    t.add_argument("--attention-binding", dest="attention_binding", type=float, default=None,
+                   help="weight of the attention-binding loss: on two-tone pictures, each colour's "
+                        "cross-attention is pulled onto its own half (0: off; training only)")
+    t.add_argument("--init", type=Path, default=None,
+                   help="a toy model folder to train on from (its VAE, UNet and text encoder; the "
+                        "architecture options must match it)")
     t.add_argument("--cameras", choices=("orbit", "rounds"), default=None,
                    help="training cameras: orbit (elevation mostly 10-50, any FOV between the tight and "
                         "the sphere fit) or rounds (the object preset's nine, as round 2 and round 1 place them)")

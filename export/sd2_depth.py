@@ -228,6 +228,127 @@ def _versions() -> dict:
     return out
 
 
+def graph_examples(te, unet, vae, cnet, dtype: torch.dtype, example_latent: int) -> dict:
+    """role -> (graph module, example inputs) of each graph :func:`write_folder` exports (batch 2,
+    ``example_latent`` latents); :func:`read_folder_weights` traces the same ones."""
+    hidden = int(te.config.hidden_size)
+    n_latent = int(vae.config.latent_channels)
+    scale = 2 ** (len(vae.config.block_out_channels) - 1)
+    # torch.export specialises size-1 dims: the example must leave the lowest UNet level >= 2
+    # pixels (16 for SD2's four levels), else height/width would come out static.
+    b, h = 2, max(example_latent, 2 ** len(unet.config.block_out_channels))
+    g = torch.Generator().manual_seed(0)
+    if cnet is None:
+        unet_example = (UNetGraph(unet), (torch.randn(b, n_latent + 1, h, h, generator=g).to(dtype),
+                                          torch.tensor([999, 500]),
+                                          torch.randn(b, 77, hidden, generator=g).to(dtype)))
+    else:
+        head = (torch.randn(b, n_latent, h, h, generator=g).to(dtype), torch.tensor([999, 500]),
+                torch.randn(b, 77, hidden, generator=g).to(dtype))
+        cond = torch.rand(b, 3, h * scale, h * scale, generator=g).to(dtype)
+        with torch.no_grad():
+            residuals = ControlNetGraph(cnet)(*head, cond)
+        unet_example = (UNetResidualGraph(unet), head + tuple(residuals))
+    examples = {
+        "text_encoder": (TextEncoderGraph(te), (torch.randint(0, 49408, (b, 77), generator=g),)),
+        "unet": unet_example,
+        "vae_encoder": (VaeEncoderGraph(vae), (torch.randn(b, 3, h * scale, h * scale, generator=g).to(dtype),)),
+        "vae_decoder": (VaeDecoderGraph(vae), (torch.randn(b, n_latent, h, h, generator=g).to(dtype),)),
+    }
+    if cnet is not None:
+        examples["controlnet"] = (ControlNetGraph(cnet), head + (cond,))
+    return examples
+
+
+def read_folder_weights(folder: str | Path, comp: Components, example_latent: int) -> dict:
+    """Load into ``comp``'s modules (built with the folder's architecture) the weights of the
+    sd2-depth model folder ``folder`` that :func:`write_folder` wrote from such modules.
+
+    The exporter names a Linear weight it transposes for a MatMul anonymously (``val_N``), so names
+    alone cannot say which parameter an initializer holds. A probe copy of the modules, each
+    parameter filled with distinct random values, is exported the same way; an initializer of the
+    probe's graph equal to a parameter (or to its transpose) is that parameter, and the folder's
+    graph feeds the same node input from the trained value. Every parameter must be found, the two
+    graphs must have the same nodes, and the loaded modules must reproduce the folder's graphs on
+    their examples (onnxruntime against torch). Returns per graph its parameter count and largest
+    output difference. Raises ModelError where any of that fails."""
+    import copy
+    import tempfile
+
+    import numpy as np
+    import onnx
+    import onnxruntime as ort
+    from onnx import numpy_helper
+
+    folder = Path(folder)
+    manifest = _read_json(folder / MANIFEST_NAME)
+    if manifest.get("backbone") != "sd2-depth":
+        raise ModelError(f"{folder}: backbone {manifest.get('backbone')!r}; weights are read back from sd2-depth folders only")
+    modules = {"text_encoder": comp.text_encoder, "unet": comp.unet, "vae": comp.vae}
+    probe = {k: copy.deepcopy(m) for k, m in modules.items()}
+    g = torch.Generator().manual_seed(1234)
+    keys: dict = {}  # bytes of a probe parameter (or of its transpose) -> (module, parameter, transposed)
+    with torch.no_grad():
+        for k, m in probe.items():
+            for name, p in m.named_parameters():
+                p.copy_(torch.randn(p.shape, generator=g))
+                keys[p.detach().numpy().tobytes()] = (k, name, False)
+                if p.dim() == 2:
+                    keys[p.detach().T.contiguous().numpy().tobytes()] = (k, name, True)
+    owner = {"text_encoder": "text_encoder", "unet": "unet", "vae_encoder": "vae", "vae_decoder": "vae"}
+    specs = sd2_depth_graphs(int(comp.text_encoder.config.hidden_size),
+                             latent_channels=int(comp.vae.config.latent_channels))
+    probe_examples = graph_examples(probe["text_encoder"], probe["unet"], probe["vae"], None, torch.float32,
+                                    example_latent)
+    found: dict = {}  # (module, parameter) -> array
+    report = {}
+    with tempfile.TemporaryDirectory(prefix="texfusion-weights-") as td:
+        for role, (module, example) in probe_examples.items():
+            path = Path(td) / specs[role].file
+            export_graph(module, example, specs[role], path)
+            ours, theirs = onnx.load(str(path)).graph, onnx.load(str(folder / manifest["graphs"][role]["file"])).graph
+            if [n.op_type for n in ours.node] != [n.op_type for n in theirs.node]:
+                raise ModelError(f"{folder / manifest['graphs'][role]['file']}: its graph is not the one this "
+                                 "architecture exports (different nodes)")
+            trained = {t.name: t for t in theirs.initializer}
+            where = {}
+            for i, node in enumerate(ours.node):
+                for j, name in enumerate(node.input):
+                    where.setdefault(name, (i, j))
+            n = 0
+            for init in ours.initializer:
+                hit = keys.get(numpy_helper.to_array(init).astype(np.float32, copy=False).tobytes())
+                if hit is None or init.name not in where:
+                    continue
+                i, j = where[init.name]
+                value = numpy_helper.to_array(trained[theirs.node[i].input[j]])
+                found[hit[:2]] = value.T if hit[2] else value
+                n += 1
+            report[role] = {"parameters": n}
+    missing = [f"{k}.{name}" for k, m in modules.items() for name, _ in m.named_parameters() if (k, name) not in found]
+    if missing:
+        raise ModelError(f"{folder}: {len(missing)} parameters not found in its graphs (first: {missing[0]})")
+    with torch.no_grad():
+        for k, m in modules.items():
+            for name, p in m.named_parameters():
+                p.copy_(torch.from_numpy(np.array(found[(k, name)], dtype=np.float32)).reshape(p.shape))
+    for role, (module, example) in graph_examples(comp.text_encoder, comp.unet, comp.vae, None, torch.float32,
+                                                  example_latent).items():
+        session = ort.InferenceSession(str(folder / manifest["graphs"][role]["file"]),
+                                       providers=["CPUExecutionProvider"])
+        feeds = {t.name: x.numpy() for t, x in zip(specs[role].inputs, example)}
+        with torch.no_grad():
+            want = module.eval()(*example)
+        want = [w.numpy() for w in (want if isinstance(want, tuple) else (want,))]
+        got = session.run(None, feeds)
+        diff = max(float(np.abs(a - b).max() / (np.abs(b).max() + 1e-6)) for a, b in zip(got, want))
+        if not diff < 1e-3:
+            raise ModelError(f"{folder / manifest['graphs'][role]['file']}: the weights read back do not "
+                             f"reproduce its outputs (relative difference {diff:.2g})")
+        report[role]["relative_difference"] = diff
+    return report
+
+
 def write_folder(comp: Components, out: str | Path, *, fp16: bool = False, opset: int = MIN_OPSET,
                  clip_vocab: Path | None = None, example_latent: int = 8) -> Path:
     """Export ``comp`` to the model folder ``out`` (created; must be empty or absent).
@@ -266,29 +387,7 @@ def write_folder(comp: Components, out: str | Path, *, fp16: bool = False, opset
                            pad_token=comp.pad_token)
     text["hidden_size"] = hidden
 
-    # torch.export specialises size-1 dims: the example must leave the lowest UNet level >= 2
-    # pixels (16 for SD2's four levels), else height/width would come out static.
-    b, h = 2, max(example_latent, 2 ** len(unet.config.block_out_channels))
-    g = torch.Generator().manual_seed(0)
-    if cnet is None:
-        unet_example = (UNetGraph(unet), (torch.randn(b, n_latent + 1, h, h, generator=g).to(dtype),
-                                          torch.tensor([999, 500]),
-                                          torch.randn(b, 77, hidden, generator=g).to(dtype)))
-    else:
-        head = (torch.randn(b, n_latent, h, h, generator=g).to(dtype), torch.tensor([999, 500]),
-                torch.randn(b, 77, hidden, generator=g).to(dtype))
-        cond = torch.rand(b, 3, h * scale, h * scale, generator=g).to(dtype)
-        with torch.no_grad():
-            residuals = ControlNetGraph(cnet)(*head, cond)
-        unet_example = (UNetResidualGraph(unet), head + tuple(residuals))
-    examples = {
-        "text_encoder": (TextEncoderGraph(te), (torch.randint(0, 49408, (b, 77), generator=g),)),
-        "unet": unet_example,
-        "vae_encoder": (VaeEncoderGraph(vae), (torch.randn(b, 3, h * scale, h * scale, generator=g).to(dtype),)),
-        "vae_decoder": (VaeDecoderGraph(vae), (torch.randn(b, n_latent, h, h, generator=g).to(dtype),)),
-    }
-    if cnet is not None:
-        examples["controlnet"] = (ControlNetGraph(cnet), head + (cond,))
+    examples = graph_examples(te, unet, vae, cnet, dtype, example_latent)
     graphs = {}
     for role, (module, example) in examples.items():
         spec = specs[role]

@@ -224,6 +224,14 @@ class ToyRecipe:
     # steps, 4565 s, over the budget) 0.93/0.97, 0.95/0.86 | 0.66/0.96, 0.73/0.93, the same 3
     # classes. None kept
     cameras: str = "orbit"
+    # weight of the attention-binding loss (:func:`attention_binding`): on two-tone rows, each
+    # colour token's cross-attention over the picture is pulled onto its own half's surface. A
+    # training aid only (the exported graphs keep the default attention); 0 is off
+    attention_binding: float = 0.0
+    # a toy model folder to start from (its architecture, VAE and scaling factor; the UNet and the
+    # text encoder train on from its weights, :func:`~export.sd2_depth.read_folder_weights`); None
+    # trains from scratch
+    init: str | None = None
     minutes: float | None = None
 
     @property
@@ -458,6 +466,10 @@ class Dataset:
     # above and below mid-height (:func:`split_blocks`), False on the other pictures; all False
     # unless the recipe weighs the boundary (the extra rays are cast only then)
     boundary: np.ndarray | None = None
+    # (N, 2, h, w) float32: the share of each latent pixel's block of a two-tone picture that
+    # shows surface above / below mid-height (:func:`half_shares`), 0 elsewhere; all 0 unless the
+    # recipe binds attention (the extra rays are cast only then)
+    halves: np.ndarray | None = None
 
 
 def make_dataset(recipe: ToyRecipe, rng: np.random.Generator, progress: Callable[[str], None] = log.info) -> Dataset:
@@ -467,6 +479,7 @@ def make_dataset(recipe: ToyRecipe, rng: np.random.Generator, progress: Callable
     images = np.empty((n, S, S, 3), np.uint8)
     depth = np.empty((n, h, h), np.float32)
     boundary = np.zeros((n, h, h), bool)
+    halves = np.zeros((n, 2, h, h), np.float32)
     captions = []
     k = 0
     for m in range(recipe.meshes):
@@ -479,11 +492,13 @@ def make_dataset(recipe: ToyRecipe, rng: np.random.Generator, progress: Callable
             images[k], depth[k] = render_view(caster, cam, S, h, upper, lower, normalize=recipe.depth_normalize)
             if recipe.boundary_weight > 0 and caption_kind(text) == "two_tone":
                 boundary[k] = split_blocks(caster, cam, S, h)
+            if recipe.attention_binding > 0 and caption_kind(text) == "two_tone":
+                halves[k] = half_shares(caster, cam, S, h)
             captions.append(f"{text}, {cam.label} view")
             k += 1
         if (m + 1) % 100 == 0:
             progress(f"data: {m + 1}/{recipe.meshes} meshes")
-    return Dataset(images, depth, captions, boundary)
+    return Dataset(images, depth, captions, boundary, halves)
 
 
 def split_blocks(caster: RayCaster, camera, size: int, latent: int) -> np.ndarray:
@@ -494,6 +509,16 @@ def split_blocks(caster: RayCaster, camera, size: int, latent: int) -> np.ndarra
     up = (hit & (xyz[..., 1] > 0)).reshape(latent, b, latent, b).any(axis=(1, 3))
     down = (hit & (xyz[..., 1] <= 0)).reshape(latent, b, latent, b).any(axis=(1, 3))
     return up & down
+
+
+def half_shares(caster: RayCaster, camera, size: int, latent: int) -> np.ndarray:
+    """(2, latent, latent) float32: the share of each latent pixel's block of the ``size`` picture
+    (pixel-centre rays) that shows surface above (0) and below (1) mid-height, world y 0."""
+    xyz, hit = caster.surface_points(camera, size)
+    b = size // latent
+    up = (hit & (xyz[..., 1] > 0)).reshape(latent, b, latent, b).mean(axis=(1, 3))
+    down = (hit & (xyz[..., 1] <= 0)).reshape(latent, b, latent, b).mean(axis=(1, 3))
+    return np.stack([up, down]).astype(np.float32)
 
 
 def boundary_weights(boundary: torch.Tensor, weight: float, band: int) -> torch.Tensor:
@@ -756,17 +781,97 @@ class TokenIdentity(torch.nn.Module):
         return torch.nn.functional.cross_entropy(self.head(states[keep]), target[keep])
 
 
+class CrossAttentionProbe:
+    """A diffusers attention processor for the UNet's cross-attention (``attn2``) that computes
+    what the default one computes, with the probabilities made explicit, and keeps each call's
+    (batch, heads, queries, tokens) probabilities in ``store`` for :func:`attention_binding`.
+    Training only: the exported graphs use the default processor."""
+
+    def __init__(self, store: list):
+        self.store = store
+
+    def __call__(self, attn, hidden_states, encoder_hidden_states=None, attention_mask=None, temb=None, **_):
+        if (attention_mask is not None or encoder_hidden_states is None or attn.spatial_norm is not None
+                or attn.group_norm is not None or hidden_states.ndim != 3):
+            raise NotImplementedError("CrossAttentionProbe: only the toy UNet's plain cross-attention")
+        batch, queries, _ = hidden_states.shape
+        context = attn.norm_encoder_hidden_states(encoder_hidden_states) if attn.norm_cross else encoder_hidden_states
+        q, k, v = (attn.head_to_batch_dim(x) for x in
+                   (attn.to_q(hidden_states), attn.to_k(context), attn.to_v(context)))
+        probs = attn.get_attention_scores(q, k, None)  # (batch * heads, queries, tokens)
+        self.store.append(probs.view(batch, attn.heads, queries, -1))
+        out = attn.to_out[1](attn.to_out[0](attn.batch_to_head_dim(torch.bmm(probs, v))))
+        if attn.residual_connection:
+            out = out + hidden_states
+        return out / attn.rescale_output_factor
+
+
+def probe_cross_attention(unet, store: list) -> dict:
+    """Install :class:`CrossAttentionProbe` on every ``attn2`` of ``unet``; returns the previous
+    processors (``unet.set_attn_processor(previous)`` puts them back)."""
+    previous = dict(unet.attn_processors)
+    probe = CrossAttentionProbe(store)
+    unet.set_attn_processor({k: (probe if k.endswith("attn2.processor") else v) for k, v in previous.items()})
+    return previous
+
+
+def pair_token_masks(tokenizer, captions: list[str], token_ids: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(first, second), each (len(captions), 77) float: 1 at the tokens of a two-tone caption's
+    first (upper) and second (lower) colour name in ``token_ids`` (the captions' tokens), 0
+    elsewhere and on every other caption."""
+    first, second = torch.zeros(token_ids.shape), torch.zeros(token_ids.shape)
+    for i, caption in enumerate(captions):
+        if caption_kind(caption) != "two_tone":
+            continue
+        words = caption.split(",")[0].split()
+        upper, lower = words[1], words[words.index("and") + 1]
+        ids = token_ids[i].tolist()
+        at = 1  # after BOS
+        for mask, name in ((first, upper), (second, lower)):
+            sub = tokenizer(name, add_special_tokens=False).input_ids
+            at = next(j for j in range(at, len(ids) - len(sub) + 1) if ids[j:j + len(sub)] == sub)
+            mask[i, at:at + len(sub)] = 1.0
+            at += len(sub)
+    return first, second
+
+
+def attention_binding(probs: list[torch.Tensor], halves: torch.Tensor, first: torch.Tensor,
+                      second: torch.Tensor) -> torch.Tensor:
+    """The attention-binding loss of two-tone rows: ``probs`` the cross-attention probabilities of
+    each layer (B, heads, queries, 77) (:class:`CrossAttentionProbe`), ``halves`` (B, 2, h, w) the
+    rows' :func:`half_shares`, ``first`` / ``second`` (B, 77) their colour tokens
+    (:func:`pair_token_masks`). Per layer, the attention a colour's tokens get from each query cell
+    (mean over heads) is taken as a distribution over the cells; the loss is (1 - the share of it
+    on its own half's surface)^2, the first colour's half above mid-height, the second's below,
+    averaged over rows, layers and the two colours. It asks where a colour token is read, not how
+    much: a cell may still read the caption from other tokens."""
+    total = halves.new_zeros(())
+    for p in probs:
+        a = p.mean(dim=1)  # (B, queries, 77)
+        side = int(round(a.shape[1] ** 0.5))
+        share = torch.nn.functional.adaptive_avg_pool2d(halves, side).flatten(2)  # (B, 2, queries)
+        for c, tokens in enumerate((first, second)):
+            read = (a * tokens[:, None, :]).sum(dim=-1)  # (B, queries)
+            on_half = (read * share[:, c]).sum(dim=-1) / read.sum(dim=-1).clamp_min(1e-12)
+            total = total + ((1.0 - on_half) ** 2).mean()
+    return total / (2 * len(probs))
+
+
 def train_unet(unet, text_encoder, token_ids: torch.Tensor, caption_ids: torch.Tensor, empty_ids: torch.Tensor,
                kinds: list[str], means: torch.Tensor, stds: torch.Tensor, depth: torch.Tensor, scale: float,
                recipe: ToyRecipe, gen: torch.Generator, deadline: float | None,
-               progress: Callable[[str], None] = log.info, boundary: torch.Tensor | None = None):
+               progress: Callable[[str], None] = log.info, boundary: torch.Tensor | None = None,
+               halves: torch.Tensor | None = None, pair_tokens: tuple[torch.Tensor, torch.Tensor] | None = None):
     """Epsilon prediction with min-SNR weights and conditioning dropout, the UNet and the text
     encoder together (a frozen random text encoder leaves "red" and "green" 9 % apart in its
     output, which a toy UNet did not learn to tell apart in 4000 steps); returns (EMA UNet, EMA text
     encoder, record). Pictures are drawn with ``recipe.unet_caption_mix`` weights per kind; where
     ``recipe.boundary_weight`` > 0, ``boundary`` (:attr:`Dataset.boundary`) weighs the latent
     pixels along each two-tone split (:func:`boundary_weights`); where ``recipe.text_identity`` > 0,
-    the token-identity loss (:class:`TokenIdentity`) is added with that weight."""
+    the token-identity loss (:class:`TokenIdentity`) is added with that weight; where
+    ``recipe.attention_binding`` > 0, the attention-binding loss (:func:`attention_binding`) of
+    the two-tone rows, from ``halves`` (:attr:`Dataset.halves`) and ``pair_tokens`` (per caption,
+    :func:`pair_token_masks`), with that weight."""
     abar = torch.from_numpy(alphas_cumprod(configs.SCHEDULER)).float()
     both = torch.nn.ModuleDict({"unet": unet, "text": text_encoder}).train()
     ema = copy.deepcopy(both).eval()
@@ -781,13 +886,16 @@ def train_unet(unet, text_encoder, token_ids: torch.Tensor, caption_ids: torch.T
         groups.append({"params": list(identity.parameters()), "lr": recipe.unet_lr})
     opt = torch.optim.AdamW(groups, weight_decay=1e-2)
     clipped = [p for g in groups for p in g["params"]]
+    attention: list = []  # this step's cross-attention probabilities, when the loss binds them
+    previous = probe_cross_attention(unet, attention) if recipe.attention_binding > 0 else None
+    is_pair = torch.tensor([k == "two_tone" for k in kinds])
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: min(1.0, (s + 1) / recipe.warmup))
     counts = {k: kinds.count(k) for k in set(kinds)}
     weights = torch.tensor([recipe.unet_caption_mix.get(k, 0.0) / counts[k] for k in kinds], dtype=torch.float64)
     is_free = torch.tensor([k == "free" for k in kinds])
     B = recipe.unet_batch
     t0 = time.perf_counter()
-    losses, id_losses, step = [], [], 0
+    losses, id_losses, bind_losses, step = [], [], [], 0
     for step in range(1, recipe.unet_steps + 1):
         idx = torch.multinomial(weights, B, replacement=True, generator=gen)
         z0 = (means[idx] + stds[idx] * torch.randn(means[idx].shape, generator=gen)) * scale
@@ -808,6 +916,7 @@ def train_unet(unet, text_encoder, token_ids: torch.Tensor, caption_ids: torch.T
         ids[no_text] = empty_ids
         d[no_depth] = 0.0  # the manifest's depth.unconditional_value
         ctx = text_encoder(input_ids=ids)[0]
+        attention.clear()
         pred = unet(torch.cat([zt, d], 1), t, encoder_hidden_states=ctx).sample
         snr = a.view(B) / (1 - a.view(B))
         # min-SNR weights, raised at high noise towards the x0 loss (1 / SNR, capped): there the
@@ -824,6 +933,14 @@ def train_unet(unet, text_encoder, token_ids: torch.Tensor, caption_ids: torch.T
             id_loss = identity(ctx, ids)
             id_losses.append(id_loss.item())
             loss = loss + recipe.text_identity * id_loss
+        if previous is not None:
+            rows = is_pair[idx]  # two-tone rows always keep their text (only colour-free text is dropped)
+            if rows.any():
+                cap = caption_ids[idx][rows]
+                bind = attention_binding([a[rows] for a in attention], halves[idx][rows],
+                                         pair_tokens[0][cap], pair_tokens[1][cap])
+                bind_losses.append(bind.item())
+                loss = loss + recipe.attention_binding * bind
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(clipped, 1.0)
@@ -836,6 +953,7 @@ def train_unet(unet, text_encoder, token_ids: torch.Tensor, caption_ids: torch.T
         losses.append(((pred.detach() - eps) ** 2).mean().item())
         if step % 200 == 0:
             ident = f", token identity {np.mean(id_losses[-200:]):.3f}" if id_losses else ""
+            ident += f", attention binding {np.mean(bind_losses[-200:]):.3f}" if bind_losses else ""
             progress(f"unet {step}/{recipe.unet_steps}: eps mse {np.mean(losses[-200:]):.4f}{ident}")
         if deadline is not None and time.perf_counter() > deadline:
             break
@@ -843,10 +961,59 @@ def train_unet(unet, text_encoder, token_ids: torch.Tensor, caption_ids: torch.T
               "wall_s": round(time.perf_counter() - t0, 1), "cut_by_minutes": step < recipe.unet_steps}
     if id_losses:
         record["final_token_identity"] = float(np.mean(id_losses[-100:]))
+    if previous is not None:
+        unet.set_attn_processor(previous)
+        record["first_attention_binding"] = float(np.mean(bind_losses[:100])) if bind_losses else None
+        record["final_attention_binding"] = float(np.mean(bind_losses[-100:])) if bind_losses else None
     return ema["unet"], ema["text"], record
 
 
 # --------------------------------------------------------------------------------------- driver
+
+ARCHITECTURE = ("image_size", "unet_widths", "unet_heads", "text_layers")  # recipe fields an init folder fixes
+
+
+def _init_manifest(folder: Path, recipe: ToyRecipe) -> dict:
+    """The manifest of the toy model folder ``folder``, checked before any work: ModelError where
+    it is not a toy model or its architecture is not the recipe's."""
+    from texfusion_rt.errors import ModelError
+    from texfusion_rt.models.manifest import MANIFEST_NAME
+
+    path = folder / MANIFEST_NAME
+    try:
+        manifest = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        raise ModelError(f"{path}: cannot read a model manifest ({exc})") from None
+    if not isinstance(manifest.get("training"), dict) or manifest.get("backbone") != "sd2-depth":
+        raise ModelError(f"{path}: not a toy model folder (no training record); --init takes one that "
+                         "`export toy` wrote")
+    theirs = {**asdict(ToyRecipe()), **manifest["training"].get("recipe", {})}
+    for name in ARCHITECTURE:
+        if list(np.atleast_1d(theirs[name])) != list(np.atleast_1d(getattr(recipe, name))):
+            raise ModelError(f"{path}: {name} is {theirs[name]}, the recipe's is {getattr(recipe, name)}")
+    return manifest
+
+
+def _read_init(folder: Path, manifest: dict, recipe: ToyRecipe, text_encoder, unet, vae,
+               progress: Callable[[str], None]) -> tuple[float, dict]:
+    """Load the toy model folder's weights into the modules built for ``recipe``; returns (its
+    scaling factor, the VAE record)."""
+    from . import sd2_depth
+
+    scale = float(manifest["scaling_factor"])
+    vae.register_to_config(scaling_factor=scale)
+    t0 = time.perf_counter()
+    comp = sd2_depth.Components(text_encoder, unet, vae, {}, {})
+    graphs = sd2_depth.read_folder_weights(folder, comp, recipe.latent_size)
+    vae.eval()
+    progress(f"init: read {folder} in {time.perf_counter() - t0:.0f} s")
+    record = {"steps": 0, "cut_by_minutes": False, "from_init": str(folder),
+              "init_files": {k: v for k, v in manifest["files"].items() if k.endswith(".onnx")},
+              # the largest relative difference of each graph's outputs, read-back torch against the folder's
+              "init_read": {k: v["relative_difference"] for k, v in graphs.items()},
+              "init_vae": manifest["training"]["vae"]}
+    return scale, record
+
 
 
 def _vocab_and_merges(src: Path) -> tuple[dict, list]:
@@ -940,6 +1107,7 @@ def train_toy(out: str | Path, recipe: ToyRecipe = ToyRecipe(), clip_vocab: Path
         from texfusion_rt.errors import OutputError
 
         raise OutputError(f"{out}: output folder exists and is not empty")
+    init_manifest = _init_manifest(Path(recipe.init), recipe) if recipe.init is not None else None
     t_all = time.perf_counter()
     clock = _Clock(recipe.minutes)
     rng = np.random.default_rng(recipe.seed)
@@ -956,7 +1124,10 @@ def train_toy(out: str | Path, recipe: ToyRecipe = ToyRecipe(), clip_vocab: Path
     progress(f"data: {len(data.images)} pictures and {len(split)} plane-split ones in {data_s:.0f} s")
 
     cached = Path(cache) / f"vae-{vae_cache_key(recipe)}.pt" if cache else None
-    if cached is not None and cached.is_file():
+    init_scale = None
+    if recipe.init is not None:  # the VAE, the UNet and the text encoder from the init folder
+        init_scale, vae_rec = _read_init(Path(recipe.init), init_manifest, recipe, text_encoder, unet, vae, progress)
+    elif cached is not None and cached.is_file():
         saved = torch.load(cached, map_location="cpu", weights_only=True)
         vae.load_state_dict(saved["state"])
         vae.eval()
@@ -972,6 +1143,8 @@ def train_toy(out: str | Path, recipe: ToyRecipe = ToyRecipe(), clip_vocab: Path
     means, stds, psnr = encode_all(vae, data)
     scale_gen = torch.Generator().manual_seed(recipe.seed + 2)
     scale = float(1.0 / (means + stds * torch.randn(means.shape, generator=scale_gen)).std())
+    if init_scale is not None:  # the scale its UNet was trained at
+        scale = init_scale
     vae_rec.update(psnr_db=round(psnr, 2), scaling_factor=round(scale, 5), encode_s=round(time.perf_counter() - t0, 1))
     progress(f"vae: PSNR {psnr:.2f} dB, scaling factor {scale:.4f}")
 
@@ -985,7 +1158,8 @@ def train_toy(out: str | Path, recipe: ToyRecipe = ToyRecipe(), clip_vocab: Path
     ema, text_ema, unet_rec = train_unet(
         unet, text_encoder, tokens[:-1], caption_ids, tokens[-1], [caption_kind(c) for c in data.captions],
         means, stds, depth, scale, recipe, unet_gen, clock.share(1.0), progress,
-        boundary=torch.from_numpy(data.boundary))
+        boundary=torch.from_numpy(data.boundary), halves=torch.from_numpy(data.halves),
+        pair_tokens=pair_token_masks(tokenizer, distinct, tokens[:-1]) if recipe.attention_binding > 0 else None)
     text_encoder = text_ema
 
     t0 = time.perf_counter()

@@ -131,7 +131,7 @@ def test_default_recipe_is_the_bundled_models():
                      "unet_widths": tuple(TOY["unet"]["block_out_channels"]), "depth_normalize": "view",
                      "unet_heads": TOY["unet"]["attention_head_dim"],
                      "cameras": "orbit", "text_layers": TOY["text_encoder"]["num_hidden_layers"],
-                     "text_identity": 0.0}
+                     "text_identity": 0.0, "attention_binding": 0.0, "init": None}
     assert set(PLANE_SPLIT_VAE) <= set(default)
 
 
@@ -268,21 +268,124 @@ def test_token_identity_recovers_each_caption_token_from_its_own_state():
     assert loss.item() == 0.0 and torch.isfinite(states.grad).all()
 
 
-def test_export_toy_writes_a_model_the_runtime_runs(tmp_path):
-    from texfusion_rt.models import load_model
+def test_half_shares_split_each_block_between_upper_and_lower_surface():
+    import trimesh
 
-    out = tmp_path / "toy"
+    from texfusion_rt.cameras import orbit_camera
+    from texfusion_rt.export.toy import half_shares, split_blocks
+    from texfusion_rt.raycast import RayCaster
+
+    box = trimesh.creation.box(extents=[1.0, 1.0, 1.0])
+    caster = RayCaster(np.asarray(box.vertices), np.asarray(box.faces))
+    cam = orbit_camera(0.0, 30.0, 60.0)
+    shares = half_shares(caster, cam, 128, 16)
+    assert shares.shape == (2, 16, 16) and shares.dtype == np.float32
+    up, down = shares
+    assert (up >= 0).all() and (down >= 0).all() and (up + down <= 1 + 1e-6).all()
+    # both halves in a block exactly where the split runs; the top face and upper front above it
+    assert np.array_equal((up > 0) & (down > 0), split_blocks(caster, cam, 128, 16))
+    rows_up, rows_down = np.nonzero(up.sum(axis=1))[0], np.nonzero(down.sum(axis=1))[0]
+    assert rows_up.min() < rows_down.min() and rows_up.max() < rows_down.max()
+    assert up[0].sum() == down[0].sum() == 0  # the top row of blocks is background
+
+
+def test_cross_attention_probe_computes_what_the_default_does_and_keeps_the_probabilities():
+    import torch
+
+    from texfusion_rt.export.toy import _build, probe_cross_attention
+
+    _, unet, _ = _build(0, (16, 24, 32), 1, 4)
+    unet.eval()
+    g = torch.Generator().manual_seed(0)
+    x, ctx = torch.randn(2, 5, 16, 16, generator=g), torch.randn(2, 77, 16, generator=g)
+    t = torch.tensor([900, 100])
+    with torch.no_grad():
+        want = unet(x, t, encoder_hidden_states=ctx).sample
+        store: list = []
+        previous = probe_cross_attention(unet, store)
+        got = unet(x, t, encoder_hidden_states=ctx).sample
+        unet.set_attn_processor(previous)
+        again = unet(x, t, encoder_hidden_states=ctx).sample
+    assert torch.allclose(got, want, atol=1e-5) and torch.equal(again, want)
+    n_cross = sum(name.endswith("attn2") for name, _ in unet.named_modules())
+    assert n_cross > 0 and len(store) == n_cross
+    for p in store:  # (batch, heads, queries, tokens), each query's attention a distribution
+        assert p.shape[0] == 2 and p.shape[1] == 4 and p.shape[3] == 77
+        assert int(round(p.shape[2] ** 0.5)) ** 2 == p.shape[2]
+        assert torch.allclose(p.sum(dim=-1), torch.ones(p.shape[:3]), atol=1e-5)
+
+
+def test_attention_binding_scores_where_each_colour_token_is_read():
+    import torch
+
+    from texfusion_rt.export.toy import attention_binding
+
+    halves = torch.zeros(1, 2, 16, 16)
+    halves[0, 0, :8, 4:12] = 1.0  # upper surface
+    halves[0, 1, 8:, 4:12] = 1.0  # lower surface
+    first, second = torch.zeros(1, 77), torch.zeros(1, 77)
+    first[0, 2], second[0, 4] = 1.0, 1.0
+
+    def probs(side: int, on_first, on_second) -> torch.Tensor:
+        p = torch.zeros(1, 2, side, side, 77)
+        p[..., 10] = 1.0  # padding takes what the colours do not
+        for token, where in ((2, on_first), (4, on_second)):
+            m = torch.zeros(side, side)
+            m[where(side)] = 0.5
+            p[..., token] += m
+            p[..., 10] -= m
+        return p.reshape(1, 2, side * side, 77)
+
+    top = lambda s: (slice(0, s // 2), slice(s // 4, 3 * s // 4))  # noqa: E731
+    bottom = lambda s: (slice(s // 2, s), slice(s // 4, 3 * s // 4))  # noqa: E731
+    everywhere = lambda s: (slice(None), slice(None))  # noqa: E731
+    bound = attention_binding([probs(8, top, bottom), probs(4, top, bottom)], halves, first, second)
+    swapped = attention_binding([probs(8, bottom, top), probs(4, bottom, top)], halves, first, second)
+    spread = attention_binding([probs(8, everywhere, everywhere)], halves, first, second)
+    assert float(bound) == pytest.approx(0.0, abs=1e-6)
+    assert float(swapped) == pytest.approx(1.0, abs=1e-6)
+    # read everywhere: each colour's own half holds 64 of the picture's 256 pixels
+    assert float(spread) == pytest.approx((1 - 64 / 256) ** 2, abs=1e-6)
+
+
+def test_pair_token_masks_mark_each_colour_name_of_two_tone_captions():
+    from texfusion_rt.export.toy import _clip_tokenizer, pair_token_masks
+
+    tok = _clip_tokenizer(TOKENIZER)
+    captions = ["an orange and blue vase, front view", "a red object, left view", "a pink and red object, back view"]
+    ids = tok(captions, padding="max_length", max_length=77, truncation=True, return_tensors="pt").input_ids
+    first, second = pair_token_masks(tok, captions, ids)
+    assert first.shape == second.shape == (3, 77)
+    for row, (a, b) in ((0, ("orange", "blue")), (2, ("pink", "red"))):
+        assert tok.decode(ids[row][first[row] > 0]) == a and tok.decode(ids[row][second[row] > 0]) == b
+    assert first[1].sum() == second[1].sum() == 0
+
+
+TINY_ARCHITECTURE = ["--unet-widths", "16,24,32", "--unet-heads", "8", "--text-layers", "3"]
+
+
+@pytest.fixture(scope="module")
+def toy_folder(tmp_path_factory) -> Path:
+    """A toy model trained for a few steps on a few pictures, with most recipe options set."""
+    out = tmp_path_factory.mktemp("toy") / "toy"
     env = dict(os.environ, OMP_WAIT_POLICY="PASSIVE")
     # the CLIP BPE list from a model folder's tokenizer.json (no wheel needed)
     cmd = [sys.executable, "-m", "texfusion_rt.cli.main", "export", "toy", str(out), "--meshes", "3",
            "--views-per-mesh", "4", "--vae-recipe", "plane-split", "--split-meshes", "2", "--vae-steps", "2",
-           "--unet-steps", "2", "--boundary-weight", "4", "--unet-widths", "16,24,32", "--text-lr", "2e-3",
-           "--unet-heads", "8", "--text-layers", "3", "--text-identity", "0.5",
+           "--unet-steps", "2", "--boundary-weight", "4", *TINY_ARCHITECTURE, "--text-lr", "2e-3",
+           "--text-identity", "0.5",
            "--unet-caption-mix", "named=1,two_tone=1,free=2", "--seed", "5", "-q",
            "--depth-normalize", "object", "--cameras", "rounds",
            "--clip-vocab", str(TOKENIZER)]
     res = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
     assert res.returncode == 0, res.stderr[-2000:]
+    return out
+
+
+def test_export_toy_writes_a_model_the_runtime_runs(toy_folder):
+    from texfusion_rt.models import load_model
+
+    out = toy_folder
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["sample_size"] == 16
     tr = manifest["training"]
@@ -329,7 +432,51 @@ def test_export_toy_writes_a_model_the_runtime_runs(tmp_path):
     assert img.shape == (1, 3, 128, 128)
 
 
-@pytest.mark.parametrize("option,value", [("--unet-steps", "0"), ("--split-meshes", "-1"),
+def test_export_toy_trains_on_from_an_init_folder(toy_folder, tmp_path):
+    """``--init``: the folder's weights read back exactly (the VAE, not trained on, re-exports to
+    the same bytes), the UNet and text encoder train on from them, here with the attention-binding
+    loss on two-tone rows."""
+    from texfusion_rt.models import load_model
+
+    out = tmp_path / "again"
+    cmd = [sys.executable, "-m", "texfusion_rt.cli.main", "export", "toy", str(out), "--init", str(toy_folder),
+           "--meshes", "2", "--views-per-mesh", "4", "--unet-steps", "2", *TINY_ARCHITECTURE,
+           "--attention-binding", "0.5", "--unet-caption-mix", "named=0,two_tone=1,free=1", "--seed", "6", "-q",
+           "--clip-vocab", str(TOKENIZER)]
+    res = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ, OMP_WAIT_POLICY="PASSIVE"),
+                         timeout=600)
+    assert res.returncode == 0, res.stderr[-2000:]
+    before = json.loads((toy_folder / "manifest.json").read_text())
+    after = json.loads((out / "manifest.json").read_text())
+    tr = after["training"]
+    assert tr["recipe"]["init"] == str(toy_folder) and tr["vae"]["from_init"] == str(toy_folder)
+    assert tr["vae"]["steps"] == 0 and set(tr["vae"]["init_read"]) == {"text_encoder", "unet", "vae_encoder", "vae_decoder"}
+    assert all(d < 1e-4 for d in tr["vae"]["init_read"].values())
+    assert after["scaling_factor"] == before["scaling_factor"]
+    for graph in ("vae_encoder.onnx", "vae_decoder.onnx"):
+        assert after["files"][graph] == before["files"][graph]
+    assert after["files"]["unet.onnx"] != before["files"]["unet.onnx"]  # trained on
+    assert tr["unet"]["steps"] == 2 and np.isfinite(tr["unet"]["final_attention_binding"])
+    assert 0.0 <= tr["unet"]["final_attention_binding"] <= 1.0
+    x = np.random.default_rng(0).standard_normal((1, 4, 16, 16)).astype(np.float32)
+    eps = load_model(out).make_denoiser()(x, 500, np.zeros((1, 1, 16, 16), np.float32), ["a red and blue object, front view"])
+    assert eps.shape == x.shape and np.isfinite(eps).all()
+
+
+def test_export_toy_init_of_another_architecture_is_one_line(toy_folder, tmp_path):
+    for extra, what in ((["--unet-widths", "16,24,32"], "unet_heads"),
+                        ([], "unet_widths"),
+                        (TINY_ARCHITECTURE, "not a toy model")):
+        init = toy_folder if what != "not a toy model" else REPO / "models" / "tiny-sd2-depth"
+        res = subprocess.run([sys.executable, "-m", "texfusion_rt.cli.main", "export", "toy", str(tmp_path / "m"),
+                              "--init", str(init), *extra], capture_output=True, text=True, timeout=120)
+        assert res.returncode == 2, res.stderr
+        assert len(res.stderr.strip().splitlines()) == 1 and what in res.stderr and "manifest.json" in res.stderr
+        assert not (tmp_path / "m").exists()
+
+
+@pytest.mark.parametrize("option,value", [("--init", "no-such-folder"), ("--attention-binding", "-1"),
+                                          ("--attention-binding", "nan"), ("--unet-steps", "0"), ("--split-meshes", "-1"),
                                           ("--vae-recipe", "sharp"), ("--boundary-weight", "-1"),
                                           ("--boundary-weight", "nan"), ("--unet-widths", "32,48"),
                                           ("--unet-widths", "32,48,x"), ("--unet-widths", "30,48,64"),
