@@ -95,9 +95,16 @@ def training_figures(model_dir: Path) -> None:
     print(f"  data   {tr['data']['pictures']} pictures of {tr['data']['meshes']} meshes, "
           f"{tr['data']['captions']} captions: {tr['data']['wall_s']:.0f} s")
     v, u = tr["vae"], tr["unet"]
-    print(f"  vae    {v['steps']} steps: {v['wall_s']:.0f} s, final L2 {v['final_mse']:.4f}, PSNR {v['psnr_db']:.2f} dB, "
-          f"scaling factor {v['scaling_factor']:.4f}")
-    print(f"  unet   {u['steps']} steps: {u['wall_s']:.0f} s, final eps MSE {u['final_eps_mse']:.4f}")
+    if "from_init" in v:  # trained on from another toy model: its VAE kept
+        print(f"  vae    kept from {v['from_init']} ({v['init_vae']['steps']} steps there), PSNR {v['psnr_db']:.2f} dB, "
+              f"scaling factor {v['scaling_factor']:.4f}")
+    else:
+        print(f"  vae    {v['steps']} steps: {v['wall_s']:.0f} s, final L2 {v['final_mse']:.4f}, PSNR {v['psnr_db']:.2f} dB, "
+              f"scaling factor {v['scaling_factor']:.4f}")
+    extra = "".join(f", {label} {u[key]:.4f}" for key, label in (("final_token_identity", "token identity"),
+                                                                ("final_attention_binding", "attention binding"))
+                    if u.get(key) is not None)
+    print(f"  unet   {u['steps']} steps: {u['wall_s']:.0f} s, final eps MSE {u['final_eps_mse']:.4f}{extra}")
     print(f"  export {tr.get('export_s', 0):.0f} s")
 
 
