@@ -226,11 +226,20 @@ class ToyRecipe:
     cameras: str = "orbit"
     # weight of the attention-binding loss (:func:`attention_binding`): on two-tone rows, each
     # colour token's cross-attention over the picture is pulled onto its own half's surface. A
-    # training aid only (the exported graphs keep the default attention); 0 is off
+    # training aid only (the exported graphs keep the default attention); 0 is off. Measured
+    # (--init models/toy-sd2-depth --unet-steps 1600 --text-identity 0.1 --attention-binding 0.1,
+    # seed 0; 1773 s, eps MSE 0.0392, binding loss 0.52 -> 0.22): the UNet binds (bench_toy.py
+    # --cross-attention: every layer has a binding head, +0.18 to +0.70; a 4x4 head takes Y 0.75
+    # below, 0.06 above; the bundled model's best head +0.18) and paints pairs worse, the lower
+    # colour over the upper half: SIMS at 20 steps named 6/8 | 6/8, two-tone 0.75/0.99, 0.11/0.99
+    # | 0.43/0.99, 0.41/0.95 on bunny | suzanne; the same run without the loss (1000 steps)
+    # 0.86/0.98, 0.75/0.96 | 0.55/0.97, 0.58/0.96, named 6/8 | 6/8. Not kept
     attention_binding: float = 0.0
     # a toy model folder to start from (its architecture, VAE and scaling factor; the UNet and the
     # text encoder train on from its weights, :func:`~export.sd2_depth.read_folder_weights`); None
-    # trains from scratch
+    # trains from scratch. Training on from the bundled model (the optimizer restarts, lr 1e-3
+    # after warm-up as in its own run) cost it named colours: 6/8 | 6/8 after 1000 steps with
+    # --text-identity 0.1 (8/8 | 8/8 before)
     init: str | None = None
     minutes: float | None = None
 

@@ -106,7 +106,9 @@ def test_named_colours_land_on_their_colour(model, mesh):
 # (bench_toy.py --cross-attention): in the bundled model no head takes the second colour's token
 # and both halves look at the padding alike; with the token-identity loss one head binds X above
 # and Y below, but its lower half takes X as much as Y (models/README.md); with 8 heads it binds
-# less and paints pairs no better (export.toy.ToyRecipe.unet_heads).
+# less and paints pairs no better (export.toy.ToyRecipe.unet_heads). Supervised to bind (export
+# toy --attention-binding), every layer binds and the lower colour takes the upper half under SIMS
+# (export.toy.ToyRecipe.attention_binding).
 TWO_TONE_SHORTFALL = {
     ("bunny.ply", "red"): "toy model: the halves are pink over cyan on bunny (shares 0.91/0.94)",
     ("bunny.ply", "yellow"): "toy model: purple climbs above mid-height on bunny (0.87 below), the "
