@@ -295,7 +295,6 @@ def read_folder_weights(folder: str | Path, comp: Components, example_latent: in
                 keys[p.detach().numpy().tobytes()] = (k, name, False)
                 if p.dim() == 2:
                     keys[p.detach().T.contiguous().numpy().tobytes()] = (k, name, True)
-    owner = {"text_encoder": "text_encoder", "unet": "unet", "vae_encoder": "vae", "vae_decoder": "vae"}
     specs = sd2_depth_graphs(int(comp.text_encoder.config.hidden_size),
                              latent_channels=int(comp.vae.config.latent_channels))
     probe_examples = graph_examples(probe["text_encoder"], probe["unet"], probe["vae"], None, torch.float32,
