@@ -97,6 +97,22 @@ def _caption_mix(text: str) -> dict:
     return mix
 
 
+def _pairs(text: str) -> tuple | None:
+    """"red/blue,yellow/purple" -> (("red", "blue"), ("yellow", "purple")); "all" -> None."""
+    from texfusion_rt.consistency import NAMED_COLOURS
+
+    if text.strip() == "all":
+        return None
+    pairs = tuple(tuple(c.strip() for c in part.split("/")) for part in text.split(","))
+    for pair in pairs:
+        if len(pair) != 2 or pair[0] == pair[1] or not set(pair) <= set(NAMED_COLOURS):
+            raise ConfigError(f"--pairs {text}: {'/'.join(pair)} is not two different colours of "
+                              f"{', '.join(NAMED_COLOURS)} (expected e.g. red/blue,yellow/purple, or all)")
+    if len(set(pairs)) != len(pairs):
+        raise ConfigError(f"--pairs {text}: a pair is named twice")
+    return pairs
+
+
 def _run_toy(args) -> int:
     _exporter()
     _quiet()
@@ -137,6 +153,8 @@ def _run_toy(args) -> int:
         recipe = replace(recipe, attention_binding=args.attention_binding)
     if args.unet_caption_mix is not None:
         recipe = replace(recipe, unet_caption_mix=_caption_mix(args.unet_caption_mix))
+    if args.pairs is not None:
+        recipe = replace(recipe, pairs=_pairs(args.pairs))
     if args.unet_widths is not None:
         try:
             widths = tuple(int(w) for w in args.unet_widths.split(","))
@@ -213,6 +231,9 @@ def register(subparsers) -> None:
                    help="extra UNet loss weight on the latent pixels along each two-tone split (0)")
     t.add_argument("--unet-caption-mix", dest="unet_caption_mix", default=None,
                    help="share of each caption kind in UNet batches, e.g. named=0.3,two_tone=0.2,free=0.5 (the default)")
+    t.add_argument("--pairs", default=None,
+                   help="ordered colour pairs of the two-tone captions (upper/lower), e.g. "
+                        "red/blue,yellow/purple; all (the default): any two of the 8 colours")
     t.add_argument("--text-lr", dest="text_lr", type=float, default=None,
                    help="learning rate of the text encoder, trained with the UNet (3e-4)")
     t.add_argument("--text-layers", dest="text_layers", type=int, default=None,

@@ -167,6 +167,16 @@ class ToyRecipe:
     # 0.91/0.93, 0.95/0.85 | 8/8, 0.53/0.98, 0.73/0.86): which colour takes the middle changes
     # from one training run to the next
     unet_caption_mix: dict = field(default_factory=lambda: {"named": 0.3, "two_tone": 0.2, "free": 0.5})
+    # the ordered colour pairs of the two-tone captions (``export toy --pairs``): None is all 56 of
+    # the 8 named colours (about 34 pictures each at the default data size); a shorter list puts
+    # the same two-tone pictures on fewer captions. Measured (8 pairs, each colour once first and
+    # once second, about 240 pictures each; --init models/toy-sd2-depth --unet-steps 1000
+    # --text-identity 0.1, seed 0, UNet 1228 s, eps MSE 0.0400): the shares rise, SIMS at 20 steps
+    # 0.97/0.93, 0.97/0.73 | 0.63/0.95, 0.71/0.88 on bunny | suzanne (the same run on all 56 pairs:
+    # 0.86/0.98, 0.75/0.96 | 0.55/0.97, 0.58/0.96), named 6/8 | 7/8, and the halves stay pink over
+    # cyan and cyan over cyan: what the VAE's round trip makes of the exact split (models/README.md).
+    # Not kept
+    pairs: tuple | None = None
     # learning rate of the text encoder, trained with the UNet from its random initialisation.
     # Measured: at 1e-3 (seed 0, --minutes 42 on a slower machine, which cut the VAE at 1087 steps,
     # 22.59 dB, and the UNet at 2949, eps MSE 0.0409) the two-tone pairs stay as unbound as with
@@ -397,8 +407,10 @@ def _noun(rng: np.random.Generator) -> str:
     return "object" if rng.random() < 0.5 else str(rng.choice(NOUNS))
 
 
-def random_caption(rng: np.random.Generator, mix: dict) -> tuple[str, np.ndarray, np.ndarray]:
-    """(caption without view suffix, upper colour, lower colour), colours sRGB (3,) in [0, 1]."""
+def random_caption(rng: np.random.Generator, mix: dict, pairs=None) -> tuple[str, np.ndarray, np.ndarray]:
+    """(caption without view suffix, upper colour, lower colour), colours sRGB (3,) in [0, 1].
+    pairs: the two-tone captions' ordered (upper, lower) colour names; None draws any two of the
+    named colours."""
     names = list(NAMED_COLOURS)
     kind = rng.choice(list(mix), p=np.array(list(mix.values())) / sum(mix.values()))
     noun = _noun(rng)
@@ -408,7 +420,10 @@ def random_caption(rng: np.random.Generator, mix: dict) -> tuple[str, np.ndarray
         c = jitter(NAMED_COLOURS[name])
         return f"{article(name)} {name} {noun}", c, c
     if kind == "two_tone":
-        a, b = rng.choice(len(names), 2, replace=False)
+        if pairs is None:
+            a, b = rng.choice(len(names), 2, replace=False)
+        else:
+            a, b = (names.index(c) for c in pairs[rng.integers(len(pairs))])
         return (f"{article(names[a])} {names[a]} and {names[b]} {noun}",
                 jitter(NAMED_COLOURS[names[a]]), jitter(NAMED_COLOURS[names[b]]))
     c = _hsv_to_rgb(rng.random(), rng.uniform(0.6, 1.0), rng.uniform(0.6, 0.95))
@@ -497,7 +512,7 @@ def make_dataset(recipe: ToyRecipe, rng: np.random.Generator, progress: Callable
         fovs = round_fovs(v, "object") if recipe.cameras == "rounds" else None
         for _ in range(recipe.views_per_mesh):
             cam = round_camera(fovs, rng) if fovs is not None else random_camera(v, rng)
-            text, upper, lower = random_caption(rng, recipe.caption_mix)
+            text, upper, lower = random_caption(rng, recipe.caption_mix, recipe.pairs)
             images[k], depth[k] = render_view(caster, cam, S, h, upper, lower, normalize=recipe.depth_normalize)
             if recipe.boundary_weight > 0 and caption_kind(text) == "two_tone":
                 boundary[k] = split_blocks(caster, cam, S, h)
@@ -1093,7 +1108,7 @@ def vae_cache_key(recipe: ToyRecipe) -> str:
     """What the trained VAE depends on: the data recipe, the VAE recipe and architecture, the seed."""
     import hashlib
 
-    keys = ("seed", "meshes", "views_per_mesh", "image_size", "caption_mix", "cameras", "vae_steps", "vae_batch",
+    keys = ("seed", "meshes", "views_per_mesh", "image_size", "caption_mix", "pairs", "cameras", "vae_steps", "vae_batch",
             "vae_crop", "vae_lr", "vae_warmup", "vae_decay", "vae_kl", "split_meshes", "split_views",
             "vae_split_share", "vae_balance")
     blob = json.dumps({"recipe": {k: getattr(recipe, k) for k in keys}, "vae": TOY["vae"]}, sort_keys=True)

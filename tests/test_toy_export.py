@@ -114,6 +114,32 @@ def test_caption_grammar():
     assert min(seen.values()) > 50
 
 
+def test_caption_grammar_keeps_two_tone_captions_to_the_recipes_pairs():
+    from texfusion_rt.export.toy import random_caption
+
+    pairs = (("red", "blue"), ("yellow", "purple"), ("blue", "red"))
+    rng = np.random.default_rng(0)
+    seen = set()
+    for _ in range(300):
+        text, upper, lower = random_caption(rng, {"named": 0.0, "two_tone": 1.0, "free": 0.0}, pairs)
+        words = text.split()
+        seen.add((words[1], words[3]))
+        assert np.abs(upper - np.array(NAMED_COLOURS[words[1]])).max() <= 0.05 + 1e-9
+        assert np.abs(lower - np.array(NAMED_COLOURS[words[3]])).max() <= 0.05 + 1e-9
+    assert seen == set(pairs)
+
+
+def test_vae_cache_key_follows_the_two_tone_pairs():
+    """The pairs change the pictures, so a VAE cached for one set is not reused for another."""
+    from dataclasses import replace
+
+    from texfusion_rt.export.toy import ToyRecipe, vae_cache_key
+
+    r = ToyRecipe()
+    assert vae_cache_key(replace(r, pairs=(("red", "blue"),))) != vae_cache_key(r)
+    assert vae_cache_key(replace(r, unet_steps=1)) == vae_cache_key(r)
+
+
 def test_default_recipe_is_the_bundled_models():
     """``export toy`` without recipe options trains the bundled model's recipe (its manifest's
     ``training.recipe``; the documented command adds only ``--minutes``), and the recipe options
@@ -131,7 +157,7 @@ def test_default_recipe_is_the_bundled_models():
                      "unet_widths": tuple(TOY["unet"]["block_out_channels"]), "depth_normalize": "view",
                      "unet_heads": TOY["unet"]["attention_head_dim"],
                      "cameras": "orbit", "text_layers": TOY["text_encoder"]["num_hidden_layers"],
-                     "text_identity": 0.0, "attention_binding": 0.0, "init": None}
+                     "text_identity": 0.0, "attention_binding": 0.0, "init": None, "pairs": None}
     assert set(PLANE_SPLIT_VAE) <= set(default)
 
 
@@ -375,7 +401,7 @@ def toy_folder(tmp_path_factory) -> Path:
            "--unet-steps", "2", "--boundary-weight", "4", *TINY_ARCHITECTURE, "--text-lr", "2e-3",
            "--text-identity", "0.5",
            "--unet-caption-mix", "named=1,two_tone=1,free=2", "--seed", "5", "-q",
-           "--depth-normalize", "object", "--cameras", "rounds",
+           "--depth-normalize", "object", "--cameras", "rounds", "--pairs", "red/blue,yellow/purple",
            "--clip-vocab", str(TOKENIZER)]
     res = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
     assert res.returncode == 0, res.stderr[-2000:]
@@ -396,6 +422,7 @@ def test_export_toy_writes_a_model_the_runtime_runs(toy_folder):
     assert tr["recipe"]["boundary_weight"] == 4.0 and tr["recipe"]["text_lr"] == 2e-3
     assert tr["recipe"]["unet_caption_mix"] == {"named": 1.0, "two_tone": 1.0, "free": 2.0}
     assert tr["recipe"]["text_layers"] == 3 and tr["recipe"]["text_identity"] == 0.5
+    assert tr["recipe"]["pairs"] == [["red", "blue"], ["yellow", "purple"]]
     assert np.isfinite(tr["unet"]["final_token_identity"])
     # the UNet built at the widths asked for: its first convolution has 16 output channels
     import onnx
@@ -487,7 +514,9 @@ def test_export_toy_init_of_another_architecture_is_one_line(toy_folder, tmp_pat
                                           ("--unet-caption-mix", "named=0.5,free=0.5"),
                                           ("--unet-caption-mix", "named=1,two_tone=-1,free=1"),
                                           ("--unet-caption-mix", "named=1,two_tone=1,free=1,named=2"),
-                                          ("--unet-caption-mix", "named=0,two_tone=0,free=0")])
+                                          ("--unet-caption-mix", "named=0,two_tone=0,free=0"),
+                                          ("--pairs", "red/red"), ("--pairs", "red/teal"), ("--pairs", "red"),
+                                          ("--pairs", "red/blue,red/blue"), ("--pairs", "")])
 def test_export_toy_bad_option_is_one_line(tmp_path, option, value):
     res = subprocess.run([sys.executable, "-m", "texfusion_rt.cli.main", "export", "toy", str(tmp_path / "m"),
                           option, value], capture_output=True, text=True, timeout=120)
