@@ -26,7 +26,8 @@ meshes and on held-out procedural shapes: is a shortfall the model's or the samp
 views: is a texture's shortfall every view's, or the one view's that owns those texels?
 ``--two-tone-ceiling`` bakes, from each two-tone SIMS run's cameras, the exact split and its VAE
 round trip (``evaluation.two_tone_ceiling``): what a perfect UNet would get, with and without
-the model's latent space.
+the model's latent space; each with its halves' median colours (a round trip can keep the shares
+and still repaint the halves: the bundled VAE turns bunny's exact red over blue into pink over cyan).
 ``--two-tone-reading`` asks the UNet without a sampler: the x0 its conditional branch predicts
 from noised training-renderer pictures of held-out shapes, for every pair caption, and how often
 each half comes out nearest the colour the caption names there (:func:`two_tone_reading`).
@@ -514,8 +515,9 @@ def two_tone_ceiling(model, meshes, steps: int, extra: list) -> None:
             f = texture_figures(mesh, prompt, model, seed=0, overrides=overrides)
             c = ceiling(f.asset, model, *two_tone_colours(prompt), overrides=overrides)
             print(f"two-tone ceiling, {Path(mesh.source).name}, {prompt}, steps {steps}: SIMS "
-                  f"{f.two_tone.upper:.2f}/{f.two_tone.lower:.2f} | exact views {c.views.upper:.2f}/"
-                  f"{c.views.lower:.2f} | exact views through the VAE {c.vae.upper:.2f}/{c.vae.lower:.2f} "
+                  f"{f.two_tone.upper:.2f}/{f.two_tone.lower:.2f} ({f.two_tone.halves()}) | exact views "
+                  f"{c.views.upper:.2f}/{c.views.lower:.2f} ({c.views.halves()}) | exact views through the "
+                  f"VAE {c.vae.upper:.2f}/{c.vae.lower:.2f} ({c.vae.halves()}) "
                   f"({time.perf_counter() - t0:.0f} s)", flush=True)
 
 

@@ -6,6 +6,8 @@
 * two-tone: "a <first> and <second> object" puts the first colour above mid-height (world up) and
   the second below, on at least 90 % of the seen texels each (the depth channel is read the right
   way up), and each half's median colour is nearest to the colour it is named for;
+* the two-tone ceiling: the exact split as a run's cameras see it bakes to the bar, and through
+  the VAE's round trip to halves in their own colours (what any UNet of this VAE can reach);
 * model gate: single views of the colour-free "an object" (plain DDIM, the runtime's guidance)
   are one saturated colour and cover several colour classes, so the model can judge a sampler's
   3D consistency;
@@ -108,7 +110,9 @@ def test_named_colours_land_on_their_colour(model, mesh):
 # and Y below, but its lower half takes X as much as Y (models/README.md); with 8 heads it binds
 # less and paints pairs no better (export.toy.ToyRecipe.unet_heads). Supervised to bind (export
 # toy --attention-binding), every layer binds and the lower colour takes the upper half under SIMS
-# (export.toy.ToyRecipe.attention_binding).
+# (export.toy.ToyRecipe.attention_binding). Fewer pair captions (export toy --pairs, 8 pairs)
+# raise the shares and leave the halves pale over cyan (export.toy.ToyRecipe.pairs). The halves'
+# colours are bounded by the VAE on all four cases (VAE_HALVES_SHORTFALL below).
 TWO_TONE_SHORTFALL = {
     ("bunny.ply", "red"): "toy model: the halves are pink over cyan on bunny (shares 0.91/0.94)",
     ("bunny.ply", "yellow"): "toy model: purple climbs above mid-height on bunny (0.87 below), the "
@@ -137,6 +141,23 @@ def test_two_tone_paints_its_colours_the_right_way_up(model, mesh, first, second
     assert tt.halves_are(first, second), f"{first} above / {second} below: the halves are {tt.halves()}"
 
 
+_CEILINGS: dict = {}
+
+
+def _ceiling(model, mesh, first: str, second: str):
+    """(the run's figures, :func:`~texfusion_rt.evaluation.two_tone_ceiling`) of "a <first> and
+    <second> object" at 2 steps (the ceiling takes the run's cameras and view size, not its
+    colours), once per session."""
+    from texfusion_rt.evaluation import texture_figures, two_tone_ceiling
+
+    key = (mesh.source, first, second)
+    if key not in _CEILINGS:
+        overrides = ["rounds.steps=2"]
+        f = texture_figures(mesh, f"a {first} and {second} object", model, seed=0, overrides=overrides)
+        _CEILINGS[key] = f, two_tone_ceiling(f.asset, model, first, second, overrides=overrides)
+    return _CEILINGS[key]
+
+
 def test_colour_field_and_bake_keep_an_exact_two_tone_split(model, mesh):
     """The decoded views of a run replaced by the exact split as each of its cameras sees it
     bake to the two-tone bar: the colour field and the bake are not what a texture's shortfall
@@ -144,14 +165,38 @@ def test_colour_field_and_bake_keep_an_exact_two_tone_split(model, mesh):
     lower half 0.92, 0.95 without the colour field's silhouette margin, 0.81 at margin 2; the rest
     0.99-1.00). Its VAE round trip is the model's own ceiling, which
     the bench reports (bench_toy.py --two-tone-ceiling)."""
-    from texfusion_rt.evaluation import texture_figures, two_tone_ceiling
-
-    overrides = ["rounds.steps=2"]  # the ceiling takes the run's cameras and view size, not its colours
-    f = texture_figures(mesh, "a yellow and purple object", model, seed=0, overrides=overrides)
-    c = two_tone_ceiling(f.asset, model, "yellow", "purple", overrides=overrides)
+    f, c = _ceiling(model, mesh, "yellow", "purple")
     for tt in (c.views, c.vae):  # the same seen texels as the run's own split counts
         assert (tt.n_upper, tt.n_lower) == (f.two_tone.n_upper, f.two_tone.n_lower)
     assert c.views.upper >= 0.9 and c.views.lower >= 0.9, c
+    assert c.views.halves_are("yellow", "purple"), c.views.halves()
+
+
+# The bundled VAE's round trip of the exact split (encode, decode, bake), halves' median colours:
+# bunny red/blue pink C60 over cyan C46 (shares 0.81/1.00), yellow/purple orange C67 over cyan C7
+# (1.00/0.74); suzanne red C75 over pink C38 (0.95/0.59), yellow C79 over yellow C61 (1.00/0.00).
+# The exact views themselves bake to red C84 over blue C98 and yellow C83 over purple C76 (bunny).
+# So the pale top over cyan that the model paints for the pairs is what its latent space makes of
+# a two-tone picture: no UNet trained on these latents paints the halves in their own colours.
+VAE_HALVES_SHORTFALL = {
+    ("bunny.ply", "red"): "toy VAE: the exact red over blue round-trips to pink over cyan on bunny",
+    ("bunny.ply", "yellow"): "toy VAE: the exact yellow over purple round-trips to orange over cyan on bunny",
+    ("suzanne.ply", "red"): "toy VAE: the exact red over blue round-trips to red over pink on suzanne",
+    ("suzanne.ply", "yellow"): "toy VAE: the exact yellow over purple round-trips to yellow over yellow on suzanne",
+}
+
+
+@pytest.mark.parametrize("first,second", TWO_TONE)
+def test_vae_round_trip_keeps_the_two_tone_halves_colours(model, mesh, first, second, request):
+    """The model's own ceiling for the two-tone test's colour check: the exact split as the run's
+    cameras see it, through the VAE, bakes to halves nearest their own colours."""
+    from pathlib import Path
+
+    reason = VAE_HALVES_SHORTFALL.get((Path(mesh.source).name, first))
+    if reason:
+        request.applymarker(pytest.mark.xfail(strict=True, reason=reason))
+    _, c = _ceiling(model, mesh, first, second)
+    assert c.vae.halves_are(first, second), f"{first} over {second} through the VAE: {c.vae.halves()}"
 
 
 def _gate_samples(model, mesh):
