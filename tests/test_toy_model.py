@@ -20,6 +20,8 @@ and 50) and a 256 output texture (:data:`texfusion_rt.evaluation.MEASURE_OVERRID
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 
 from conftest import REPO, shared_mesh_path
@@ -124,15 +126,18 @@ TWO_TONE_SHORTFALL = {
 }
 
 
-@pytest.mark.parametrize("first,second", TWO_TONE)
-def test_two_tone_paints_its_colours_the_right_way_up(model, mesh, first, second, request):
-    from pathlib import Path
-
-    from texfusion_rt.evaluation import texture_figures
-
-    reason = TWO_TONE_SHORTFALL.get((Path(mesh.source).name, first))
+def _expect_shortfall(request, shortfalls: dict, mesh, first: str) -> None:
+    """Mark the test a strict xfail where ``shortfalls`` names this mesh and first colour."""
+    reason = shortfalls.get((Path(mesh.source).name, first))
     if reason:
         request.applymarker(pytest.mark.xfail(strict=True, reason=reason))
+
+
+@pytest.mark.parametrize("first,second", TWO_TONE)
+def test_two_tone_paints_its_colours_the_right_way_up(model, mesh, first, second, request):
+    from texfusion_rt.evaluation import texture_figures
+
+    _expect_shortfall(request, TWO_TONE_SHORTFALL, mesh, first)
     f = texture_figures(mesh, f"a {first} and {second} object", model, seed=0, overrides=STEPS)
     tt = f.two_tone
     assert tt.n_upper > 100 and tt.n_lower > 100
@@ -190,11 +195,7 @@ VAE_HALVES_SHORTFALL = {
 def test_vae_round_trip_keeps_the_two_tone_halves_colours(model, mesh, first, second, request):
     """The model's own ceiling for the two-tone test's colour check: the exact split as the run's
     cameras see it, through the VAE, bakes to halves nearest their own colours."""
-    from pathlib import Path
-
-    reason = VAE_HALVES_SHORTFALL.get((Path(mesh.source).name, first))
-    if reason:
-        request.applymarker(pytest.mark.xfail(strict=True, reason=reason))
+    _expect_shortfall(request, VAE_HALVES_SHORTFALL, mesh, first)
     _, c = _ceiling(model, mesh, first, second)
     assert c.vae.halves_are(first, second), f"{first} over {second} through the VAE: {c.vae.halves()}"
 
