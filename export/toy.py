@@ -175,7 +175,10 @@ class ToyRecipe:
     # 0.97/0.93, 0.97/0.73 | 0.63/0.95, 0.71/0.88 on bunny | suzanne (the same run on all 56 pairs:
     # 0.86/0.98, 0.75/0.96 | 0.55/0.97, 0.58/0.96), named 6/8 | 7/8, and the halves stay pink over
     # cyan and cyan over cyan: what the VAE's round trip makes of the exact split (models/README.md).
-    # Not kept
+    # From scratch on the plane-split VAE's latents with the same 8 pairs (--init on a folder of
+    # that VAE and a 1-step UNet; all 4800 UNet steps in 3667 s, eps MSE 0.0371) the halves of
+    # bunny red/blue are red over blue, and the lower colour climbs on all four: SIMS at 20 steps
+    # 0.68/1.00, 0.63/1.00 | 0.43/0.98, 0.37/0.99, named 8/8 | 8/8. Not kept
     pairs: tuple | None = None
     # learning rate of the text encoder, trained with the UNet from its random initialisation.
     # Measured: at 1e-3 (seed 0, --minutes 42 on a slower machine, which cut the VAE at 1087 steps,
