@@ -178,7 +178,9 @@ class ToyRecipe:
     # From scratch on the plane-split VAE's latents with the same 8 pairs (--init on a folder of
     # that VAE and a 1-step UNet; all 4800 UNet steps in 3667 s, eps MSE 0.0371) the halves of
     # bunny red/blue are red over blue, and the lower colour climbs on all four: SIMS at 20 steps
-    # 0.68/1.00, 0.63/1.00 | 0.43/0.98, 0.37/0.99, named 8/8 | 8/8. Not kept
+    # 0.68/1.00, 0.63/1.00 | 0.43/0.98, 0.37/0.99, named 8/8 | 8/8; trained on from it with
+    # --cameras rounds (2237 steps) 0.77/1.00, 0.73/1.00 | 0.55/0.97, 0.44/0.99, and on again with
+    # --boundary-weight 2 (1812 steps) 0.80/1.00, 0.74/1.00 | 0.58/0.97, 0.44/0.99. Not kept
     pairs: tuple | None = None
     # learning rate of the text encoder, trained with the UNet from its random initialisation.
     # Measured: at 1e-3 (seed 0, --minutes 42 on a slower machine, which cut the VAE at 1087 steps,

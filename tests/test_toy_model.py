@@ -116,7 +116,8 @@ def test_named_colours_land_on_their_colour(model, mesh):
 # raise the shares and leave the halves pale over cyan (export.toy.ToyRecipe.pairs). The halves'
 # colours are bounded by the VAE on all four cases (VAE_HALVES_SHORTFALL below); a UNet on the
 # plane-split VAE, which keeps bunny's halves, painted bunny red over blue with the split too high
-# (0.68 above; models/README.md).
+# (0.68 above; 0.80 after training on with the rounds' cameras and the boundary loss;
+# models/README.md).
 TWO_TONE_SHORTFALL = {
     ("bunny.ply", "red"): "toy model: the halves are pink over cyan on bunny (shares 0.91/0.94)",
     ("bunny.ply", "yellow"): "toy model: purple climbs above mid-height on bunny (0.87 below), the "
