@@ -87,6 +87,23 @@ def test_an_interrupt_anywhere_in_get_leaves_close_finishing(sigint_raises):
     behind. A pool whose submit and result enter Python-level Condition/Semaphore blocks fails
     this: an interrupt right after one takes its lock leaves the lock held, the worker waits on it
     and close() waits forever; so does a thread started with the signals not held back."""
+    # what the process already holds (torch's and diffusers' modules where other tests loaded
+    # them) kept out of the collections below: each would otherwise walk all of it, 242 times
+    gc.collect()
+    gc.freeze()
+    try:
+        k = _interrupt_every_point_of_three_gets()
+    finally:
+        gc.unfreeze()
+    assert k > 10, k
+    print("interrupt points tried:", k)
+    time.sleep(0.05)
+    assert not [t for t in threading.enumerate() if t.name == "sims-ahead"]
+
+
+def _interrupt_every_point_of_three_gets() -> int:
+    """SIGINT at the k-th point of three gets, k = 1, 2, ... until the gets run past the last
+    point; each time close() must return. Returns the number of points tried."""
     k = 0
     while True:
         k += 1
@@ -109,11 +126,7 @@ def test_an_interrupt_anywhere_in_get_leaves_close_finishing(sigint_raises):
         assert not closer.is_alive(), f"close() hangs after an interrupt at {at.where}"
         if got is not None:  # the three gets ran past the last event: every point was tried
             assert got == [0, 2, 4]
-            break
-    assert k > 10, k
-    print("interrupt points tried:", k)
-    time.sleep(0.05)
-    assert not [t for t in threading.enumerate() if t.name == "sims-ahead"]
+            return k
 
 
 # ----------------------------------------------------------------------------- the command line
