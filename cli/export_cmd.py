@@ -113,14 +113,14 @@ def _pairs(text: str) -> tuple | None:
     return pairs
 
 
-def _run_toy(args) -> int:
-    _exporter()
-    _quiet()
-    from texfusion_rt.export import toy  # torch-side: loaded only by export commands
+def _toy_recipe(args):
+    """The :class:`~texfusion_rt.export.recipe.ToyRecipe` the options ask for, every option
+    checked (and an ``--init`` folder read) before torch loads: ConfigError / ModelError."""
+    from texfusion_rt.export import recipe as toy_recipe  # torch-free
 
-    recipe = toy.ToyRecipe(seed=args.seed, minutes=args.minutes)
+    recipe = toy_recipe.ToyRecipe(seed=args.seed, minutes=args.minutes)
     if args.vae_recipe == "plane-split":
-        recipe = replace(recipe, **toy.PLANE_SPLIT_VAE)
+        recipe = replace(recipe, **toy_recipe.PLANE_SPLIT_VAE)
     for name in ("meshes", "views_per_mesh", "vae_steps", "unet_steps"):
         value = getattr(args, name)
         if value is not None:
@@ -179,6 +179,17 @@ def _run_toy(args) -> int:
         recipe = replace(recipe, init=str(args.init))
     if args.minutes is not None and args.minutes <= 0:
         raise ConfigError(f"--minutes {args.minutes}: expected a positive number")
+    if recipe.init is not None:
+        toy_recipe.init_manifest(args.init, recipe)
+    return recipe
+
+
+def _run_toy(args) -> int:
+    recipe = _toy_recipe(args)
+    _exporter()
+    _quiet()
+    from texfusion_rt.export import toy  # torch-side: loaded only by export commands
+
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     toy.train_toy(args.out, recipe, clip_vocab=args.clip_vocab, diffusers_dir=args.keep_diffusers,
                   cache=args.cache, progress=(lambda msg: None) if args.quiet else print)

@@ -48,7 +48,7 @@ import logging
 import math
 import tempfile
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Callable
 
@@ -65,212 +65,14 @@ from texfusion_rt.schedule import alphas_cumprod
 from texfusion_rt.texsize import round_fovs
 
 from . import configs
+# the recipe, torch-free (the command line checks its options there first); named here as well
+from .recipe import ARCHITECTURE, PLANE_SPLIT_VAE, TOY, ToyRecipe, init_manifest  # noqa: F401
 
 log = logging.getLogger(__name__)
 
 EXAMPLE_MESH = Path(__file__).resolve().parent.parent / "examples" / "vase.obj"
 NOUNS = ("object", "vase", "thing", "shape", "toy", "sculpture", "figure", "model")
 BACKGROUND = 1.0  # white, in [0, 1]
-
-# The toy architecture: SD2-depth's signatures (5-channel UNet with depth last, 4 latent
-# channels, VAE scale factor 8, the real CLIP vocabulary and 77 tokens, SD2's scheduler) at widths
-# a 2-core CPU trains in minutes. GroupNorm with ONE group everywhere: at 4-8 channels per block,
-# one channel per group normalizes each image's mean colour away (a VAE that reconstructs grey).
-TOY = {
-    "unet": dict(configs.TINY["unet"], sample_size=16, block_out_channels=[32, 48, 64],
-                 down_block_types=["DownBlock2D", "CrossAttnDownBlock2D", "CrossAttnDownBlock2D"],
-                 up_block_types=["CrossAttnUpBlock2D", "CrossAttnUpBlock2D", "UpBlock2D"],
-                 attention_head_dim=4, norm_num_groups=1),
-    "vae": dict(configs.TINY["vae"], block_out_channels=[16, 32, 32, 32], norm_num_groups=1,
-                sample_size=128),
-    "text_encoder": configs.TINY["text_encoder"],
-    "scheduler": configs.SCHEDULER,
-}
-
-
-@dataclass
-class ToyRecipe:
-    """What ``export toy`` trains: data, step counts and optimiser settings (all recorded in the
-    manifest). ``minutes`` caps the wall time of the two training phases (None: no cap); a phase
-    cut short by it says so in the manifest. The SIMS figures measured beside the fields (and in
-    this module's docstrings) predate the colour field's silhouette margin, the bundled model's
-    among them (models/README.md gives its figures with the margin)."""
-
-    seed: int = 0
-    # Measured: twice the shapes at half the views each (--meshes 1280 --views-per-mesh 6, the
-    # same 7680 pictures; seed 0, --minutes 42, all 4800 UNet steps, VAE 22.32 dB, eps MSE 0.0371)
-    # split suzanne's single views better (0.84/0.89, 0.81/0.93) but not its texture: SIMS at 20
-    # steps two-tone 0.90/0.75, 0.97/0.83 | 0.77/0.53, 0.69/0.93 on bunny | suzanne, named colours
-    # 4/8 | 5/8 (chroma 56), gate 15 and 16 of 16 clean. Not kept
-    meshes: int = 640
-    views_per_mesh: int = 12
-    image_size: int = 128
-    vae_steps: int = 1200
-    vae_batch: int = 16
-    vae_crop: int = 64
-    vae_lr: float = 1e-3  # peak, after a linear warm-up over vae_warmup steps
-    vae_warmup: int = 0
-    vae_decay: str = "constant"  # or "cosine" (to 0 at vae_steps)
-    vae_kl: float = 1e-6
-    # plane-split pictures (VAE only, :func:`split_pictures`): meshes x views, their share of each
-    # VAE batch, and the exponent of the region-balanced loss (:func:`region_weights`; 0: plain L2).
-    # Off in the bundled model's recipe; PLANE_SPLIT_VAE turns them on
-    split_meshes: int = 0
-    split_views: int = 6
-    vae_split_share: float = 0.5
-    vae_balance: float = 0.0
-    # channels of the UNet's three levels (16x16, 8x8, 4x4 latents), TOY["unet"]'s by default.
-    # Measured: a wider lowest level, (32, 48, 96) (2.38 M parameters against 1.37 M, 8 % more
-    # time per step; seed 0, --minutes 42 on the bundled recipe's cached VAE, all 4800 steps in
-    # 1890 s, eps MSE 0.0389), gave the views more room to place a two-tone split from the whole
-    # shape and did not use it: SIMS at 20 steps two-tone 0.86/0.93, 0.96/0.78 | 0.42/0.99,
-    # 0.84/0.46 on bunny | suzanne (bundled 0.91/0.93, 0.96/0.85 | 0.52/0.98, 0.73/0.86), the
-    # views' majority on suzanne 0.55/0.90, 0.84/0.57; held-out single views 0.77/0.91, 0.94/0.41
-    # (split follows height 0.20 and 0.11); named colours 8/8 | 8/8, gate 16/16 with 5 classes on
-    # both. Its folder is 16 MB, over the bundle's 12. Not kept
-    unet_widths: tuple = tuple(TOY["unet"]["block_out_channels"])
-    # attention heads of every UNet transformer (diffusers' ``attention_head_dim``, which sets the
-    # number of heads; TOY["unet"]'s 4 by default: heads of 12 and 16 channels at the 8x8 and 4x4
-    # levels). Each width must divide by it. Why try more: with the token-identity loss one head of
-    # four bound a pair's colours to its halves, weakly (bench_toy.py --cross-attention). Measured:
-    # 8 heads with --text-identity 0.1 (seed 0, the bundled recipe's cached VAE, 22.67 dB; no
-    # --minutes, all 4800 UNet steps in 5292 s on a slow machine, 20 % more time per step, eps MSE
-    # 0.0392) bound less, not more (the best head +0.17 against +0.56 with 4 heads; one 4x4 head
-    # takes Y, 0.48 above and 0.54 below, from both halves alike) and read pairs no better:
-    # --two-tone-reading at level 950 first colour 0.69, second 0.17, both 0.10, the lower half in
-    # the first colour 0.44, named 0.96 (4 heads with the same loss: 0.69, 0.18, 0.12, 0.43, 0.97);
-    # SIMS at 20 steps named 7/8 | 7/8, two-tone 0.92/0.93 pink over cyan, 0.98/0.55 cyan over
-    # cyan | 0.57/0.95 pink over cyan, 0.85/0.38 cyan over cyan on bunny | suzanne. Not kept
-    unet_heads: int = TOY["unet"]["attention_head_dim"]
-    unet_steps: int = 4800
-    unet_batch: int = 48
-    unet_lr: float = 1e-3
-    warmup: int = 200
-    ema: float = 0.999
-    min_snr: float = 5.0
-    x0_weight_cap: float = 10.0
-    # extra epsilon-loss weight on the latent pixels along a two-tone picture's split
-    # (:func:`boundary_weights`): 0 is the plain loss; the band reaches boundary_band latent
-    # pixels either side of the blocks the split runs through
-    boundary_weight: float = 0.0
-    boundary_band: int = 1
-    drop_both: float = 0.10
-    drop_text: float = 0.05
-    drop_depth: float = 0.05
-    caption_mix: dict = field(default_factory=lambda: {"named": 0.35, "two_tone": 0.25, "free": 0.40})
-    # share of each caption kind in UNet batches (pictures are drawn with these weights;
-    # ``export toy --unet-caption-mix``): the
-    # colour-free mode needs the most (its colour comes from the noise alone). Measured: more
-    # two-tone (pictures 0.30/0.30/0.40, UNet rows 0.2/0.3/0.5, seed 0, --minutes 42, 4117 UNet
-    # steps) did not sharpen the split: SIMS at 20 steps gave named colours 6/8 | 7/8 and two-tone
-    # 0.94/0.82, 0.17/0.97 | 0.81/0.67, 0.27/0.98 on bunny | suzanne (the defaults' model: 8/8,
-    # 0.91/0.93, 0.95/0.85 | 8/8, 0.53/0.98, 0.73/0.86): which colour takes the middle changes
-    # from one training run to the next
-    unet_caption_mix: dict = field(default_factory=lambda: {"named": 0.3, "two_tone": 0.2, "free": 0.5})
-    # the ordered colour pairs of the two-tone captions (``export toy --pairs``): None is all 56 of
-    # the 8 named colours (about 34 pictures each at the default data size); a shorter list puts
-    # the same two-tone pictures on fewer captions. Measured (8 pairs, each colour once first and
-    # once second, about 240 pictures each; --init models/toy-sd2-depth --unet-steps 1000
-    # --text-identity 0.1, seed 0, UNet 1228 s, eps MSE 0.0400): the shares rise, SIMS at 20 steps
-    # 0.97/0.93, 0.97/0.73 | 0.63/0.95, 0.71/0.88 on bunny | suzanne (the same run on all 56 pairs:
-    # 0.86/0.98, 0.75/0.96 | 0.55/0.97, 0.58/0.96), named 6/8 | 7/8, and the halves stay pink over
-    # cyan and cyan over cyan: what the VAE's round trip makes of the exact split (models/README.md).
-    # From scratch on the plane-split VAE's latents with the same 8 pairs (--init on a folder of
-    # that VAE and a 1-step UNet; all 4800 UNet steps in 3667 s, eps MSE 0.0371) the halves of
-    # bunny red/blue are red over blue, and the lower colour climbs on all four: SIMS at 20 steps
-    # 0.68/1.00, 0.63/1.00 | 0.43/0.98, 0.37/0.99, named 8/8 | 8/8; trained on from it with
-    # --cameras rounds (2237 steps) 0.77/1.00, 0.73/1.00 | 0.55/0.97, 0.44/0.99, and on again with
-    # --boundary-weight 2 (1812 steps) 0.80/1.00, 0.74/1.00 | 0.58/0.97, 0.44/0.99. Not kept
-    pairs: tuple | None = None
-    # learning rate of the text encoder, trained with the UNet from its random initialisation.
-    # Measured: at 1e-3 (seed 0, --minutes 42 on a slower machine, which cut the VAE at 1087 steps,
-    # 22.59 dB, and the UNet at 2949, eps MSE 0.0409) the two-tone pairs stay as unbound as with
-    # the default, the halves the same colours (TwoTone.halves): SIMS at 20 steps 0.85/0.96 pink
-    # over cyan, 0.92/0.91 cyan over cyan | 0.53/0.97, 0.72/0.95, cyan over cyan both, on bunny |
-    # suzanne (the default's model: 0.91/0.94 pink/cyan, 0.96/0.87 cyan/cyan | 0.52/0.98
-    # pink/cyan, 0.72/0.75 cyan/cyan). Its text encoder tells the second colour of a pair apart
-    # less, not more: the mean cosine between the second colour token's states (averaged over the
-    # first colours) is 0.79 (the default's 0.61; the first colour's, 0.23 and 0.21), though the
-    # tokens after the pair encode its order more ("a X and Y" against "a Y and X": cosine 0.84,
-    # the default's 0.92)
-    text_lr: float = 3e-4
-    # transformer layers of the text encoder (TOY["text_encoder"]'s by default). A layer at width
-    # 16 is about 2,000 parameters beside the token embedding's 790,000, so depth costs the folder
-    # almost nothing where width doubles its largest graph. Measured: 4 layers together with more
-    # two-tone UNet rows (unet_caption_mix named 0.25, two_tone 0.35, free 0.40; seed 0, no
-    # --minutes on a slow machine: all 1200 VAE steps, 22.67 dB, all 4800 UNet steps in 4333 s,
-    # eps MSE 0.0394) read a pair as the default does: --two-tone-reading at level 950 first colour
-    # 0.74, second 0.23, both 0.17, the lower half in the first colour 0.32, named 0.99 (the
-    # bundled model: 0.73, 0.21, 0.14, 0.36, 0.96); the second colour's token states are told
-    # apart less (mean cosine 0.83 between two second colours; the bundled model's 0.66 by the
-    # same count, the first colour's 0.21 in both). SIMS at 20 steps: named 8/8 | 8/8, two-tone
-    # 0.88/0.97 pink over cyan, 1.00/0.62 cyan over cyan | 0.46/0.99 pink over cyan, 0.75/0.69
-    # cyan over cyan on bunny | suzanne. Not kept
-    text_layers: int = TOY["text_encoder"]["num_hidden_layers"]
-    # weight of the token-identity loss (:class:`TokenIdentity`; 0: off): a linear head,
-    # trained with the text encoder and not exported, recovers each caption token from the text
-    # encoder's state at its position. Why: in the bundled model's text encoder a pair's second
-    # colour is linearly decodable from its own token's state for 0.82 of held-out captions (the
-    # first colour from its own, 1.00); the states after the first colour are mostly the first
-    # colour (bench_toy.py --text-probe). Measured: weight 0.1 (seed 0, the bundled recipe's
-    # cached VAE, 22.67 dB; no --minutes on a slow machine, all 4800 UNet steps in 4770 s, eps
-    # MSE 0.0390, token identity 0.0005) made the second colour readable from its token (text
-    # probe 1.00) and the UNet read it no better: --two-tone-reading at level 950 first colour
-    # 0.69, second 0.18, both 0.12, the lower half in the first colour 0.43, named 0.97 (the
-    # bundled model: 0.73, 0.21, 0.14, 0.36, 0.96); SIMS at 20 steps named 8/8 | 7/8, two-tone
-    # 0.89/0.94, 0.88/0.83 | 0.52/0.97, 0.66/0.84 on bunny | suzanne, the halves pink or cyan over
-    # cyan as before. The pair's shortfall is the UNet's, not the text encoder's. Not kept
-    text_identity: float = 0.0
-    # how the depth maps map inverse depth to [-1, 1] (:data:`texfusion_rt.depth.NORMALIZATIONS`);
-    # the manifest's ``depth.normalize`` tells the runtime. "view" is SD2-depth's per-image
-    # normalization; "object" fixes the range by the camera distance, so depth is absolute
-    depth_normalize: str = "view"
-    # where the training cameras sit: "orbit" (:func:`random_camera`), elevation mostly 10-50
-    # degrees and any FOV between the tight and the bounding-sphere fit; "rounds"
-    # (:func:`round_camera`), the object preset's nine as the rounds place them, so that a view's
-    # elevation follows from its label. Measured (seed 0, --minutes 42, all 4800 UNet steps;
-    # models/README.md has the whole record): "object" depth alone left the split on the image
-    # row (held-out single views 0.75/0.89, 0.97/0.14; SIMS at 20 steps 0.82/0.95, 0.99/0.49 |
-    # 0.50/0.98, 0.94/0.32 on bunny | suzanne); with "rounds" cameras the split reads depth more
-    # (held-out 0.86/0.92, 0.94/0.73; SIMS 0.92/0.97, 0.96/0.63 | 0.64/0.95, 0.78/0.75) but
-    # "an object" came out in 3 colour classes, under the gate's 4; --boundary-weight 2 on top
-    # read depth more again and painted no better (SIMS 0.94/0.92, 0.96/0.61 | 0.59/0.96,
-    # 0.71/0.80; the same 3 classes); "object" + "rounds" trained about twice as long (9156 UNet
-    # steps, 4565 s, over the budget) 0.93/0.97, 0.95/0.86 | 0.66/0.96, 0.73/0.93, the same 3
-    # classes. None kept
-    cameras: str = "orbit"
-    # weight of the attention-binding loss (:func:`attention_binding`): on two-tone rows, each
-    # colour token's cross-attention over the picture is pulled onto its own half's surface. A
-    # training aid only (the exported graphs keep the default attention); 0 is off. Measured
-    # (--init models/toy-sd2-depth --unet-steps 1600 --text-identity 0.1 --attention-binding 0.1,
-    # seed 0; 1773 s, eps MSE 0.0392, binding loss 0.52 -> 0.22): the UNet binds (bench_toy.py
-    # --cross-attention: every layer has a binding head, +0.18 to +0.70; a 4x4 head takes Y 0.75
-    # below, 0.06 above; the bundled model's best head +0.18) and paints pairs worse, the lower
-    # colour over the upper half: SIMS at 20 steps named 6/8 | 6/8, two-tone 0.75/0.99, 0.11/0.99
-    # | 0.43/0.99, 0.41/0.95 on bunny | suzanne; the same run without the loss (1000 steps)
-    # 0.86/0.98, 0.75/0.96 | 0.55/0.97, 0.58/0.96, named 6/8 | 6/8. Not kept
-    attention_binding: float = 0.0
-    # a toy model folder to start from (its architecture, VAE and scaling factor; the UNet and the
-    # text encoder train on from its weights, :func:`~export.sd2_depth.read_folder_weights`); None
-    # trains from scratch. Training on from the bundled model (the optimizer restarts, lr 1e-3
-    # after warm-up as in its own run) cost it named colours: 6/8 | 6/8 after 1000 steps with
-    # --text-identity 0.1 (8/8 | 8/8 before)
-    init: str | None = None
-    minutes: float | None = None
-
-    @property
-    def latent_size(self) -> int:
-        return self.image_size // 8
-
-
-# ``export toy --vae-recipe plane-split``: the VAE recipe that keeps a small region of one colour
-# beside a large region of another through the round trip (measured in :func:`train_vae`). Not
-# the bundled model's: the UNet trained on its latents split two-tone prompts worse. Its VAE
-# phase is about 10 minutes longer than the bundled recipe's (916 s for 2400 steps in a prototype
-# run, against 320 s), so ``--unet-steps 3600`` keeps the whole run near 45 minutes on two cores.
-PLANE_SPLIT_VAE = {"vae_steps": 2400, "vae_warmup": 50, "vae_decay": "cosine", "split_meshes": 240,
-                   "vae_balance": 0.5}
-
 
 # ------------------------------------------------------------------------------------ shapes
 
@@ -999,30 +801,6 @@ def train_unet(unet, text_encoder, token_ids: torch.Tensor, caption_ids: torch.T
 
 # --------------------------------------------------------------------------------------- driver
 
-ARCHITECTURE = ("image_size", "unet_widths", "unet_heads", "text_layers")  # recipe fields an init folder fixes
-
-
-def _init_manifest(folder: Path, recipe: ToyRecipe) -> dict:
-    """The manifest of the toy model folder ``folder``, checked before any work: ModelError where
-    it is not a toy model or its architecture is not the recipe's."""
-    from texfusion_rt.errors import ModelError
-    from texfusion_rt.models.manifest import MANIFEST_NAME
-
-    path = folder / MANIFEST_NAME
-    try:
-        manifest = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError) as exc:
-        raise ModelError(f"{path}: cannot read a model manifest ({exc})") from None
-    if not isinstance(manifest.get("training"), dict) or manifest.get("backbone") != "sd2-depth":
-        raise ModelError(f"{path}: not a toy model folder (no training record); --init takes one that "
-                         "`export toy` wrote")
-    theirs = {**asdict(ToyRecipe()), **manifest["training"].get("recipe", {})}
-    for name in ARCHITECTURE:
-        if list(np.atleast_1d(theirs[name])) != list(np.atleast_1d(getattr(recipe, name))):
-            raise ModelError(f"{path}: {name} is {theirs[name]}, the recipe's is {getattr(recipe, name)}")
-    return manifest
-
-
 def _read_init(folder: Path, manifest: dict, recipe: ToyRecipe, text_encoder, unet, vae,
                progress: Callable[[str], None]) -> tuple[float, dict]:
     """Load the toy model folder's weights into the modules built for ``recipe``; returns (its
@@ -1136,7 +914,7 @@ def train_toy(out: str | Path, recipe: ToyRecipe = ToyRecipe(), clip_vocab: Path
         from texfusion_rt.errors import OutputError
 
         raise OutputError(f"{out}: output folder exists and is not empty")
-    init_manifest = _init_manifest(Path(recipe.init), recipe) if recipe.init is not None else None
+    init_folder = init_manifest(Path(recipe.init), recipe) if recipe.init is not None else None
     t_all = time.perf_counter()
     clock = _Clock(recipe.minutes)
     rng = np.random.default_rng(recipe.seed)
@@ -1155,7 +933,7 @@ def train_toy(out: str | Path, recipe: ToyRecipe = ToyRecipe(), clip_vocab: Path
     cached = Path(cache) / f"vae-{vae_cache_key(recipe)}.pt" if cache else None
     init_scale = None
     if recipe.init is not None:  # the VAE, the UNet and the text encoder from the init folder
-        init_scale, vae_rec = _read_init(Path(recipe.init), init_manifest, recipe, text_encoder, unet, vae, progress)
+        init_scale, vae_rec = _read_init(Path(recipe.init), init_folder, recipe, text_encoder, unet, vae, progress)
     elif cached is not None and cached.is_file():
         saved = torch.load(cached, map_location="cpu", weights_only=True)
         vae.load_state_dict(saved["state"])

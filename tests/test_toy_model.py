@@ -87,7 +87,7 @@ def test_named_colours_land_on_their_colour(model, mesh):
 # its target; a UNet loss weighted along the split (export toy --boundary-weight) made it read
 # depth more but sit higher, or, on this model's VAE recipe, lose yellow/purple's lower colour
 # (export.toy.boundary_weights); a wider UNet bottleneck (--unet-widths 32,48,96) placed it no
-# better (export.toy.ToyRecipe.unet_widths). The shortfall is in the views, not the fusion: the split the
+# better (export.recipe.ToyRecipe.unet_widths). The shortfall is in the views, not the fusion: the split the
 # final views' majority paints (bench_toy.py --two-tone-by-view) is short too, suzanne red/blue
 # 0.64/0.93, yellow/purple 0.73/0.83, bunny yellow/purple 0.94/0.74.
 # Nor is it the guidance weight: at 3, 7.5 and 10 (default 5) one colour still takes the middle,
@@ -106,14 +106,14 @@ def test_named_colours_land_on_their_colour(model, mesh):
 # on the shapes it was trained on either; its training pictures do show them (models/README.md).
 # Nor is the text encoder where the second colour is lost: made readable from its own token's
 # state (bench_toy.py --text-probe 0.82 -> 1.00, export toy --text-identity), it was read by the
-# UNet no better (export.toy.ToyRecipe.text_identity). Its cross-attention does not bind either
+# UNet no better (export.recipe.ToyRecipe.text_identity). Its cross-attention does not bind either
 # (bench_toy.py --cross-attention): in the bundled model no head takes the second colour's token
 # and both halves look at the padding alike; with the token-identity loss one head binds X above
 # and Y below, but its lower half takes X as much as Y (models/README.md); with 8 heads it binds
-# less and paints pairs no better (export.toy.ToyRecipe.unet_heads). Supervised to bind (export
+# less and paints pairs no better (export.recipe.ToyRecipe.unet_heads). Supervised to bind (export
 # toy --attention-binding), every layer binds and the lower colour takes the upper half under SIMS
-# (export.toy.ToyRecipe.attention_binding). Fewer pair captions (export toy --pairs, 8 pairs)
-# raise the shares and leave the halves pale over cyan (export.toy.ToyRecipe.pairs). The halves'
+# (export.recipe.ToyRecipe.attention_binding). Fewer pair captions (export toy --pairs, 8 pairs)
+# raise the shares and leave the halves pale over cyan (export.recipe.ToyRecipe.pairs). The halves'
 # colours are bounded by the VAE on all four cases (VAE_HALVES_SHORTFALL below); a UNet on the
 # plane-split VAE, which keeps bunny's halves, painted bunny red over blue with the split too high
 # (0.68 above; 0.80 after training on with the rounds' cameras and the boundary loss;
