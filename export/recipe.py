@@ -37,8 +37,8 @@ class ToyRecipe:
     """What ``export toy`` trains: data, step counts and optimiser settings (all recorded in the
     manifest). ``minutes`` caps the wall time of the two training phases (None: no cap); a phase
     cut short by it says so in the manifest. The SIMS figures measured beside the fields (and in
-    this module's docstrings) predate the colour field's silhouette margin, the bundled model's
-    among them (models/README.md gives its figures with the margin)."""
+    :mod:`~texfusion_rt.export.toy`'s docstrings) predate the colour field's silhouette margin,
+    the bundled model's among them (models/README.md gives its figures with the margin)."""
 
     seed: int = 0
     # Measured: twice the shapes at half the views each (--meshes 1280 --views-per-mesh 6, the
