@@ -96,7 +96,12 @@ def training_figures(model_dir: Path) -> None:
     print(f"  data   {tr['data']['pictures']} pictures of {tr['data']['meshes']} meshes, "
           f"{tr['data']['captions']} captions: {tr['data']['wall_s']:.0f} s")
     v, u = tr["vae"], tr["unet"]
-    if "from_init" in v:  # trained on from another toy model: its VAE kept
+    if "from_init" in v and "decoder" in v:  # trained on from another toy model: its encoder kept
+        d = v["decoder"]
+        print(f"  vae    from {v['from_init']} ({v['init_vae']['steps']} steps there), decoder trained on "
+              f"{d['steps']} steps: {d['wall_s']:.0f} s, final L2 {d['final_mse']:.4f}, PSNR {v['psnr_db']:.2f} dB, "
+              f"scaling factor {v['scaling_factor']:.4f}")
+    elif "from_init" in v:  # trained on from another toy model: its VAE kept
         print(f"  vae    kept from {v['from_init']} ({v['init_vae']['steps']} steps there), PSNR {v['psnr_db']:.2f} dB, "
               f"scaling factor {v['scaling_factor']:.4f}")
     else:
@@ -105,7 +110,10 @@ def training_figures(model_dir: Path) -> None:
     extra = "".join(f", {label} {u[key]:.4f}" for key, label in (("final_token_identity", "token identity"),
                                                                 ("final_attention_binding", "attention binding"))
                     if u.get(key) is not None)
-    print(f"  unet   {u['steps']} steps: {u['wall_s']:.0f} s, final eps MSE {u['final_eps_mse']:.4f}{extra}")
+    if "kept_from_init" in u:
+        print(f"  unet   kept from {u['kept_from_init']} (and its text encoder)")
+    else:
+        print(f"  unet   {u['steps']} steps: {u['wall_s']:.0f} s, final eps MSE {u['final_eps_mse']:.4f}{extra}")
     print(f"  export {tr.get('export_s', 0):.0f} s")
 
 

@@ -121,12 +121,16 @@ def _toy_recipe(args):
     recipe = toy_recipe.ToyRecipe(seed=args.seed, minutes=args.minutes)
     if args.vae_recipe == "plane-split":
         recipe = replace(recipe, **toy_recipe.PLANE_SPLIT_VAE)
-    for name in ("meshes", "views_per_mesh", "vae_steps", "unet_steps"):
+    for name in ("meshes", "views_per_mesh", "vae_steps", "unet_steps", "vae_decoder_steps"):
         value = getattr(args, name)
         if value is not None:
-            if value < 1:
-                raise ConfigError(f"--{name.replace('_', '-')} {value}: expected at least 1")
+            # with --init, 0 UNet steps keep its UNet and text encoder as they are
+            least = 0 if name == "unet_steps" and args.init is not None else 1
+            if value < least:
+                raise ConfigError(f"--{name.replace('_', '-')} {value}: expected at least {least}")
             recipe = replace(recipe, **{name: value})
+    if args.vae_decoder_steps is not None and args.init is None:
+        raise ConfigError("--vae-decoder-steps: trains an --init folder's decoder on; give --init")
     if args.split_meshes is not None:
         if args.split_meshes < 0:
             raise ConfigError(f"--split-meshes {args.split_meshes}: expected 0 or more")
@@ -233,7 +237,11 @@ def register(subparsers) -> None:
     t.add_argument("--vae-steps", dest="vae_steps", type=int, default=None, help="VAE training steps (1200; 2400 with --vae-recipe plane-split)")
     t.add_argument("--split-meshes", dest="split_meshes", type=int, default=None,
                    help="procedural meshes of the VAE's plane-split pictures (0; 240 with --vae-recipe plane-split)")
-    t.add_argument("--unet-steps", dest="unet_steps", type=int, default=None, help="UNet training steps (4800)")
+    t.add_argument("--unet-steps", dest="unet_steps", type=int, default=None,
+                   help="UNet training steps (4800; with --init, 0 keeps its UNet and text encoder)")
+    t.add_argument("--vae-decoder-steps", dest="vae_decoder_steps", type=int, default=None,
+                   help="with --init: train its VAE's decoder on for this many steps, the encoder "
+                        "unchanged (the --vae-recipe settings; default 0: the decoder as it is)")
     t.add_argument("--unet-widths", dest="unet_widths", default=None,
                    help="channels of the UNet's three levels, e.g. 32,48,96 (default 32,48,64)")
     t.add_argument("--unet-heads", dest="unet_heads", type=int, default=None,

@@ -200,6 +200,19 @@ class ToyRecipe:
     # after warm-up as in its own run) cost it named colours: 6/8 | 6/8 after 1000 steps with
     # --text-identity 0.1 (8/8 | 8/8 before)
     init: str | None = None
+    # with ``init``: steps of training the init VAE's decoder on (its encoder, and so the latents
+    # its UNet was trained on, unchanged), with the recipe's VAE settings (plane-split pictures,
+    # balanced loss, lr schedule); 0 keeps the decoder as it is. Measured on the bundled model
+    # (`export toy OUT --init models/toy-sd2-depth --vae-recipe plane-split --vae-decoder-steps
+    # 1200 --unet-steps 0 --meshes 160 --seed 0`: 227 s, the decoder 130 s; the text encoder, UNet
+    # and VAE encoder re-export to the bundled bytes): PSNR 22.81 -> 23.77 dB; the exact split's
+    # round trip (bench_toy.py --two-tone-ceiling) now keeps bunny's halves red C52 over blue C72
+    # (bundled: pink over cyan), yellow/purple orange over pink, suzanne red over pink and yellow
+    # over yellow. Under SIMS at 20 steps the halves stay what the UNet paints: named 8/8 | 8/8,
+    # two-tone 0.92/0.93 pink C30 over cyan C37, 0.98/0.85 cyan over cyan | 0.57/0.98 pink over
+    # cyan, 0.90/0.34 (bundled 0.91/0.94, 0.96/0.87 | 0.52/0.98, 0.72/0.75, the same halves). So
+    # the pale top over cyan is in the UNet's latents, not in their decoding. Not kept
+    vae_decoder_steps: int = 0
     minutes: float | None = None
 
     @property

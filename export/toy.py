@@ -477,11 +477,15 @@ def _to_tensor(images: np.ndarray) -> torch.Tensor:
 
 
 def train_vae(vae, data: Dataset, split: np.ndarray, recipe: ToyRecipe, gen: torch.Generator,
-              deadline: float | None, progress: Callable[[str], None] = log.info) -> dict:
+              deadline: float | None, progress: Callable[[str], None] = log.info,
+              decoder_only: bool = False) -> dict:
     """Random crops of the toy pictures and, where the recipe has plane-split pictures
     (:func:`split_pictures`), of those for ``vae_split_share`` of each batch; L2, region-balanced
     where ``vae_balance`` > 0 (:func:`region_weights`), + a small KL; AdamW, with ``vae_warmup``
-    and ``vae_decay``. Returns the phase's record.
+    and ``vae_decay``, for ``vae_steps``. ``decoder_only``: ``vae_decoder_steps`` of the decoder
+    alone (and its post-quant convolution) on the frozen encoder's posterior samples, no KL (the
+    encoder, so the latent space a UNet was trained in, stays as it was). Returns the phase's
+    record.
 
     Why :data:`PLANE_SPLIT_VAE` (measured with the bundled model's VAE, 1200 steps of plain L2 at a
     constant lr, on the exact red/blue and yellow/purple split of bunny | suzanne as the nine round-2
@@ -515,8 +519,13 @@ def train_vae(vae, data: Dataset, split: np.ndarray, recipe: ToyRecipe, gen: tor
     yellow/purple views past 0.9 on both halves (bundled 0.83/0.91, 0.91/0.68, none). Not kept:
     the latents keep the split now; the UNet does not paint it."""
     vae.train()
-    opt = torch.optim.AdamW(vae.parameters(), lr=recipe.vae_lr, weight_decay=0.0)
-    total, warm = recipe.vae_steps, max(recipe.vae_warmup, 1)
+    if decoder_only:
+        vae.encoder.requires_grad_(False)
+        vae.quant_conv.requires_grad_(False)
+    params = [p for p in vae.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(params, lr=recipe.vae_lr, weight_decay=0.0)
+    total = recipe.vae_decoder_steps if decoder_only else recipe.vae_steps
+    warm = max(recipe.vae_warmup, 1)
     if recipe.vae_decay not in ("constant", "cosine"):
         raise ValueError(f"vae_decay {recipe.vae_decay!r}: expected 'constant' or 'cosine'")
 
@@ -540,21 +549,23 @@ def train_vae(vae, data: Dataset, split: np.ndarray, recipe: ToyRecipe, gen: tor
         if n_split:
             x = np.concatenate([x, split[sidx, oy:oy + c, ox:ox + c]])
         x = _to_tensor(x)
-        post = vae.encode(x).latent_dist
+        with torch.set_grad_enabled(not decoder_only):
+            post = vae.encode(x).latent_dist
         rec = vae.decode(post.sample(generator=gen)).sample
         err = (rec - x) ** 2
         fit = torch.mean(region_weights(x, recipe.vae_balance) * err) if recipe.vae_balance else err.mean()
-        loss = fit + recipe.vae_kl * post.kl().mean()
+        loss = fit if decoder_only else fit + recipe.vae_kl * post.kl().mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
         sched.step()
         losses.append(err.mean().item())
         if step % 100 == 0:
-            progress(f"vae {step}/{total}: mse {np.mean(losses[-100:]):.5f}")
+            progress(f"vae{' decoder' if decoder_only else ''} {step}/{total}: mse {np.mean(losses[-100:]):.5f}")
         if deadline is not None and time.perf_counter() > deadline:
             break
     vae.eval()
+    vae.requires_grad_(True)
     return {"steps": step, "final_mse": float(np.mean(losses[-50:])), "wall_s": round(time.perf_counter() - t0, 1),
             "cut_by_minutes": step < total}
 
@@ -934,6 +945,10 @@ def train_toy(out: str | Path, recipe: ToyRecipe = ToyRecipe(), clip_vocab: Path
     init_scale = None
     if recipe.init is not None:  # the VAE, the UNet and the text encoder from the init folder
         init_scale, vae_rec = _read_init(Path(recipe.init), init_folder, recipe, text_encoder, unet, vae, progress)
+        if recipe.vae_decoder_steps:
+            share = 0.5 if recipe.unet_steps else 1.0
+            vae_rec["decoder"] = train_vae(vae, data, split, recipe, gen, clock.share(share), progress,
+                                           decoder_only=True)
     elif cached is not None and cached.is_file():
         saved = torch.load(cached, map_location="cpu", weights_only=True)
         vae.load_state_dict(saved["state"])
@@ -962,12 +977,15 @@ def train_toy(out: str | Path, recipe: ToyRecipe = ToyRecipe(), clip_vocab: Path
     caption_ids = torch.tensor([lookup[c] for c in data.captions])
     depth = torch.from_numpy(data.depth)
     unet_gen = torch.Generator().manual_seed(recipe.seed + 1)
-    ema, text_ema, unet_rec = train_unet(
-        unet, text_encoder, tokens[:-1], caption_ids, tokens[-1], [caption_kind(c) for c in data.captions],
-        means, stds, depth, scale, recipe, unet_gen, clock.share(1.0), progress,
-        boundary=torch.from_numpy(data.boundary), halves=torch.from_numpy(data.halves),
-        pair_tokens=pair_token_masks(tokenizer, distinct, tokens[:-1]) if recipe.attention_binding > 0 else None)
-    text_encoder = text_ema
+    if recipe.unet_steps == 0:  # with an init folder only: its UNet and text encoder as read
+        ema, unet_rec = unet.eval(), {"steps": 0, "kept_from_init": str(recipe.init)}
+    else:
+        ema, text_ema, unet_rec = train_unet(
+            unet, text_encoder, tokens[:-1], caption_ids, tokens[-1], [caption_kind(c) for c in data.captions],
+            means, stds, depth, scale, recipe, unet_gen, clock.share(1.0), progress,
+            boundary=torch.from_numpy(data.boundary), halves=torch.from_numpy(data.halves),
+            pair_tokens=pair_token_masks(tokenizer, distinct, tokens[:-1]) if recipe.attention_binding > 0 else None)
+        text_encoder = text_ema
 
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="toy-diffusers-") as td:

@@ -157,7 +157,8 @@ def test_default_recipe_is_the_bundled_models():
                      "unet_widths": tuple(TOY["unet"]["block_out_channels"]), "depth_normalize": "view",
                      "unet_heads": TOY["unet"]["attention_head_dim"],
                      "cameras": "orbit", "text_layers": TOY["text_encoder"]["num_hidden_layers"],
-                     "text_identity": 0.0, "attention_binding": 0.0, "init": None, "pairs": None}
+                     "text_identity": 0.0, "attention_binding": 0.0, "init": None, "pairs": None,
+                     "vae_decoder_steps": 0}
     assert set(PLANE_SPLIT_VAE) <= set(default)
 
 
@@ -490,6 +491,29 @@ def test_export_toy_trains_on_from_an_init_folder(toy_folder, tmp_path):
     assert eps.shape == x.shape and np.isfinite(eps).all()
 
 
+def test_export_toy_trains_an_init_folders_decoder_alone(toy_folder, tmp_path):
+    """``--init --vae-decoder-steps N --unet-steps 0``: the decoder trains on, and everything else
+    (text encoder, UNet, VAE encoder, scaling factor) re-exports to the init folder's bytes."""
+    out = tmp_path / "decoder"
+    cmd = [sys.executable, "-m", "texfusion_rt.cli.main", "export", "toy", str(out), "--init", str(toy_folder),
+           "--meshes", "2", "--views-per-mesh", "4", "--vae-recipe", "plane-split", "--split-meshes", "2",
+           "--vae-decoder-steps", "2", "--unet-steps", "0", *TINY_ARCHITECTURE, "--seed", "7", "-q",
+           "--clip-vocab", str(TOKENIZER)]
+    res = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ, OMP_WAIT_POLICY="PASSIVE"),
+                         timeout=600)
+    assert res.returncode == 0, res.stderr[-2000:]
+    before = json.loads((toy_folder / "manifest.json").read_text())
+    after = json.loads((out / "manifest.json").read_text())
+    tr = after["training"]
+    assert tr["recipe"]["vae_decoder_steps"] == 2 and tr["recipe"]["unet_steps"] == 0
+    assert tr["vae"]["decoder"]["steps"] == 2 and np.isfinite(tr["vae"]["decoder"]["final_mse"])
+    assert tr["unet"] == {"steps": 0, "kept_from_init": str(toy_folder)}
+    assert after["scaling_factor"] == before["scaling_factor"]
+    for graph in ("text_encoder.onnx", "unet.onnx", "vae_encoder.onnx"):
+        assert after["files"][graph] == before["files"][graph], graph
+    assert after["files"]["vae_decoder.onnx"] != before["files"]["vae_decoder.onnx"]
+
+
 def test_export_toy_init_of_another_architecture_is_one_line(toy_folder, tmp_path):
     for extra, what in ((["--unet-widths", "16,24,32"], "unet_heads"),
                         ([], "unet_widths"),
@@ -516,7 +540,8 @@ def test_export_toy_init_of_another_architecture_is_one_line(toy_folder, tmp_pat
                                           ("--unet-caption-mix", "named=1,two_tone=1,free=1,named=2"),
                                           ("--unet-caption-mix", "named=0,two_tone=0,free=0"),
                                           ("--pairs", "red/red"), ("--pairs", "red/teal"), ("--pairs", "red"),
-                                          ("--pairs", "red/blue,red/blue"), ("--pairs", "")])
+                                          ("--pairs", "red/blue,red/blue"), ("--pairs", ""),
+                                          ("--vae-decoder-steps", "0"), ("--vae-decoder-steps", "2")])
 def test_export_toy_bad_option_is_one_line(tmp_path, option, value):
     res = subprocess.run([sys.executable, "-m", "texfusion_rt.cli.main", "export", "toy", str(tmp_path / "m"),
                           option, value], capture_output=True, text=True, timeout=120)

@@ -114,7 +114,9 @@ def test_named_colours_land_on_their_colour(model, mesh):
 # toy --attention-binding), every layer binds and the lower colour takes the upper half under SIMS
 # (export.recipe.ToyRecipe.attention_binding). Fewer pair captions (export toy --pairs, 8 pairs)
 # raise the shares and leave the halves pale over cyan (export.recipe.ToyRecipe.pairs). The halves'
-# colours are bounded by the VAE on all four cases (VAE_HALVES_SHORTFALL below); a UNet on the
+# colours are bounded by the VAE on all four cases (VAE_HALVES_SHORTFALL below), but not only by
+# it: the bundled decoder trained on alone keeps bunny's halves through the round trip, and the
+# texture's stay pink over cyan (export.recipe.ToyRecipe.vae_decoder_steps); a UNet on the
 # plane-split VAE, which keeps bunny's halves, painted bunny red over blue with the split too high
 # (0.68 above; 0.80 after training on with the rounds' cameras and the boundary loss;
 # models/README.md).
