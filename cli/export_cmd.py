@@ -167,6 +167,14 @@ def _toy_recipe(args):
         if len(widths) != 3 or min(widths) < 4 or any(w % 4 for w in widths):
             raise ConfigError(f"--unet-widths {args.unet_widths}: expected three multiples of 4, e.g. 32,48,64")
         recipe = replace(recipe, unet_widths=widths)
+    if args.vae_widths is not None:
+        try:
+            widths = tuple(int(w) for w in args.vae_widths.split(","))
+        except ValueError:
+            widths = ()
+        if len(widths) != 4 or min(widths) < 4 or any(w % 4 for w in widths):
+            raise ConfigError(f"--vae-widths {args.vae_widths}: expected four multiples of 4, e.g. 16,32,32,32")
+        recipe = replace(recipe, vae_widths=widths)
     if args.unet_heads is not None:
         if args.unet_heads < 1 or any(w % args.unet_heads for w in recipe.unet_widths):
             widths = ",".join(str(w) for w in recipe.unet_widths)
@@ -235,6 +243,8 @@ def register(subparsers) -> None:
                    help="plain: the bundled model's VAE recipe; plane-split: plane-split pictures, a "
                         "region-balanced loss, cosine decay, 2400 steps (keeps small colour regions)")
     t.add_argument("--vae-steps", dest="vae_steps", type=int, default=None, help="VAE training steps (1200; 2400 with --vae-recipe plane-split)")
+    t.add_argument("--vae-widths", dest="vae_widths", default=None,
+                   help="channels of the VAE's four blocks, e.g. 24,48,48,48 (default 16,32,32,32)")
     t.add_argument("--split-meshes", dest="split_meshes", type=int, default=None,
                    help="procedural meshes of the VAE's plane-split pictures (0; 240 with --vae-recipe plane-split)")
     t.add_argument("--unet-steps", dest="unet_steps", type=int, default=None,

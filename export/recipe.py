@@ -63,6 +63,9 @@ class ToyRecipe:
     split_views: int = 6
     vae_split_share: float = 0.5
     vae_balance: float = 0.0
+    # channels of the VAE's four blocks (TOY["vae"]'s 16,32,32,32 by default); its 4 latent
+    # channels and scale factor 8 are SD2's and stay
+    vae_widths: tuple = tuple(TOY["vae"]["block_out_channels"])
     # channels of the UNet's three levels (16x16, 8x8, 4x4 latents), TOY["unet"]'s by default.
     # Measured: a wider lowest level, (32, 48, 96) (2.38 M parameters against 1.37 M, 8 % more
     # time per step; seed 0, --minutes 42 on the bundled recipe's cached VAE, all 4800 steps in
@@ -229,7 +232,7 @@ PLANE_SPLIT_VAE = {"vae_steps": 2400, "vae_warmup": 50, "vae_decay": "cosine", "
                    "vae_balance": 0.5}
 
 
-ARCHITECTURE = ("image_size", "unet_widths", "unet_heads", "text_layers")  # recipe fields an init folder fixes
+ARCHITECTURE = ("image_size", "unet_widths", "unet_heads", "text_layers", "vae_widths")  # recipe fields an init folder fixes
 
 
 def init_manifest(folder: Path, recipe: ToyRecipe) -> dict:

@@ -444,16 +444,18 @@ def region_weights(x: torch.Tensor, power: float) -> torch.Tensor:
     return w.view(len(x), 1, *x.shape[2:])
 
 
-def _build(seed: int, unet_widths: tuple, text_layers: int, unet_heads: int = TOY["unet"]["attention_head_dim"]):
+def _build(seed: int, unet_widths: tuple, text_layers: int, unet_heads: int = TOY["unet"]["attention_head_dim"],
+           vae_widths: tuple = tuple(TOY["vae"]["block_out_channels"])):
     from diffusers import AutoencoderKL, UNet2DConditionModel
     from transformers import CLIPTextConfig, CLIPTextModel
 
     unet_config = dict(TOY["unet"], block_out_channels=list(unet_widths), attention_head_dim=unet_heads)
     text_config = dict(TOY["text_encoder"], num_hidden_layers=text_layers)
+    vae_config = dict(TOY["vae"], block_out_channels=list(vae_widths))
     mods = []
     for k, make in enumerate([lambda: CLIPTextModel(CLIPTextConfig(**text_config)),
                               lambda: UNet2DConditionModel(**unet_config),
-                              lambda: AutoencoderKL(**TOY["vae"])]):
+                              lambda: AutoencoderKL(**vae_config)]):
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed + k)
             mods.append(make())
@@ -905,7 +907,8 @@ def vae_cache_key(recipe: ToyRecipe) -> str:
     keys = ("seed", "meshes", "views_per_mesh", "image_size", "caption_mix", "pairs", "cameras", "vae_steps", "vae_batch",
             "vae_crop", "vae_lr", "vae_warmup", "vae_decay", "vae_kl", "split_meshes", "split_views",
             "vae_split_share", "vae_balance")
-    blob = json.dumps({"recipe": {k: getattr(recipe, k) for k in keys}, "vae": TOY["vae"]}, sort_keys=True)
+    vae = dict(TOY["vae"], block_out_channels=list(recipe.vae_widths))
+    blob = json.dumps({"recipe": {k: getattr(recipe, k) for k in keys}, "vae": vae}, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
@@ -932,7 +935,8 @@ def train_toy(out: str | Path, recipe: ToyRecipe = ToyRecipe(), clip_vocab: Path
     gen = torch.Generator().manual_seed(recipe.seed)
     torch.manual_seed(recipe.seed)
     tokenizer = _clip_tokenizer(clip_vocab)
-    text_encoder, unet, vae = _build(recipe.seed, recipe.unet_widths, recipe.text_layers, recipe.unet_heads)
+    text_encoder, unet, vae = _build(recipe.seed, recipe.unet_widths, recipe.text_layers, recipe.unet_heads,
+                                       recipe.vae_widths)
     text_encoder.eval()
 
     t0 = time.perf_counter()

@@ -158,7 +158,7 @@ def test_default_recipe_is_the_bundled_models():
                      "unet_heads": TOY["unet"]["attention_head_dim"],
                      "cameras": "orbit", "text_layers": TOY["text_encoder"]["num_hidden_layers"],
                      "text_identity": 0.0, "attention_binding": 0.0, "init": None, "pairs": None,
-                     "vae_decoder_steps": 0}
+                     "vae_decoder_steps": 0, "vae_widths": tuple(TOY["vae"]["block_out_channels"])}
     assert set(PLANE_SPLIT_VAE) <= set(default)
 
 
@@ -388,7 +388,7 @@ def test_pair_token_masks_mark_each_colour_name_of_two_tone_captions():
     assert first[1].sum() == second[1].sum() == 0
 
 
-TINY_ARCHITECTURE = ["--unet-widths", "16,24,32", "--unet-heads", "8", "--text-layers", "3"]
+TINY_ARCHITECTURE = ["--unet-widths", "16,24,32", "--unet-heads", "8", "--text-layers", "3", "--vae-widths", "8,16,16,16"]
 
 
 @pytest.fixture(scope="module")
@@ -431,6 +431,10 @@ def test_export_toy_writes_a_model_the_runtime_runs(toy_folder):
     graph = onnx.load(out / manifest["graphs"]["unet"]["file"]).graph
     assert tr["recipe"]["unet_widths"] == [16, 24, 32] and tr["recipe"]["unet_heads"] == 8
     assert [16, 5, 3, 3] in [list(t.dims) for t in graph.initializer]
+    # and the VAE at its widths: the encoder's first convolution has 8 output channels
+    assert tr["recipe"]["vae_widths"] == [8, 16, 16, 16]
+    encoder = onnx.load(out / manifest["graphs"]["vae_encoder"]["file"]).graph
+    assert [8, 3, 3, 3] in [list(t.dims) for t in encoder.initializer]
     # with the heads asked for: every attention softmax is (batch, 8 heads, queries, keys)
     import onnxruntime as ort
 
@@ -517,6 +521,7 @@ def test_export_toy_trains_an_init_folders_decoder_alone(toy_folder, tmp_path):
 def test_export_toy_init_of_another_architecture_is_one_line(toy_folder, tmp_path):
     for extra, what in ((["--unet-widths", "16,24,32"], "unet_heads"),
                         ([], "unet_widths"),
+                        (TINY_ARCHITECTURE[:6], "vae_widths"),
                         (TINY_ARCHITECTURE, "not a toy model")):
         init = toy_folder if what != "not a toy model" else REPO / "models" / "tiny-sd2-depth"
         res = subprocess.run([sys.executable, "-m", "texfusion_rt.cli.main", "export", "toy", str(tmp_path / "m"),
@@ -541,7 +546,8 @@ def test_export_toy_init_of_another_architecture_is_one_line(toy_folder, tmp_pat
                                           ("--unet-caption-mix", "named=0,two_tone=0,free=0"),
                                           ("--pairs", "red/red"), ("--pairs", "red/teal"), ("--pairs", "red"),
                                           ("--pairs", "red/blue,red/blue"), ("--pairs", ""),
-                                          ("--vae-decoder-steps", "0"), ("--vae-decoder-steps", "2")])
+                                          ("--vae-decoder-steps", "0"), ("--vae-decoder-steps", "2"),
+                                          ("--vae-widths", "16,32,32"), ("--vae-widths", "16,32,32,30")])
 def test_export_toy_bad_option_is_one_line(tmp_path, option, value):
     res = subprocess.run([sys.executable, "-m", "texfusion_rt.cli.main", "export", "toy", str(tmp_path / "m"),
                           option, value], capture_output=True, text=True, timeout=120)
