@@ -167,6 +167,10 @@ def _toy_recipe(args):
         if len(widths) != 3 or min(widths) < 4 or any(w % 4 for w in widths):
             raise ConfigError(f"--unet-widths {args.unet_widths}: expected three multiples of 4, e.g. 32,48,64")
         recipe = replace(recipe, unet_widths=widths)
+    if args.image_size is not None:
+        if args.image_size < 64 or args.image_size % 32:
+            raise ConfigError(f"--image-size {args.image_size}: expected a multiple of 32, at least 64")
+        recipe = replace(recipe, image_size=args.image_size)
     if args.vae_widths is not None:
         try:
             widths = tuple(int(w) for w in args.vae_widths.split(","))
@@ -243,6 +247,8 @@ def register(subparsers) -> None:
                    help="plain: the bundled model's VAE recipe; plane-split: plane-split pictures, a "
                         "region-balanced loss, cosine decay, 2400 steps (keeps small colour regions)")
     t.add_argument("--vae-steps", dest="vae_steps", type=int, default=None, help="VAE training steps (1200; 2400 with --vae-recipe plane-split)")
+    t.add_argument("--image-size", dest="image_size", type=int, default=None,
+                   help="pictures' side in pixels, a multiple of 32 (128); latents are an eighth of it")
     t.add_argument("--vae-widths", dest="vae_widths", default=None,
                    help="channels of the VAE's four blocks, e.g. 24,48,48,48 (default 16,32,32,32)")
     t.add_argument("--split-meshes", dest="split_meshes", type=int, default=None,

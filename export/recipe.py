@@ -48,6 +48,8 @@ class ToyRecipe:
     # 4/8 | 5/8 (chroma 56), gate 15 and 16 of 16 clean. Not kept
     meshes: int = 640
     views_per_mesh: int = 12
+    # pictures' side in pixels; the latents (and the runtime's default latent resolution) are an
+    # eighth of it
     image_size: int = 128
     vae_steps: int = 1200
     vae_batch: int = 16

@@ -445,13 +445,15 @@ def region_weights(x: torch.Tensor, power: float) -> torch.Tensor:
 
 
 def _build(seed: int, unet_widths: tuple, text_layers: int, unet_heads: int = TOY["unet"]["attention_head_dim"],
-           vae_widths: tuple = tuple(TOY["vae"]["block_out_channels"])):
+           vae_widths: tuple = tuple(TOY["vae"]["block_out_channels"]), image_size: int = TOY["vae"]["sample_size"]):
     from diffusers import AutoencoderKL, UNet2DConditionModel
     from transformers import CLIPTextConfig, CLIPTextModel
 
-    unet_config = dict(TOY["unet"], block_out_channels=list(unet_widths), attention_head_dim=unet_heads)
+    # the UNet's sample size is what the runtime's latent resolution defaults to (manifest sample_size)
+    unet_config = dict(TOY["unet"], block_out_channels=list(unet_widths), attention_head_dim=unet_heads,
+                       sample_size=image_size // 8)
     text_config = dict(TOY["text_encoder"], num_hidden_layers=text_layers)
-    vae_config = dict(TOY["vae"], block_out_channels=list(vae_widths))
+    vae_config = dict(TOY["vae"], block_out_channels=list(vae_widths), sample_size=image_size)
     mods = []
     for k, make in enumerate([lambda: CLIPTextModel(CLIPTextConfig(**text_config)),
                               lambda: UNet2DConditionModel(**unet_config),
@@ -936,7 +938,7 @@ def train_toy(out: str | Path, recipe: ToyRecipe = ToyRecipe(), clip_vocab: Path
     torch.manual_seed(recipe.seed)
     tokenizer = _clip_tokenizer(clip_vocab)
     text_encoder, unet, vae = _build(recipe.seed, recipe.unet_widths, recipe.text_layers, recipe.unet_heads,
-                                       recipe.vae_widths)
+                                       recipe.vae_widths, recipe.image_size)
     text_encoder.eval()
 
     t0 = time.perf_counter()

@@ -388,7 +388,8 @@ def test_pair_token_masks_mark_each_colour_name_of_two_tone_captions():
     assert first[1].sum() == second[1].sum() == 0
 
 
-TINY_ARCHITECTURE = ["--unet-widths", "16,24,32", "--unet-heads", "8", "--text-layers", "3", "--vae-widths", "8,16,16,16"]
+TINY_ARCHITECTURE = ["--image-size", "64", "--unet-widths", "16,24,32", "--unet-heads", "8", "--text-layers", "3",
+                     "--vae-widths", "8,16,16,16"]
 
 
 @pytest.fixture(scope="module")
@@ -414,8 +415,8 @@ def test_export_toy_writes_a_model_the_runtime_runs(toy_folder):
 
     out = toy_folder
     manifest = json.loads((out / "manifest.json").read_text())
-    assert manifest["sample_size"] == 16
     tr = manifest["training"]
+    assert manifest["sample_size"] == 8 and tr["recipe"]["image_size"] == 64  # latents of 64-pixel pictures
     assert tr["data"]["pictures"] == 12 and tr["vae"]["steps"] == 2 and tr["unet"]["steps"] == 2
     # the plane-split VAE recipe, its step count and plane-split meshes overridden
     assert tr["data"]["plane_split_pictures"] == 2 * tr["recipe"]["split_views"]
@@ -442,7 +443,7 @@ def test_export_toy_writes_a_model_the_runtime_runs(toy_folder):
     for node in [n for n in probe.graph.node if n.op_type == "Softmax"]:
         probe.graph.output.append(onnx.helper.make_tensor_value_info(node.output[0], onnx.TensorProto.FLOAT, None))
     session = ort.InferenceSession(probe.SerializeToString(), providers=["CPUExecutionProvider"])
-    attention = session.run(None, {"sample": np.zeros((1, 5, 16, 16), np.float32), "timestep": np.array([500]),
+    attention = session.run(None, {"sample": np.zeros((1, 5, 8, 8), np.float32), "timestep": np.array([500]),
                                    "encoder_hidden_states": np.zeros((1, 77, 16), np.float32)})[1:]
     assert attention and {a.shape[1] for a in attention} == {8}
     # and the text encoder at the depth asked for: three transformer layers' weights
@@ -456,12 +457,12 @@ def test_export_toy_writes_a_model_the_runtime_runs(toy_folder):
     model = load_model(out)
     assert model.guidance == "text" and model.depth_options.normalize == "object"
     rng = np.random.default_rng(0)
-    x = rng.standard_normal((1, 4, 16, 16)).astype(np.float32)
-    depth = np.zeros((1, 1, 16, 16), np.float32)
+    x = rng.standard_normal((1, 4, 8, 8)).astype(np.float32)
+    depth = np.zeros((1, 1, 8, 8), np.float32)
     eps = model.make_denoiser()(x, 500, depth, ["a red object, front view"])
     assert eps.shape == x.shape and np.isfinite(eps).all()
     img = model.vae_decode(x)
-    assert img.shape == (1, 3, 128, 128)
+    assert img.shape == (1, 3, 64, 64)
 
 
 def test_export_toy_trains_on_from_an_init_folder(toy_folder, tmp_path):
@@ -519,9 +520,12 @@ def test_export_toy_trains_an_init_folders_decoder_alone(toy_folder, tmp_path):
 
 
 def test_export_toy_init_of_another_architecture_is_one_line(toy_folder, tmp_path):
-    for extra, what in ((["--unet-widths", "16,24,32"], "unet_heads"),
-                        ([], "unet_widths"),
-                        (TINY_ARCHITECTURE[:6], "vae_widths"),
+    # the first field that differs is named, in the order image size, UNet widths, heads, text
+    # layers, VAE widths
+    for extra, what in (([], "image_size"),
+                        (TINY_ARCHITECTURE[:2], "unet_widths"),
+                        (TINY_ARCHITECTURE[:4], "unet_heads"),
+                        (TINY_ARCHITECTURE[:8], "vae_widths"),
                         (TINY_ARCHITECTURE, "not a toy model")):
         init = toy_folder if what != "not a toy model" else REPO / "models" / "tiny-sd2-depth"
         res = subprocess.run([sys.executable, "-m", "texfusion_rt.cli.main", "export", "toy", str(tmp_path / "m"),
@@ -547,7 +551,8 @@ def test_export_toy_init_of_another_architecture_is_one_line(toy_folder, tmp_pat
                                           ("--pairs", "red/red"), ("--pairs", "red/teal"), ("--pairs", "red"),
                                           ("--pairs", "red/blue,red/blue"), ("--pairs", ""),
                                           ("--vae-decoder-steps", "0"), ("--vae-decoder-steps", "2"),
-                                          ("--vae-widths", "16,32,32"), ("--vae-widths", "16,32,32,30")])
+                                          ("--vae-widths", "16,32,32"), ("--vae-widths", "16,32,32,30"),
+                                          ("--image-size", "100"), ("--image-size", "32")])
 def test_export_toy_bad_option_is_one_line(tmp_path, option, value):
     res = subprocess.run([sys.executable, "-m", "texfusion_rt.cli.main", "export", "toy", str(tmp_path / "m"),
                           option, value], capture_output=True, text=True, timeout=120)
