@@ -66,7 +66,21 @@ class ToyRecipe:
     vae_split_share: float = 0.5
     vae_balance: float = 0.0
     # channels of the VAE's four blocks (TOY["vae"]'s 16,32,32,32 by default); its 4 latent
-    # channels and scale factor 8 are SD2's and stay
+    # channels and scale factor 8 are SD2's and stay. Measured: `export toy OUT --seed 0
+    # --vae-recipe plane-split --vae-widths 24,48,48,48 --unet-steps 1` (933 s in all, 2400 VAE
+    # steps at about 0.22 s each, against about 0.15 at the default widths): 28.05 dB on the first
+    # 512 toy pictures (the default widths' plane-split VAE 26.20 and 25.71 dB in two runs),
+    # scaling factor 0.7342. The exact split's round trip, baked (bench_toy.py
+    # --two-tone-ceiling): at 16x16 latents bunny red C83 over blue C104 (0.95/1.00), yellow C81
+    # over purple C76 (0.99/1.00), suzanne red C84 over purple C73 (0.97/0.92), yellow C84 over
+    # pink C24 (1.00/0.66): suzanne's lower sliver is still lost (default widths: red over purple,
+    # 0.92; yellow over pink, 0.45 and 0.63). At 32x32 latents (--set rounds.resolution=32, views
+    # of 256 pixels) all four keep their halves: bunny red C84 over blue C112 (0.98/1.00), yellow
+    # C80 over purple C86 (0.99/1.00); suzanne red C84 over blue C102 (0.98/0.99), yellow C84 over
+    # purple C60 (1.00/0.94), the first VAE measured whose round trip clears the two-tone bar on
+    # both meshes (the default widths at 32x32: suzanne's purple 0.81, pink). A UNet at 32x32
+    # latents costs about 2.8x a step at 16x16 (batch 48, forward, backward and AdamW: 0.58 s
+    # against 0.21 s on this machine)
     vae_widths: tuple = tuple(TOY["vae"]["block_out_channels"])
     # channels of the UNet's three levels (16x16, 8x8, 4x4 latents), TOY["unet"]'s by default.
     # Measured: a wider lowest level, (32, 48, 96) (2.38 M parameters against 1.37 M, 8 % more

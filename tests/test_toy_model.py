@@ -188,6 +188,8 @@ def test_colour_field_and_bake_keep_an_exact_two_tone_split(model, mesh):
 # The exact views themselves bake to red C84 over blue C98 and yellow C83 over purple C76 (bunny).
 # So the pale top over cyan that the model paints for the pairs is what its latent space makes of
 # a two-tone picture: no UNet trained on these latents paints the halves in their own colours.
+# The first VAE measured to keep all four (a plane-split VAE at --vae-widths 24,48,48,48) does so
+# at 32x32 latents only (export.recipe.ToyRecipe.vae_widths).
 VAE_HALVES_SHORTFALL = {
     ("bunny.ply", "red"): "toy VAE: the exact red over blue round-trips to pink over cyan on bunny",
     ("bunny.ply", "yellow"): "toy VAE: the exact yellow over purple round-trips to orange over cyan on bunny",
