@@ -113,6 +113,19 @@ def _pairs(text: str) -> tuple | None:
     return pairs
 
 
+def _widths(option: str, text: str, example: str) -> tuple:
+    """"32,48,64" -> (32, 48, 64): as many channel counts as ``example`` has, each a multiple of 4."""
+    count = len(example.split(","))
+    try:
+        widths = tuple(int(w) for w in text.split(","))
+    except ValueError:
+        widths = ()
+    if len(widths) != count or min(widths) < 4 or any(w % 4 for w in widths):
+        words = {3: "three", 4: "four"}.get(count, str(count))
+        raise ConfigError(f"{option} {text}: expected {words} multiples of 4, e.g. {example}")
+    return widths
+
+
 def _toy_recipe(args):
     """The :class:`~texfusion_rt.export.recipe.ToyRecipe` the options ask for, every option
     checked (and an ``--init`` folder read) before torch loads: ConfigError / ModelError."""
@@ -160,25 +173,13 @@ def _toy_recipe(args):
     if args.pairs is not None:
         recipe = replace(recipe, pairs=_pairs(args.pairs))
     if args.unet_widths is not None:
-        try:
-            widths = tuple(int(w) for w in args.unet_widths.split(","))
-        except ValueError:
-            widths = ()
-        if len(widths) != 3 or min(widths) < 4 or any(w % 4 for w in widths):
-            raise ConfigError(f"--unet-widths {args.unet_widths}: expected three multiples of 4, e.g. 32,48,64")
-        recipe = replace(recipe, unet_widths=widths)
+        recipe = replace(recipe, unet_widths=_widths("--unet-widths", args.unet_widths, "32,48,64"))
     if args.image_size is not None:
         if args.image_size < 64 or args.image_size % 32:
             raise ConfigError(f"--image-size {args.image_size}: expected a multiple of 32, at least 64")
         recipe = replace(recipe, image_size=args.image_size)
     if args.vae_widths is not None:
-        try:
-            widths = tuple(int(w) for w in args.vae_widths.split(","))
-        except ValueError:
-            widths = ()
-        if len(widths) != 4 or min(widths) < 4 or any(w % 4 for w in widths):
-            raise ConfigError(f"--vae-widths {args.vae_widths}: expected four multiples of 4, e.g. 16,32,32,32")
-        recipe = replace(recipe, vae_widths=widths)
+        recipe = replace(recipe, vae_widths=_widths("--vae-widths", args.vae_widths, "16,32,32,32"))
     if args.unet_heads is not None:
         if args.unet_heads < 1 or any(w % args.unet_heads for w in recipe.unet_widths):
             widths = ",".join(str(w) for w in recipe.unet_widths)

@@ -465,6 +465,17 @@ def test_export_toy_writes_a_model_the_runtime_runs(toy_folder):
     assert img.shape == (1, 3, 64, 64)
 
 
+def _train_on(init: Path, out: Path, *options: str) -> tuple[dict, dict]:
+    """``export toy OUT --init INIT`` on 2 meshes x 4 views at the tiny architecture with
+    ``options``; returns (the init's manifest, the new one)."""
+    cmd = [sys.executable, "-m", "texfusion_rt.cli.main", "export", "toy", str(out), "--init", str(init),
+           "--meshes", "2", "--views-per-mesh", "4", *TINY_ARCHITECTURE, *options, "-q", "--clip-vocab", str(TOKENIZER)]
+    res = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ, OMP_WAIT_POLICY="PASSIVE"),
+                         timeout=600)
+    assert res.returncode == 0, res.stderr[-2000:]
+    return json.loads((init / "manifest.json").read_text()), json.loads((out / "manifest.json").read_text())
+
+
 def test_export_toy_trains_on_from_an_init_folder(toy_folder, tmp_path):
     """``--init``: the folder's weights read back exactly (the VAE, not trained on, re-exports to
     the same bytes), the UNet and text encoder train on from them, here with the attention-binding
@@ -472,15 +483,8 @@ def test_export_toy_trains_on_from_an_init_folder(toy_folder, tmp_path):
     from texfusion_rt.models import load_model
 
     out = tmp_path / "again"
-    cmd = [sys.executable, "-m", "texfusion_rt.cli.main", "export", "toy", str(out), "--init", str(toy_folder),
-           "--meshes", "2", "--views-per-mesh", "4", "--unet-steps", "2", *TINY_ARCHITECTURE,
-           "--attention-binding", "0.5", "--unet-caption-mix", "named=0,two_tone=1,free=1", "--seed", "6", "-q",
-           "--clip-vocab", str(TOKENIZER)]
-    res = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ, OMP_WAIT_POLICY="PASSIVE"),
-                         timeout=600)
-    assert res.returncode == 0, res.stderr[-2000:]
-    before = json.loads((toy_folder / "manifest.json").read_text())
-    after = json.loads((out / "manifest.json").read_text())
+    before, after = _train_on(toy_folder, out, "--unet-steps", "2", "--attention-binding", "0.5",
+                              "--unet-caption-mix", "named=0,two_tone=1,free=1", "--seed", "6")
     tr = after["training"]
     assert tr["recipe"]["init"] == str(toy_folder) and tr["vae"]["from_init"] == str(toy_folder)
     assert tr["vae"]["steps"] == 0 and set(tr["vae"]["init_read"]) == {"text_encoder", "unet", "vae_encoder", "vae_decoder"}
@@ -499,16 +503,8 @@ def test_export_toy_trains_on_from_an_init_folder(toy_folder, tmp_path):
 def test_export_toy_trains_an_init_folders_decoder_alone(toy_folder, tmp_path):
     """``--init --vae-decoder-steps N --unet-steps 0``: the decoder trains on, and everything else
     (text encoder, UNet, VAE encoder, scaling factor) re-exports to the init folder's bytes."""
-    out = tmp_path / "decoder"
-    cmd = [sys.executable, "-m", "texfusion_rt.cli.main", "export", "toy", str(out), "--init", str(toy_folder),
-           "--meshes", "2", "--views-per-mesh", "4", "--vae-recipe", "plane-split", "--split-meshes", "2",
-           "--vae-decoder-steps", "2", "--unet-steps", "0", *TINY_ARCHITECTURE, "--seed", "7", "-q",
-           "--clip-vocab", str(TOKENIZER)]
-    res = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ, OMP_WAIT_POLICY="PASSIVE"),
-                         timeout=600)
-    assert res.returncode == 0, res.stderr[-2000:]
-    before = json.loads((toy_folder / "manifest.json").read_text())
-    after = json.loads((out / "manifest.json").read_text())
+    before, after = _train_on(toy_folder, tmp_path / "decoder", "--vae-recipe", "plane-split", "--split-meshes", "2",
+                              "--vae-decoder-steps", "2", "--unet-steps", "0", "--seed", "7")
     tr = after["training"]
     assert tr["recipe"]["vae_decoder_steps"] == 2 and tr["recipe"]["unet_steps"] == 0
     assert tr["vae"]["decoder"]["steps"] == 2 and np.isfinite(tr["vae"]["decoder"]["final_mse"])
