@@ -67,8 +67,8 @@ class ToyRecipe:
     vae_balance: float = 0.0
     # channels of the VAE's four blocks (TOY["vae"]'s 16,32,32,32 by default); its 4 latent
     # channels and scale factor 8 are SD2's and stay. Measured: `export toy OUT --seed 0
-    # --vae-recipe plane-split --vae-widths 24,48,48,48 --unet-steps 1` (933 s in all, 2400 VAE
-    # steps at about 0.22 s each, against about 0.15 at the default widths): 28.05 dB on the first
+    # --vae-recipe plane-split --vae-widths 24,48,48,48 --unet-steps 1` (933 s in all, part of it
+    # beside a test run; the 2400 VAE steps about 10 minutes): 28.05 dB on the first
     # 512 toy pictures (the default widths' plane-split VAE 26.20 and 25.71 dB in two runs),
     # scaling factor 0.7342. The exact split's round trip, baked (bench_toy.py
     # --two-tone-ceiling): at 16x16 latents bunny red C83 over blue C104 (0.95/1.00), yellow C81
