@@ -144,6 +144,8 @@ def _toy_recipe(args):
             recipe = replace(recipe, **{name: value})
     if args.vae_decoder_steps is not None and args.init is None:
         raise ConfigError("--vae-decoder-steps: trains an --init folder's decoder on; give --init")
+    if args.vae_from is not None and args.init is not None:
+        raise ConfigError("--vae-from: --init already gives the VAE; give one of the two")
     if args.split_meshes is not None:
         if args.split_meshes < 0:
             raise ConfigError(f"--split-meshes {args.split_meshes}: expected 0 or more")
@@ -175,8 +177,10 @@ def _toy_recipe(args):
     if args.unet_widths is not None:
         recipe = replace(recipe, unet_widths=_widths("--unet-widths", args.unet_widths, "32,48,64"))
     if args.image_size is not None:
-        if args.image_size < 64 or args.image_size % 32:
-            raise ConfigError(f"--image-size {args.image_size}: expected a multiple of 32, at least 64")
+        # latents an eighth of it, and the runtime takes a sample size that is a multiple of 8
+        if args.image_size < 64 or args.image_size % 64:
+            raise ConfigError(f"--image-size {args.image_size}: expected a multiple of 64 (latents a "
+                              "multiple of 8)")
         recipe = replace(recipe, image_size=args.image_size)
     if args.vae_widths is not None:
         recipe = replace(recipe, vae_widths=_widths("--vae-widths", args.vae_widths, "16,32,32,32"))
@@ -194,10 +198,16 @@ def _toy_recipe(args):
         if not (args.init / "manifest.json").is_file():
             raise ConfigError(f"--init {args.init}: not a model folder (no manifest.json)")
         recipe = replace(recipe, init=str(args.init))
+    if args.vae_from is not None:
+        if not (args.vae_from / "manifest.json").is_file():
+            raise ConfigError(f"--vae-from {args.vae_from}: not a model folder (no manifest.json)")
+        recipe = replace(recipe, vae_from=str(args.vae_from))
     if args.minutes is not None and args.minutes <= 0:
         raise ConfigError(f"--minutes {args.minutes}: expected a positive number")
     if recipe.init is not None:
         toy_recipe.init_manifest(args.init, recipe)
+    if recipe.vae_from is not None:
+        toy_recipe.vae_source_manifest(args.vae_from, recipe)
     return recipe
 
 
@@ -249,7 +259,7 @@ def register(subparsers) -> None:
                         "region-balanced loss, cosine decay, 2400 steps (keeps small colour regions)")
     t.add_argument("--vae-steps", dest="vae_steps", type=int, default=None, help="VAE training steps (1200; 2400 with --vae-recipe plane-split)")
     t.add_argument("--image-size", dest="image_size", type=int, default=None,
-                   help="pictures' side in pixels, a multiple of 32 (128); latents are an eighth of it")
+                   help="pictures' side in pixels, a multiple of 64 (128); latents are an eighth of it")
     t.add_argument("--vae-widths", dest="vae_widths", default=None,
                    help="channels of the VAE's four blocks, e.g. 24,48,48,48 (default 16,32,32,32)")
     t.add_argument("--split-meshes", dest="split_meshes", type=int, default=None,
@@ -283,6 +293,9 @@ def register(subparsers) -> None:
     t.add_argument("--init", type=Path, default=None,
                    help="a toy model folder to train on from (its VAE, UNet and text encoder; the "
                         "architecture options must match it)")
+    t.add_argument("--vae-from", dest="vae_from", type=Path, default=None,
+                   help="a toy model folder whose VAE to take as it is (same --vae-widths; any picture "
+                        "size): no VAE phase, the UNet and text encoder train from scratch on its latents")
     t.add_argument("--cameras", choices=("orbit", "rounds"), default=None,
                    help="training cameras: orbit (elevation mostly 10-50, any FOV between the tight and "
                         "the sphere fit) or rounds (the object preset's nine, as round 2 and round 1 place them)")

@@ -232,6 +232,13 @@ class ToyRecipe:
     # cyan, 0.90/0.34 (bundled 0.91/0.94, 0.96/0.87 | 0.52/0.98, 0.72/0.75, the same halves). So
     # the pale top over cyan is in the UNet's latents, not in their decoding. Not kept
     vae_decoder_steps: int = 0
+    # a toy model folder whose VAE (encoder and decoder) this recipe takes as it is, with the UNet
+    # and the text encoder trained from scratch on its latents (the VAE phase is skipped; the
+    # scaling factor is measured anew on this recipe's pictures). Its VAE widths must be the
+    # recipe's; its picture size may differ: the VAE is convolutional and trains on vae_crop
+    # crops, so a VAE trained at 128 pixels serves a recipe at 256 (32x32 latents) without the
+    # VAE phase's 10-14 minutes at that size. None: the recipe trains its own VAE (or takes init's)
+    vae_from: str | None = None
     minutes: float | None = None
 
     @property
@@ -251,6 +258,21 @@ PLANE_SPLIT_VAE = {"vae_steps": 2400, "vae_warmup": 50, "vae_decay": "cosine", "
 ARCHITECTURE = ("image_size", "unet_widths", "unet_heads", "text_layers", "vae_widths")  # recipe fields an init folder fixes
 
 
+def _toy_manifest(path: Path) -> dict:
+    """The manifest at ``path`` where `export toy` wrote it; ModelError otherwise."""
+    from texfusion_rt.errors import ModelError
+
+    try:
+        manifest = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        raise ModelError(f"{path}: cannot read a model manifest ({exc})") from None
+    if not isinstance(manifest, dict) or not isinstance(manifest.get("training"), dict) \
+            or manifest.get("backbone") != "sd2-depth":
+        raise ModelError(f"{path}: not a toy model folder (no training record); --init and --vae-from "
+                         "take one that `export toy` wrote")
+    return manifest
+
+
 def init_manifest(folder: Path, recipe: ToyRecipe) -> dict:
     """The manifest of the toy model folder ``folder``, checked before any work: ModelError where
     it is not a toy model or its architecture is not the recipe's."""
@@ -258,15 +280,24 @@ def init_manifest(folder: Path, recipe: ToyRecipe) -> dict:
     from texfusion_rt.models.manifest import MANIFEST_NAME
 
     path = folder / MANIFEST_NAME
-    try:
-        manifest = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError) as exc:
-        raise ModelError(f"{path}: cannot read a model manifest ({exc})") from None
-    if not isinstance(manifest.get("training"), dict) or manifest.get("backbone") != "sd2-depth":
-        raise ModelError(f"{path}: not a toy model folder (no training record); --init takes one that "
-                         "`export toy` wrote")
+    manifest = _toy_manifest(path)
     theirs = {**asdict(ToyRecipe()), **manifest["training"].get("recipe", {})}
     for name in ARCHITECTURE:
         if list(np.atleast_1d(theirs[name])) != list(np.atleast_1d(getattr(recipe, name))):
             raise ModelError(f"{path}: {name} is {theirs[name]}, the recipe's is {getattr(recipe, name)}")
+    return manifest
+
+
+def vae_source_manifest(folder: Path, recipe: ToyRecipe) -> dict:
+    """The manifest of the toy model folder ``folder`` whose VAE ``recipe.vae_from`` takes, checked
+    before any work: ModelError where it is not a toy model or its VAE widths are not the recipe's
+    (its picture size and UNet may differ)."""
+    from texfusion_rt.errors import ModelError
+    from texfusion_rt.models.manifest import MANIFEST_NAME
+
+    path = folder / MANIFEST_NAME
+    manifest = _toy_manifest(path)
+    theirs = {**asdict(ToyRecipe()), **manifest["training"].get("recipe", {})}
+    if list(theirs["vae_widths"]) != list(recipe.vae_widths):
+        raise ModelError(f"{path}: vae_widths is {theirs['vae_widths']}, the recipe's is {recipe.vae_widths}")
     return manifest

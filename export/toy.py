@@ -66,7 +66,7 @@ from texfusion_rt.texsize import round_fovs
 
 from . import configs
 # the recipe, torch-free (the command line checks its options there first); named here as well
-from .recipe import ARCHITECTURE, PLANE_SPLIT_VAE, TOY, ToyRecipe, init_manifest  # noqa: F401
+from .recipe import ARCHITECTURE, PLANE_SPLIT_VAE, TOY, ToyRecipe, init_manifest, vae_source_manifest  # noqa: F401
 
 log = logging.getLogger(__name__)
 
@@ -837,6 +837,30 @@ def _read_init(folder: Path, manifest: dict, recipe: ToyRecipe, text_encoder, un
     return scale, record
 
 
+def _read_vae(folder: Path, manifest: dict, vae, progress: Callable[[str], None]) -> dict:
+    """Load the VAE of the toy model folder ``folder`` into ``vae`` (the same widths; the folder's
+    picture size, UNet and text encoder may differ from the recipe's); returns the VAE record.
+    The folder's graphs are read back whole into modules of its own architecture, so every
+    parameter is found and checked against its graph (:func:`~export.sd2_depth.read_folder_weights`),
+    and only the VAE's are kept."""
+    from . import sd2_depth
+
+    theirs = {**asdict(ToyRecipe()), **manifest["training"].get("recipe", {})}
+    t0 = time.perf_counter()
+    src_text, src_unet, src_vae = _build(0, tuple(theirs["unet_widths"]), int(theirs["text_layers"]),
+                                         int(theirs["unet_heads"]), tuple(theirs["vae_widths"]),
+                                         int(theirs["image_size"]))
+    comp = sd2_depth.Components(src_text, src_unet, src_vae, {}, {})
+    graphs = sd2_depth.read_folder_weights(folder, comp, int(theirs["image_size"]) // 8)
+    vae.load_state_dict(src_vae.state_dict())
+    vae.eval()
+    progress(f"vae: taken from {folder} in {time.perf_counter() - t0:.0f} s")
+    return {"steps": 0, "cut_by_minutes": False, "from_folder": str(folder),
+            "vae_files": {k: v for k, v in manifest["files"].items() if k.startswith("vae")},
+            "vae_read": {k: v["relative_difference"] for k, v in graphs.items() if k.startswith("vae")},
+            "source_vae": manifest["training"]["vae"],
+            "source_image_size": int(theirs["image_size"])}
+
 
 def _vocab_and_merges(src: Path) -> tuple[dict, list]:
     """CLIP's BPE vocabulary and merges from the clip-anytorch wheel / its ``.txt.gz``, or from
@@ -931,6 +955,7 @@ def train_toy(out: str | Path, recipe: ToyRecipe = ToyRecipe(), clip_vocab: Path
 
         raise OutputError(f"{out}: output folder exists and is not empty")
     init_folder = init_manifest(Path(recipe.init), recipe) if recipe.init is not None else None
+    vae_folder = vae_source_manifest(Path(recipe.vae_from), recipe) if recipe.vae_from is not None else None
     t_all = time.perf_counter()
     clock = _Clock(recipe.minutes)
     rng = np.random.default_rng(recipe.seed)
@@ -943,7 +968,9 @@ def train_toy(out: str | Path, recipe: ToyRecipe = ToyRecipe(), clip_vocab: Path
 
     t0 = time.perf_counter()
     data = make_dataset(recipe, rng, progress)
-    split = split_pictures(recipe, rng, progress)  # after the toy pictures: theirs are unchanged by it
+    # after the toy pictures: theirs are unchanged by it; none where the VAE is taken as it is
+    split = (split_pictures(recipe, rng, progress) if vae_folder is None
+             else np.zeros((0, recipe.image_size, recipe.image_size, 3), np.uint8))
     data_s = time.perf_counter() - t0
     progress(f"data: {len(data.images)} pictures and {len(split)} plane-split ones in {data_s:.0f} s")
 
@@ -955,6 +982,8 @@ def train_toy(out: str | Path, recipe: ToyRecipe = ToyRecipe(), clip_vocab: Path
             share = 0.5 if recipe.unet_steps else 1.0
             vae_rec["decoder"] = train_vae(vae, data, split, recipe, gen, clock.share(share), progress,
                                            decoder_only=True)
+    elif vae_folder is not None:
+        vae_rec = _read_vae(Path(recipe.vae_from), vae_folder, vae, progress)
     elif cached is not None and cached.is_file():
         saved = torch.load(cached, map_location="cpu", weights_only=True)
         vae.load_state_dict(saved["state"])

@@ -515,6 +515,46 @@ def test_export_toy_trains_an_init_folders_decoder_alone(toy_folder, tmp_path):
     assert after["files"]["vae_decoder.onnx"] != before["files"]["vae_decoder.onnx"]
 
 
+def test_export_toy_takes_a_vae_from_a_folder_of_another_picture_size(toy_folder, tmp_path):
+    """``--vae-from``: the folder's VAE, trained at 64 pixels, re-exports to its bytes in a model
+    whose pictures are 128 pixels (16x16 latents), whose UNet (other widths) and text encoder
+    train from scratch, and whose scaling factor is measured on its own pictures."""
+    from texfusion_rt.models import load_model
+
+    out = tmp_path / "wider"
+    cmd = [sys.executable, "-m", "texfusion_rt.cli.main", "export", "toy", str(out), "--vae-from", str(toy_folder),
+           "--meshes", "2", "--views-per-mesh", "4", "--image-size", "128", "--unet-widths", "16,16,16",
+           "--unet-heads", "4", "--vae-widths", "8,16,16,16", "--vae-recipe", "plane-split", "--unet-steps", "2",
+           "--seed", "8", "-q", "--clip-vocab", str(TOKENIZER)]
+    res = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ, OMP_WAIT_POLICY="PASSIVE"),
+                         timeout=600)
+    assert res.returncode == 0, res.stderr[-2000:]
+    before = json.loads((toy_folder / "manifest.json").read_text())
+    after = json.loads((out / "manifest.json").read_text())
+    tr = after["training"]
+    assert after["sample_size"] == 16 and tr["recipe"]["vae_from"] == str(toy_folder)
+    assert tr["vae"]["steps"] == 0 and tr["vae"]["from_folder"] == str(toy_folder)
+    assert tr["vae"]["source_image_size"] == 64 and set(tr["vae"]["vae_read"]) == {"vae_encoder", "vae_decoder"}
+    assert all(d < 1e-4 for d in tr["vae"]["vae_read"].values())
+    assert tr["data"]["plane_split_pictures"] == 0  # no VAE phase, no pictures for it
+    for graph in ("vae_encoder.onnx", "vae_decoder.onnx"):
+        assert after["files"][graph] == before["files"][graph], graph
+    assert after["scaling_factor"] != before["scaling_factor"]  # measured on the 128-pixel pictures
+    assert tr["unet"]["steps"] == 2 and tr["recipe"]["unet_widths"] == [16, 16, 16]
+    x = np.random.default_rng(0).standard_normal((1, 4, 16, 16)).astype(np.float32)
+    model = load_model(out)
+    eps = model.make_denoiser()(x, 500, np.zeros((1, 1, 16, 16), np.float32), ["a red object, front view"])
+    assert eps.shape == x.shape and np.isfinite(eps).all()
+    assert model.vae_decode(x).shape == (1, 3, 128, 128)
+    # a folder of other VAE widths, or --init beside it, is one line naming what is wrong
+    for extra, what in ((["--vae-widths", "16,32,32,32"], "vae_widths"),
+                        (["--vae-widths", "8,16,16,16", "--init", str(toy_folder)], "--vae-from")):
+        res = subprocess.run([sys.executable, "-m", "texfusion_rt.cli.main", "export", "toy", str(tmp_path / "m"),
+                              "--vae-from", str(toy_folder), *extra], capture_output=True, text=True, timeout=120)
+        assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1 and what in res.stderr, res.stderr
+        assert not (tmp_path / "m").exists()
+
+
 def test_export_toy_init_of_another_architecture_is_one_line(toy_folder, tmp_path):
     # the first field that differs is named, in the order image size, UNet widths, heads, text
     # layers, VAE widths
@@ -548,7 +588,8 @@ def test_export_toy_init_of_another_architecture_is_one_line(toy_folder, tmp_pat
                                           ("--pairs", "red/blue,red/blue"), ("--pairs", ""),
                                           ("--vae-decoder-steps", "0"), ("--vae-decoder-steps", "2"),
                                           ("--vae-widths", "16,32,32"), ("--vae-widths", "16,32,32,30"),
-                                          ("--image-size", "100"), ("--image-size", "32")])
+                                          ("--image-size", "100"), ("--image-size", "32"), ("--image-size", "96"),
+                                          ("--vae-from", "no-such-folder")])
 def test_export_toy_bad_option_is_one_line(tmp_path, option, value):
     res = subprocess.run([sys.executable, "-m", "texfusion_rt.cli.main", "export", "toy", str(tmp_path / "m"),
                           option, value], capture_output=True, text=True, timeout=120)
