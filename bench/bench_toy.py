@@ -104,6 +104,10 @@ def training_figures(model_dir: Path) -> None:
     elif "from_init" in v:  # trained on from another toy model: its VAE kept
         print(f"  vae    kept from {v['from_init']} ({v['init_vae']['steps']} steps there), PSNR {v['psnr_db']:.2f} dB, "
               f"scaling factor {v['scaling_factor']:.4f}")
+    elif "from_folder" in v:  # another toy model's VAE taken as it is
+        print(f"  vae    taken from {v['from_folder']} ({v['source_vae']['steps']} steps there at "
+              f"{v['source_image_size']} pixels, {v['source_vae']['psnr_db']:.2f} dB), PSNR here {v['psnr_db']:.2f} dB, "
+              f"scaling factor {v['scaling_factor']:.4f}, encoding {v['encode_s']:.0f} s")
     else:
         print(f"  vae    {v['steps']} steps: {v['wall_s']:.0f} s, final L2 {v['final_mse']:.4f}, PSNR {v['psnr_db']:.2f} dB, "
               f"scaling factor {v['scaling_factor']:.4f}")

@@ -237,7 +237,19 @@ class ToyRecipe:
     # scaling factor is measured anew on this recipe's pictures). Its VAE widths must be the
     # recipe's; its picture size may differ: the VAE is convolutional and trains on vae_crop
     # crops, so a VAE trained at 128 pixels serves a recipe at 256 (32x32 latents) without the
-    # VAE phase's 10-14 minutes at that size. None: the recipe trains its own VAE (or takes init's)
+    # VAE phase's 10-14 minutes at that size. None: the recipe trains its own VAE (or takes init's).
+    # Measured, the first toy model at 32x32 latents: `export toy OUT --seed 0 --vae-recipe
+    # plane-split --vae-widths 24,48,48,48 --vae-from FOLDER --image-size 256 --pairs <the 8 pairs>
+    # --cameras rounds --minutes 100`, FOLDER the wide plane-split VAE's (28.05 dB at 128 pixels):
+    # 5630 s in all (data 561 s, encoding 490 s, all 4800 UNet steps 4499 s at 0.75-1.5 s a step,
+    # eps MSE 0.0254), PSNR 29.84 dB on its 256-pixel pictures, scaling factor 0.7943. SIMS at 20
+    # steps (the model's 32x32 latents): named 8/8 | 8/8 (fraction 0.99, chroma 79 | 78); two-tone
+    # 0.98/0.90 orange C85 over blue C71, 1.00/0.80 yellow C81 over cyan C19 | 0.74/0.99 orange C61
+    # over cyan C56, 0.89/0.96 yellow C81 over cyan C25 on bunny | suzanne (the bundled model:
+    # 0.91/0.94, 0.96/0.87 | 0.52/0.98, 0.72/0.75, pink or cyan over cyan): the split sits nearer
+    # mid-height than any 16x16 model's, the upper red comes out orange and the lower purple cyan;
+    # gate 14 | 15 of 16 clean (under the 15 on bunny) with 7 | 6 classes. Its folder is 13 MB,
+    # over the bundle's 12. Not kept
     vae_from: str | None = None
     minutes: float | None = None
 
