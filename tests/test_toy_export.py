@@ -158,7 +158,8 @@ def test_default_recipe_is_the_bundled_models():
                      "unet_heads": TOY["unet"]["attention_head_dim"],
                      "cameras": "orbit", "text_layers": TOY["text_encoder"]["num_hidden_layers"],
                      "text_identity": 0.0, "attention_binding": 0.0, "init": None, "pairs": None,
-                     "vae_decoder_steps": 0, "vae_widths": tuple(TOY["vae"]["block_out_channels"])}
+                     "vae_decoder_steps": 0, "vae_widths": tuple(TOY["vae"]["block_out_channels"]),
+                     "vae_from": None}
     assert set(PLANE_SPLIT_VAE) <= set(default)
 
 
