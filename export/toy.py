@@ -968,8 +968,10 @@ def train_toy(out: str | Path, recipe: ToyRecipe = ToyRecipe(), clip_vocab: Path
 
     t0 = time.perf_counter()
     data = make_dataset(recipe, rng, progress)
-    # after the toy pictures: theirs are unchanged by it; none where the VAE is taken as it is
-    split = (split_pictures(recipe, rng, progress) if vae_folder is None
+    # after the toy pictures: theirs are unchanged by it; only where a VAE phase trains on them
+    # (not where the VAE is taken as it is, from --vae-from or from --init without decoder steps)
+    vae_trains = vae_folder is None and (recipe.init is None or recipe.vae_decoder_steps > 0)
+    split = (split_pictures(recipe, rng, progress) if vae_trains
              else np.zeros((0, recipe.image_size, recipe.image_size, 3), np.uint8))
     data_s = time.perf_counter() - t0
     progress(f"data: {len(data.images)} pictures and {len(split)} plane-split ones in {data_s:.0f} s")
