@@ -285,6 +285,12 @@ def _toy_manifest(path: Path) -> dict:
     return manifest
 
 
+def recipe_of(manifest: dict) -> dict:
+    """The recipe a toy model folder's manifest records, with today's defaults for the fields added
+    after it was written (a folder older than a field trained without it, at its default)."""
+    return {**asdict(ToyRecipe()), **manifest["training"].get("recipe", {})}
+
+
 def init_manifest(folder: Path, recipe: ToyRecipe) -> dict:
     """The manifest of the toy model folder ``folder``, checked before any work: ModelError where
     it is not a toy model or its architecture is not the recipe's."""
@@ -293,7 +299,7 @@ def init_manifest(folder: Path, recipe: ToyRecipe) -> dict:
 
     path = folder / MANIFEST_NAME
     manifest = _toy_manifest(path)
-    theirs = {**asdict(ToyRecipe()), **manifest["training"].get("recipe", {})}
+    theirs = recipe_of(manifest)
     for name in ARCHITECTURE:
         if list(np.atleast_1d(theirs[name])) != list(np.atleast_1d(getattr(recipe, name))):
             raise ModelError(f"{path}: {name} is {theirs[name]}, the recipe's is {getattr(recipe, name)}")
@@ -309,7 +315,7 @@ def vae_source_manifest(folder: Path, recipe: ToyRecipe) -> dict:
 
     path = folder / MANIFEST_NAME
     manifest = _toy_manifest(path)
-    theirs = {**asdict(ToyRecipe()), **manifest["training"].get("recipe", {})}
+    theirs = recipe_of(manifest)
     if list(theirs["vae_widths"]) != list(recipe.vae_widths):
         raise ModelError(f"{path}: vae_widths is {theirs['vae_widths']}, the recipe's is {recipe.vae_widths}")
     return manifest

@@ -66,7 +66,8 @@ from texfusion_rt.texsize import round_fovs
 
 from . import configs
 # the recipe, torch-free (the command line checks its options there first); named here as well
-from .recipe import ARCHITECTURE, PLANE_SPLIT_VAE, TOY, ToyRecipe, init_manifest, vae_source_manifest  # noqa: F401
+from .recipe import (ARCHITECTURE, PLANE_SPLIT_VAE, TOY, ToyRecipe, init_manifest, recipe_of,  # noqa: F401
+                     vae_source_manifest)
 
 log = logging.getLogger(__name__)
 
@@ -845,7 +846,7 @@ def _read_vae(folder: Path, manifest: dict, vae, progress: Callable[[str], None]
     and only the VAE's are kept."""
     from . import sd2_depth
 
-    theirs = {**asdict(ToyRecipe()), **manifest["training"].get("recipe", {})}
+    theirs = recipe_of(manifest)
     t0 = time.perf_counter()
     src_text, src_unet, src_vae = _build(0, tuple(theirs["unet_widths"]), int(theirs["text_layers"]),
                                          int(theirs["unet_heads"]), tuple(theirs["vae_widths"]),
