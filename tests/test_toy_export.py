@@ -485,8 +485,10 @@ def test_export_toy_trains_on_from_an_init_folder(toy_folder, tmp_path):
 
     out = tmp_path / "again"
     before, after = _train_on(toy_folder, out, "--unet-steps", "2", "--attention-binding", "0.5",
-                              "--unet-caption-mix", "named=0,two_tone=1,free=1", "--seed", "6")
+                              "--unet-caption-mix", "named=0,two_tone=1,free=1", "--seed", "6",
+                              "--vae-recipe", "plane-split", "--split-meshes", "2")
     tr = after["training"]
+    assert tr["data"]["plane_split_pictures"] == 0  # the VAE as it is: no pictures for a VAE phase
     assert tr["recipe"]["init"] == str(toy_folder) and tr["vae"]["from_init"] == str(toy_folder)
     assert tr["vae"]["steps"] == 0 and set(tr["vae"]["init_read"]) == {"text_encoder", "unet", "vae_encoder", "vae_decoder"}
     assert all(d < 1e-4 for d in tr["vae"]["init_read"].values())
@@ -509,6 +511,7 @@ def test_export_toy_trains_an_init_folders_decoder_alone(toy_folder, tmp_path):
     tr = after["training"]
     assert tr["recipe"]["vae_decoder_steps"] == 2 and tr["recipe"]["unet_steps"] == 0
     assert tr["vae"]["decoder"]["steps"] == 2 and np.isfinite(tr["vae"]["decoder"]["final_mse"])
+    assert tr["data"]["plane_split_pictures"] == 2 * tr["recipe"]["split_views"]  # the decoder's
     assert tr["unet"] == {"steps": 0, "kept_from_init": str(toy_folder)}
     assert after["scaling_factor"] == before["scaling_factor"]
     for graph in ("text_encoder.onnx", "unet.onnx", "vae_encoder.onnx"):
