@@ -553,10 +553,38 @@ def test_export_toy_takes_a_vae_from_a_folder_of_another_picture_size(toy_folder
     # a folder of other VAE widths, or --init beside it, is one line naming what is wrong
     for extra, what in ((["--vae-widths", "16,32,32,32"], "vae_widths"),
                         (["--vae-widths", "8,16,16,16", "--init", str(toy_folder)], "--vae-from")):
-        res = subprocess.run([sys.executable, "-m", "texfusion_rt.cli.main", "export", "toy", str(tmp_path / "m"),
-                              "--vae-from", str(toy_folder), *extra], capture_output=True, text=True, timeout=120)
-        assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1 and what in res.stderr, res.stderr
+        line = _refused(["export", "toy", str(tmp_path / "m"), "--vae-from", str(toy_folder), *extra])
+        assert what in line, line
         assert not (tmp_path / "m").exists()
+
+
+def _refused(argv: list[str]) -> str:
+    """The one stderr line with which ``texfusion-rt ARGV`` (run in this process) refuses its
+    options, exit status 2, before any training: options that pass the checks fail the test at
+    once instead of training (the exporter is never reached)."""
+    import contextlib
+    import io
+
+    from texfusion_rt.cli import export_cmd
+    from texfusion_rt.cli.main import main
+
+    def training_would_start():
+        raise AssertionError(f"the options passed every check: {argv}")
+
+    err = io.StringIO()
+    saved = export_cmd._exporter
+    export_cmd._exporter = training_would_start
+    try:
+        with contextlib.redirect_stderr(err):
+            try:
+                code = main(argv)
+            except SystemExit as exc:  # argparse's own refusals (a choice not offered)
+                code = exc.code
+    finally:
+        export_cmd._exporter = saved
+    lines = err.getvalue().strip().splitlines()
+    assert code == 2 and len(lines) == 1 and "Traceback" not in err.getvalue(), (code, err.getvalue())
+    return lines[0]
 
 
 def test_export_toy_init_of_another_architecture_is_one_line(toy_folder, tmp_path):
@@ -568,10 +596,8 @@ def test_export_toy_init_of_another_architecture_is_one_line(toy_folder, tmp_pat
                         (TINY_ARCHITECTURE[:8], "vae_widths"),
                         (TINY_ARCHITECTURE, "not a toy model")):
         init = toy_folder if what != "not a toy model" else REPO / "models" / "tiny-sd2-depth"
-        res = subprocess.run([sys.executable, "-m", "texfusion_rt.cli.main", "export", "toy", str(tmp_path / "m"),
-                              "--init", str(init), *extra], capture_output=True, text=True, timeout=120)
-        assert res.returncode == 2, res.stderr
-        assert len(res.stderr.strip().splitlines()) == 1 and what in res.stderr and "manifest.json" in res.stderr
+        line = _refused(["export", "toy", str(tmp_path / "m"), "--init", str(init), *extra])
+        assert what in line and "manifest.json" in line, line
         assert not (tmp_path / "m").exists()
 
 
@@ -595,8 +621,16 @@ def test_export_toy_init_of_another_architecture_is_one_line(toy_folder, tmp_pat
                                           ("--image-size", "100"), ("--image-size", "32"), ("--image-size", "96"),
                                           ("--vae-from", "no-such-folder")])
 def test_export_toy_bad_option_is_one_line(tmp_path, option, value):
+    line = _refused(["export", "toy", str(tmp_path / "m"), option, value])
+    assert option in line, line
+    assert not (tmp_path / "m").exists()
+
+
+def test_export_toy_bad_option_is_one_line_from_the_command(tmp_path):
+    """The same refusal from the installed command in a process of its own (the checks above run
+    in this one): exit status 2, one line, no output folder."""
     res = subprocess.run([sys.executable, "-m", "texfusion_rt.cli.main", "export", "toy", str(tmp_path / "m"),
-                          option, value], capture_output=True, text=True, timeout=120)
+                          "--text-lr", "nan"], capture_output=True, text=True, timeout=120)
     assert res.returncode == 2
-    assert len(res.stderr.strip().splitlines()) == 1 and option in res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1 and "--text-lr" in res.stderr, res.stderr
     assert not (tmp_path / "m").exists()
