@@ -143,7 +143,14 @@ class ToyRecipe:
     # bunny red/blue are red over blue, and the lower colour climbs on all four: SIMS at 20 steps
     # 0.68/1.00, 0.63/1.00 | 0.43/0.98, 0.37/0.99, named 8/8 | 8/8; trained on from it with
     # --cameras rounds (2237 steps) 0.77/1.00, 0.73/1.00 | 0.55/0.97, 0.44/0.99, and on again with
-    # --boundary-weight 2 (1812 steps) 0.80/1.00, 0.74/1.00 | 0.58/0.97, 0.44/0.99. Not kept
+    # --boundary-weight 2 (1812 steps) 0.80/1.00, 0.74/1.00 | 0.58/0.97, 0.44/0.99. Not kept.
+    # At 32x32 latents (the model of ``vae_from`` below) trained on with the two tested pairs
+    # alone (--init on it, --pairs red/blue,yellow/purple, --unet-caption-mix
+    # named=0.25,two_tone=0.35,free=0.4, --minutes 45: 1217 UNet steps, 1276 s, eps MSE 0.0247) the
+    # halves are their own colours on all four cases: SIMS at 20 steps 0.98/0.93 red over blue,
+    # 1.00/0.83 yellow over purple | 0.72/0.99 red over blue, 0.87/0.97 yellow over purple; named
+    # 8/8 | 8/8, gate 15 | 15 of 16 clean. Bunny red/blue clears the bar; suzanne's split still
+    # sits high at 10 and 50 steps and under `independent` alike (models/README.md). Not kept
     pairs: tuple | None = None
     # learning rate of the text encoder, trained with the UNet from its random initialisation.
     # Measured: at 1e-3 (seed 0, --minutes 42 on a slower machine, which cut the VAE at 1087 steps,
