@@ -45,18 +45,6 @@ SD2_SCHEDULER = {"num_train_timesteps": 1000, "beta_start": 0.00085, "beta_end":
                  "beta_schedule": "scaled_linear"}
 
 
-# The test modules that take minutes of one worker (the bundled toy model's texture runs, the toy
-# toolchain's training runs), collected first. ``--dist loadfile`` hands whole modules to the
-# workers in collection order, a few at a time, so two long modules collected last (as their
-# names sort) can both land on one worker while the other has nothing left to do.
-LONGEST_FIRST = ("test_toy_model.py", "test_toy_export.py")
-
-
-def pytest_collection_modifyitems(config, items):
-    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
-    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: the rest keep their order
-
-
 def modules_loaded_by(module: str, after: str | None = None) -> list[str]:
     """Top-level packages outside the standard library (ours as dotted names) that importing
     ``module`` loads in a fresh interpreter; with ``after``, those it adds to what importing
