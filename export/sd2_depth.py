@@ -18,6 +18,7 @@ import importlib.util
 import json
 import logging
 import platform
+import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -228,6 +229,10 @@ def _versions() -> dict:
     return out
 
 
+# the graphs of an sd2-depth model folder, by role (the manifest's ``graphs`` keys)
+GRAPH_ROLES = ("text_encoder", "unet", "vae_encoder", "vae_decoder")
+
+
 def graph_examples(te, unet, vae, cnet, dtype: torch.dtype, example_latent: int) -> dict:
     """role -> (graph module, example inputs) of each graph :func:`write_folder` exports (batch 2,
     ``example_latent`` latents); :func:`read_folder_weights` traces the same ones."""
@@ -260,7 +265,8 @@ def graph_examples(te, unet, vae, cnet, dtype: torch.dtype, example_latent: int)
     return examples
 
 
-def read_folder_weights(folder: str | Path, comp: Components, example_latent: int) -> dict:
+def read_folder_weights(folder: str | Path, comp: Components, example_latent: int,
+                        roles: tuple[str, ...] = GRAPH_ROLES) -> dict:
     """Load into ``comp``'s modules (built with the folder's architecture) the weights of the
     sd2-depth model folder ``folder`` that :func:`write_folder` wrote from such modules.
 
@@ -270,7 +276,9 @@ def read_folder_weights(folder: str | Path, comp: Components, example_latent: in
     probe's graph equal to a parameter (or to its transpose) is that parameter, and the folder's
     graph feeds the same node input from the trained value. Every parameter must be found, the two
     graphs must have the same nodes, and the loaded modules must reproduce the folder's graphs on
-    their examples (onnxruntime against torch). Returns per graph its parameter count and largest
+    their examples (onnxruntime against torch). ``roles``: the graphs to read, and so the modules
+    loaded (``("vae_encoder", "vae_decoder")`` loads the VAE alone and leaves the other modules as
+    they are, without exporting their probes). Returns per graph its parameter count and largest
     output difference. Raises ModelError where any of that fails."""
     import copy
     import tempfile
@@ -284,7 +292,12 @@ def read_folder_weights(folder: str | Path, comp: Components, example_latent: in
     manifest = _read_json(folder / MANIFEST_NAME)
     if manifest.get("backbone") != "sd2-depth":
         raise ModelError(f"{folder}: backbone {manifest.get('backbone')!r}; weights are read back from sd2-depth folders only")
-    modules = {"text_encoder": comp.text_encoder, "unet": comp.unet, "vae": comp.vae}
+    unknown = sorted(set(roles) - set(GRAPH_ROLES))
+    if unknown:
+        raise ValueError(f"unknown graph roles {unknown}; expected some of {GRAPH_ROLES}")
+    module_of = {"text_encoder": "text_encoder", "unet": "unet", "vae_encoder": "vae", "vae_decoder": "vae"}
+    modules = {k: m for k, m in (("text_encoder", comp.text_encoder), ("unet", comp.unet), ("vae", comp.vae))
+               if k in {module_of[r] for r in roles}}
     probe = {k: copy.deepcopy(m) for k, m in modules.items()}
     g = torch.Generator().manual_seed(1234)
     keys: dict = {}  # bytes of a probe parameter (or of its transpose) -> (module, parameter, transposed)
@@ -297,12 +310,15 @@ def read_folder_weights(folder: str | Path, comp: Components, example_latent: in
                     keys[p.detach().T.contiguous().numpy().tobytes()] = (k, name, True)
     specs = sd2_depth_graphs(int(comp.text_encoder.config.hidden_size),
                              latent_channels=int(comp.vae.config.latent_channels))
-    probe_examples = graph_examples(probe["text_encoder"], probe["unet"], probe["vae"], None, torch.float32,
-                                    example_latent)
+    # (a module not read keeps its own weights here: its graph is not exported)
+    probe_examples = graph_examples(probe.get("text_encoder", comp.text_encoder), probe.get("unet", comp.unet),
+                                    probe.get("vae", comp.vae), None, torch.float32, example_latent)
     found: dict = {}  # (module, parameter) -> array
     report = {}
     with tempfile.TemporaryDirectory(prefix="texfusion-weights-") as td:
         for role, (module, example) in probe_examples.items():
+            if role not in roles:
+                continue
             path = Path(td) / specs[role].file
             export_graph(module, example, specs[role], path)
             ours, theirs = onnx.load(str(path)).graph, onnx.load(str(folder / manifest["graphs"][role]["file"])).graph
@@ -333,6 +349,8 @@ def read_folder_weights(folder: str | Path, comp: Components, example_latent: in
                 p.copy_(torch.from_numpy(np.array(found[(k, name)], dtype=np.float32)).reshape(p.shape))
     for role, (module, example) in graph_examples(comp.text_encoder, comp.unet, comp.vae, None, torch.float32,
                                                   example_latent).items():
+        if role not in roles:
+            continue
         session = ort.InferenceSession(str(folder / manifest["graphs"][role]["file"]),
                                        providers=["CPUExecutionProvider"])
         feeds = {t.name: x.numpy() for t, x in zip(specs[role].inputs, example)}
@@ -349,11 +367,15 @@ def read_folder_weights(folder: str | Path, comp: Components, example_latent: in
 
 
 def write_folder(comp: Components, out: str | Path, *, fp16: bool = False, opset: int = MIN_OPSET,
-                 clip_vocab: Path | None = None, example_latent: int = 8) -> Path:
+                 clip_vocab: Path | None = None, example_latent: int = 8,
+                 copied: dict[str, Path] | None = None) -> Path:
     """Export ``comp`` to the model folder ``out`` (created; must be empty or absent).
 
     Graph example inputs use batch 2 and ``example_latent`` x ``example_latent`` latents (batch,
-    height and width are dynamic axes). Returns the manifest path.
+    height and width are dynamic axes). ``copied``: role -> a graph file exported at this opset and
+    precision from the weights ``comp`` holds for the role (a folder's graph that
+    :func:`read_folder_weights` read them from), copied as it is instead of exported again
+    (with its external data, if any). Returns the manifest path.
     """
     from texfusion_rt.errors import OutputError
 
@@ -390,7 +412,15 @@ def write_folder(comp: Components, out: str | Path, *, fp16: bool = False, opset
     graphs = {}
     for role, (module, example) in examples.items():
         spec = specs[role]
-        export_graph(module, example, spec, out / spec.file, opset=opset)
+        if role in (copied or {}):
+            src = Path(copied[role])
+            shutil.copyfile(src, out / spec.file)
+            data = src.with_name(src.name + ".data")  # the graph names its external data by this name
+            if data.is_file():
+                shutil.copyfile(data, out / (spec.file + ".data"))
+            log.info("copied %s from %s", spec.file, src)
+        else:
+            export_graph(module, example, spec, out / spec.file, opset=opset)
         graphs[role] = {"file": spec.file,
                         "inputs": [t.to_json() for t in spec.inputs],
                         "outputs": [t.to_json() for t in spec.outputs]}

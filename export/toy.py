@@ -841,9 +841,9 @@ def _read_init(folder: Path, manifest: dict, recipe: ToyRecipe, text_encoder, un
 def _read_vae(folder: Path, manifest: dict, vae, progress: Callable[[str], None]) -> dict:
     """Load the VAE of the toy model folder ``folder`` into ``vae`` (the same widths; the folder's
     picture size, UNet and text encoder may differ from the recipe's); returns the VAE record.
-    The folder's graphs are read back whole into modules of its own architecture, so every
-    parameter is found and checked against its graph (:func:`~export.sd2_depth.read_folder_weights`),
-    and only the VAE's are kept."""
+    The folder's two VAE graphs are read back into a VAE of its own architecture, so every VAE
+    parameter is found and checked against its graph (:func:`~export.sd2_depth.read_folder_weights`
+    with the VAE's roles: the folder's UNet and text encoder are neither read nor probed)."""
     from . import sd2_depth
 
     theirs = recipe_of(manifest)
@@ -852,7 +852,8 @@ def _read_vae(folder: Path, manifest: dict, vae, progress: Callable[[str], None]
                                          int(theirs["unet_heads"]), tuple(theirs["vae_widths"]),
                                          int(theirs["image_size"]))
     comp = sd2_depth.Components(src_text, src_unet, src_vae, {}, {})
-    graphs = sd2_depth.read_folder_weights(folder, comp, int(theirs["image_size"]) // 8)
+    graphs = sd2_depth.read_folder_weights(folder, comp, int(theirs["image_size"]) // 8,
+                                           roles=("vae_encoder", "vae_decoder"))
     vae.load_state_dict(src_vae.state_dict())
     vae.eval()
     progress(f"vae: taken from {folder} in {time.perf_counter() - t0:.0f} s")
@@ -861,6 +862,27 @@ def _read_vae(folder: Path, manifest: dict, vae, progress: Callable[[str], None]
             "vae_read": {k: v["relative_difference"] for k, v in graphs.items() if k.startswith("vae")},
             "source_vae": manifest["training"]["vae"],
             "source_image_size": int(theirs["image_size"])}
+
+
+def _untrained_graphs(recipe: ToyRecipe, init_manifest: dict | None, vae_manifest: dict | None) -> dict:
+    """role -> the graph file of the ``--init`` or ``--vae-from`` folder for each module this run
+    read from that folder (:func:`~export.sd2_depth.read_folder_weights` checked the read-back
+    against these files) and did not train: the model folder gets the file itself instead of
+    an export of the same weights. None where the folder was exported at another opset or
+    precision."""
+    from .graphs import MIN_OPSET
+
+    if init_manifest is not None:
+        folder, manifest = Path(recipe.init), init_manifest
+        roles = ["vae_encoder"] + ([] if recipe.vae_decoder_steps else ["vae_decoder"])
+        roles += [] if recipe.unet_steps else ["text_encoder", "unet"]
+    elif vae_manifest is not None:
+        folder, manifest, roles = Path(recipe.vae_from), vae_manifest, ["vae_encoder", "vae_decoder"]
+    else:
+        return {}
+    if manifest.get("exporter", {}).get("opset") != MIN_OPSET or manifest.get("precision") != "fp32":
+        return {}
+    return {role: folder / manifest["graphs"][role]["file"] for role in roles}
 
 
 def _vocab_and_merges(src: Path) -> tuple[dict, list]:
@@ -1039,7 +1061,10 @@ def train_toy(out: str | Path, recipe: ToyRecipe = ToyRecipe(), clip_vocab: Path
             "vae": vae_rec,
             "unet": unet_rec,
         }
-        mpath = sd2_depth.write_folder(comp, out, example_latent=recipe.latent_size)
+        copied = _untrained_graphs(recipe, init_folder, vae_folder)
+        if copied:
+            training["copied_graphs"] = {role: str(path) for role, path in copied.items()}
+        mpath = sd2_depth.write_folder(comp, out, example_latent=recipe.latent_size, copied=copied)
     training["export_s"] = round(time.perf_counter() - t0, 1)
     training["wall_s"] = round(time.perf_counter() - t_all, 1)
     manifest = json.loads(mpath.read_text(encoding="utf-8"))

@@ -450,7 +450,7 @@ def test_export_toy_writes_a_model_the_runtime_runs(toy_folder):
     # and the text encoder at the depth asked for: three transformer layers' weights
     text = onnx.load(out / manifest["graphs"]["text_encoder"]["file"]).graph
     assert {n.name.split(".layers.")[1].split(".")[0] for n in text.initializer if ".layers." in n.name} == {"0", "1", "2"}
-    assert manifest["exporter"]["source"]["kind"] == "toy"
+    assert manifest["exporter"]["source"]["kind"] == "toy" and "copied_graphs" not in tr  # all exported
     assert manifest["sampling"]["guidance"] == "text"
     assert manifest["depth"]["normalize"] == tr["recipe"]["depth_normalize"] == "object"
     assert tr["recipe"]["cameras"] == "rounds"
@@ -478,9 +478,9 @@ def _train_on(init: Path, out: Path, *options: str) -> tuple[dict, dict]:
 
 
 def test_export_toy_trains_on_from_an_init_folder(toy_folder, tmp_path):
-    """``--init``: the folder's weights read back exactly (the VAE, not trained on, re-exports to
-    the same bytes), the UNet and text encoder train on from them, here with the attention-binding
-    loss on two-tone rows."""
+    """``--init``: the folder's weights read back exactly (the VAE, not trained on, is the init
+    folder's graphs, copied), the UNet and text encoder train on from them, here with the
+    attention-binding loss on two-tone rows."""
     from texfusion_rt.models import load_model
 
     out = tmp_path / "again"
@@ -495,6 +495,7 @@ def test_export_toy_trains_on_from_an_init_folder(toy_folder, tmp_path):
     assert after["scaling_factor"] == before["scaling_factor"]
     for graph in ("vae_encoder.onnx", "vae_decoder.onnx"):
         assert after["files"][graph] == before["files"][graph]
+    assert set(tr["copied_graphs"]) == {"vae_encoder", "vae_decoder"}
     assert after["files"]["unet.onnx"] != before["files"]["unet.onnx"]  # trained on
     assert tr["unet"]["steps"] == 2 and np.isfinite(tr["unet"]["final_attention_binding"])
     assert 0.0 <= tr["unet"]["final_attention_binding"] <= 1.0
@@ -505,7 +506,7 @@ def test_export_toy_trains_on_from_an_init_folder(toy_folder, tmp_path):
 
 def test_export_toy_trains_an_init_folders_decoder_alone(toy_folder, tmp_path):
     """``--init --vae-decoder-steps N --unet-steps 0``: the decoder trains on, and everything else
-    (text encoder, UNet, VAE encoder, scaling factor) re-exports to the init folder's bytes."""
+    (text encoder, UNet, VAE encoder, scaling factor) is the init folder's: its graphs copied."""
     before, after = _train_on(toy_folder, tmp_path / "decoder", "--vae-recipe", "plane-split", "--split-meshes", "2",
                               "--vae-decoder-steps", "2", "--unet-steps", "0", "--seed", "7")
     tr = after["training"]
@@ -516,11 +517,12 @@ def test_export_toy_trains_an_init_folders_decoder_alone(toy_folder, tmp_path):
     assert after["scaling_factor"] == before["scaling_factor"]
     for graph in ("text_encoder.onnx", "unet.onnx", "vae_encoder.onnx"):
         assert after["files"][graph] == before["files"][graph], graph
+    assert set(tr["copied_graphs"]) == {"text_encoder", "unet", "vae_encoder"}
     assert after["files"]["vae_decoder.onnx"] != before["files"]["vae_decoder.onnx"]
 
 
 def test_export_toy_takes_a_vae_from_a_folder_of_another_picture_size(toy_folder, tmp_path):
-    """``--vae-from``: the folder's VAE, trained at 64 pixels, re-exports to its bytes in a model
+    """``--vae-from``: the folder's VAE, trained at 64 pixels, read back and its graphs copied into a model
     whose pictures are 128 pixels (16x16 latents), whose UNet (other widths) and text encoder
     train from scratch, and whose scaling factor is measured on its own pictures."""
     from texfusion_rt.models import load_model
@@ -543,6 +545,7 @@ def test_export_toy_takes_a_vae_from_a_folder_of_another_picture_size(toy_folder
     assert tr["data"]["plane_split_pictures"] == 0  # no VAE phase, no pictures for it
     for graph in ("vae_encoder.onnx", "vae_decoder.onnx"):
         assert after["files"][graph] == before["files"][graph], graph
+    assert set(tr["copied_graphs"]) == {"vae_encoder", "vae_decoder"}
     assert after["scaling_factor"] != before["scaling_factor"]  # measured on the 128-pixel pictures
     assert tr["unet"]["steps"] == 2 and tr["recipe"]["unet_widths"] == [16, 16, 16]
     x = np.random.default_rng(0).standard_normal((1, 4, 16, 16)).astype(np.float32)
