@@ -207,11 +207,18 @@ def test_vae_round_trip_keeps_the_two_tone_halves_colours(model, mesh, first, se
     assert c.vae.halves_are(first, second), f"{first} over {second} through the VAE: {c.vae.halves()}"
 
 
+_GATE_SAMPLES: dict = {}
+
+
 def _gate_samples(model, mesh):
+    """The 16 single-view samples of "an object" on ``mesh`` and their summary, once per session."""
     from texfusion_rt.evaluation import single_view_samples
 
-    samples = single_view_samples(model, mesh, "an object", range(16))
-    return samples, [(s.colour.name, round(s.colour.fraction, 2), round(s.colour.chroma)) for s in samples]
+    if mesh.source not in _GATE_SAMPLES:
+        samples = single_view_samples(model, mesh, "an object", range(16))
+        _GATE_SAMPLES[mesh.source] = samples, [(s.colour.name, round(s.colour.fraction, 2), round(s.colour.chroma))
+                                               for s in samples]
+    return _GATE_SAMPLES[mesh.source]
 
 
 def test_model_gate_single_views_are_one_saturated_colour(model, mesh):
