@@ -192,6 +192,10 @@ def _toy_recipe(args):
         recipe = replace(recipe, unet_heads=args.unet_heads)
     if args.cameras is not None:
         recipe = replace(recipe, cameras=args.cameras)
+    if args.frame_shift is not None:
+        if not 0 <= args.frame_shift < 0.5:  # also refuses nan
+            raise ConfigError(f"--frame-shift {args.frame_shift}: expected at least 0 and under 0.5")
+        recipe = replace(recipe, frame_shift=args.frame_shift)
     if args.depth_normalize is not None:
         recipe = replace(recipe, depth_normalize=args.depth_normalize)
     if args.init is not None:
@@ -299,6 +303,10 @@ def register(subparsers) -> None:
     t.add_argument("--cameras", choices=("orbit", "rounds"), default=None,
                    help="training cameras: orbit (elevation mostly 10-50, any FOV between the tight and "
                         "the sphere fit) or rounds (the object preset's nine, as round 2 and round 1 place them)")
+    t.add_argument("--frame-shift", dest="frame_shift", type=float, default=None,
+                   help="pan each training camera up or down by up to this share of the picture's "
+                        "half-height (FOV widened to keep the object in frame), so mid-height leaves "
+                        "the centre row (0: off)")
     t.add_argument("--depth-normalize", dest="depth_normalize", choices=("view", "object"), default=None,
                    help="depth maps normalized per view (view, SD2-depth's) or over the camera's fixed "
                         "range around the normalized object (object: absolute depth)")

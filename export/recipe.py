@@ -209,6 +209,23 @@ class ToyRecipe:
     # steps, 4565 s, over the budget) 0.93/0.97, 0.95/0.86 | 0.66/0.96, 0.73/0.93, the same 3
     # classes. None kept
     cameras: str = "orbit"
+    # the largest vertical pan of a training camera, as a share of the picture's half-height
+    # (:func:`panned_camera`): every camera moves with its target along its up vector by a
+    # uniform share in [-frame_shift, frame_shift] and widens its FOV to keep the object in
+    # frame, so that the picture's centre row no longer marks mid-height and only the depth map
+    # and the silhouette can tell where the two-tone split runs. 0: the cameras as drawn.
+    # Measured on the 32x32 model (`export toy OUT --seed 0 --init <the two-pair 32x32 model, at pairs
+    # above> --vae-recipe plane-split --vae-widths 24,48,48,48 --image-size 256 --cameras
+    # rounds --frame-shift 0.25 --pairs red/blue,yellow/purple --unet-caption-mix
+    # named=0.25,two_tone=0.35,free=0.4 --unet-steps 2400 --minutes 45`: 2737 s, data 433 s, the
+    # UNet cut at 1524 steps, eps MSE 0.0201): the split follows world height less, not more
+    # (single views, follows height 0.29 and 0.31 on held-out shapes, 0.13 and 0.45 on suzanne,
+    # 0.22 and 0.28 on bunny; before: 0.41 and 0.40, 0.28 and 0.31, 0.61 and 0.79), and SIMS at 20
+    # steps paints suzanne's split higher: 0.99/0.92, 0.99/0.85 | 0.66/1.00, 0.77/0.99 on bunny |
+    # suzanne (before: 0.98/0.93, 1.00/0.83 | 0.72/0.99, 0.87/0.97). At the rounds' cameras the
+    # centre row is where mid-height is; taking that cue away did not make the UNet read depth.
+    # Not kept
+    frame_shift: float = 0.0
     # weight of the attention-binding loss (:func:`attention_binding`): on two-tone rows, each
     # colour token's cross-attention over the picture is pulled onto its own half's surface. A
     # training aid only (the exported graphs keep the default attention); 0 is off. Measured

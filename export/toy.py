@@ -18,7 +18,8 @@ Data (never the meshes of the test suite: shapes are made here):
 * cameras: the runtime's orbit cameras, azimuth uniform, elevation mostly around the preset ring
   (30 degrees), some level and some near the top view, the FOV anywhere between the tight fit and
   the bounding-sphere fit (round 2's and round 1's framings); ``--cameras rounds``: the object
-  preset's nine as the rounds place them (:func:`round_camera`);
+  preset's nine as the rounds place them (:func:`round_camera`); ``--frame-shift F`` pans each
+  camera up or down so that mid-height leaves the picture's centre row (:func:`panned_camera`);
 * pictures: flat albedo, white background, 2x supersampled; depth at the latent resolution from
   ``RayCaster.buffers`` (near high, background -1; per view, or ``--depth-normalize object``
   over the camera's fixed range, which the manifest's ``depth.normalize`` then says);
@@ -255,6 +256,22 @@ def round_camera(fovs: tuple[float, float], rng: np.random.Generator):
     return jitter_cameras([orbit_camera(az, el, fov1)], rng, copies=1)[0]
 
 
+def panned_camera(camera, frame_shift: float, rng: np.random.Generator):
+    """``camera`` moved with its target along its own up vector, so that the origin (mid-height
+    of the normalized object) lands anywhere within ``frame_shift`` of the picture's half-height
+    above or below the centre row; its FOV widened by ``1 / (1 - frame_shift)``, so that what
+    filled the picture before stays inside it. Azimuth, elevation, distance and so the view
+    label are kept. ``frame_shift`` 0 returns ``camera`` and draws nothing."""
+    if frame_shift <= 0:
+        return camera
+    tan_half = camera.tan_half_fov / (1.0 - frame_shift)
+    distance = float(np.linalg.norm(np.subtract(camera.eye, camera.target)))
+    _, up, _ = camera.basis()
+    target = rng.uniform(-frame_shift, frame_shift) * tan_half * distance * up
+    return orbit_camera(camera.azimuth_deg, camera.elevation_deg, float(np.degrees(2.0 * np.arctan(tan_half))),
+                        distance, tuple(float(c) for c in target))
+
+
 def random_camera(vertices: np.ndarray, rng: np.random.Generator):
     """An orbit camera as the runtime places them: distance 1.5, elevation mostly around the
     30-degree ring (some level, some near the top view), FOV between the tight fit and the
@@ -320,6 +337,7 @@ def make_dataset(recipe: ToyRecipe, rng: np.random.Generator, progress: Callable
         fovs = round_fovs(v, "object") if recipe.cameras == "rounds" else None
         for _ in range(recipe.views_per_mesh):
             cam = round_camera(fovs, rng) if fovs is not None else random_camera(v, rng)
+            cam = panned_camera(cam, recipe.frame_shift, rng)
             text, upper, lower = random_caption(rng, recipe.caption_mix, recipe.pairs)
             images[k], depth[k] = render_view(caster, cam, S, h, upper, lower, normalize=recipe.depth_normalize)
             if recipe.boundary_weight > 0 and caption_kind(text) == "two_tone":
@@ -953,7 +971,7 @@ def vae_cache_key(recipe: ToyRecipe) -> str:
     """What the trained VAE depends on: the data recipe, the VAE recipe and architecture, the seed."""
     import hashlib
 
-    keys = ("seed", "meshes", "views_per_mesh", "image_size", "caption_mix", "pairs", "cameras", "vae_steps", "vae_batch",
+    keys = ("seed", "meshes", "views_per_mesh", "image_size", "caption_mix", "pairs", "cameras", "frame_shift", "vae_steps", "vae_batch",
             "vae_crop", "vae_lr", "vae_warmup", "vae_decay", "vae_kl", "split_meshes", "split_views",
             "vae_split_share", "vae_balance")
     vae = dict(TOY["vae"], block_out_channels=list(recipe.vae_widths))

@@ -90,6 +90,36 @@ def test_round_cameras_are_the_object_presets_as_the_rounds_place_them():
     assert {c.label for c in cams} == {"front", "side", "rear", "top"}
 
 
+def test_panned_cameras_move_mid_height_off_the_centre_row_and_keep_the_object_in_frame():
+    from texfusion_rt.export.toy import example_mesh, panned_camera, round_camera
+    from texfusion_rt.texsize import round_fovs
+
+    v, _ = example_mesh()
+    fovs = round_fovs(v, "object")
+    rng = np.random.default_rng(0)
+    rows, fills = [], []
+    for _ in range(300):
+        cam = round_camera(fovs, rng)
+        moved = panned_camera(cam, 0.25, rng)
+        right, up, fwd = moved.basis()
+        # the same view: direction, distance, label; the FOV widened by 1 / (1 - 0.25)
+        assert np.allclose(fwd, cam.basis()[2]) and moved.label == cam.label
+        assert np.isclose(np.linalg.norm(np.subtract(moved.eye, moved.target)), np.linalg.norm(cam.eye))
+        assert np.isclose(moved.tan_half_fov, cam.tan_half_fov / 0.75)
+        origin = -np.asarray(moved.eye)
+        rows.append(origin @ up / (origin @ fwd) / moved.tan_half_fov)  # the origin's image row, -1..1
+        rel = v - np.asarray(moved.eye)
+        fills.append(np.max(np.abs(rel @ up) / (rel @ fwd)) / moved.tan_half_fov)
+    rows = np.array(rows)
+    # mid-height anywhere in the band of a quarter of the half-height either side of the centre row
+    assert np.all(np.abs(rows) <= 0.25 + 1e-9) and rows.min() < -0.2 and rows.max() > 0.2
+    assert max(fills) <= 1.0  # the vase stays in the picture
+    # no pan, no draw: the recipes without it render the same pictures as before it existed
+    cam = round_camera(fovs, rng)
+    state = rng.bit_generator.state
+    assert panned_camera(cam, 0.0, rng) is cam and rng.bit_generator.state == state
+
+
 def test_caption_grammar():
     from texfusion_rt.export.toy import NOUNS, random_caption
 
@@ -156,7 +186,7 @@ def test_default_recipe_is_the_bundled_models():
                      "vae_split_share": 0.5, "vae_balance": 0.0, "boundary_weight": 0.0, "boundary_band": 1,
                      "unet_widths": tuple(TOY["unet"]["block_out_channels"]), "depth_normalize": "view",
                      "unet_heads": TOY["unet"]["attention_head_dim"],
-                     "cameras": "orbit", "text_layers": TOY["text_encoder"]["num_hidden_layers"],
+                     "cameras": "orbit", "frame_shift": 0.0, "text_layers": TOY["text_encoder"]["num_hidden_layers"],
                      "text_identity": 0.0, "attention_binding": 0.0, "init": None, "pairs": None,
                      "vae_decoder_steps": 0, "vae_widths": tuple(TOY["vae"]["block_out_channels"]),
                      "vae_from": None}
@@ -611,6 +641,7 @@ def test_export_toy_init_of_another_architecture_is_one_line(toy_folder, tmp_pat
                                           ("--unet-widths", "32,48,x"), ("--unet-widths", "30,48,64"),
                                           ("--unet-heads", "0"), ("--unet-heads", "5"),
                                           ("--depth-normalize", "far"), ("--cameras", "random"),
+                                          ("--frame-shift", "-0.1"), ("--frame-shift", "0.5"), ("--frame-shift", "nan"),
                                           ("--text-lr", "0"), ("--text-lr", "nan"), ("--text-layers", "0"),
                                           ("--text-identity", "-1"), ("--text-identity", "nan"),
                                           ("--unet-caption-mix", "named=0.5,free=0.5"),
