@@ -224,7 +224,10 @@ class ToyRecipe:
     # steps paints suzanne's split higher: 0.99/0.92, 0.99/0.85 | 0.66/1.00, 0.77/0.99 on bunny |
     # suzanne (before: 0.98/0.93, 1.00/0.83 | 0.72/0.99, 0.87/0.97). At the rounds' cameras the
     # centre row is where mid-height is; taking that cue away did not make the UNet read depth.
-    # Not kept
+    # The same command without --frame-shift (the control: 1370 steps, cut by --minutes, 2741 s)
+    # keeps what the pan lost: follows height 0.46 and 0.41 held-out, 0.30 and 0.41 on suzanne,
+    # SIMS 0.97/0.94, 1.00/0.86 | 0.72/0.99, 0.84/0.99. So the drop is the pan's, and the extra
+    # steps alone do not move suzanne's split either. Not kept
     frame_shift: float = 0.0
     # weight of the attention-binding loss (:func:`attention_binding`): on two-tone rows, each
     # colour token's cross-attention over the picture is pulled onto its own half's surface. A

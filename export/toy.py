@@ -886,7 +886,7 @@ def _untrained_graphs(recipe: ToyRecipe, init_manifest: dict | None, vae_manifes
     """role -> the graph file of the ``--init`` or ``--vae-from`` folder for each module this run
     read from that folder (:func:`~export.sd2_depth.read_folder_weights` checked the read-back
     against these files) and did not train: the model folder gets the file itself instead of
-    an export of the same weights. None where the folder was exported at another opset or
+    an export of the same weights. Empty where the folder was exported at another opset or
     precision."""
     from .graphs import MIN_OPSET
 
