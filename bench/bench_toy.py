@@ -216,7 +216,8 @@ def two_tone_views(model, meshes, shapes: int = 8, steps: int = 20) -> None:
     """The two-tone split of the model's single views (plain DDIM, seed 0, azimuth 0 and 135,
     elevation 30, tight FOV), no sampler involved: on each test mesh, and on ``shapes`` held-out
     procedural shapes of the training generator (``export.toy.procedural_mesh`` on its own seed;
-    needs the ``export`` extra). The share of hit pixels above y = 0 nearer the first colour /
+    needs the ``export`` extra), and on ``shapes`` held-out stalked ones (a body on thin parts or
+    under them, whose surface lies mostly above or below mid-height). The share of hit pixels above y = 0 nearer the first colour /
     below nearer the second, how many views reach 0.9 on both halves, how many paint each half in
     its own named colour (the nearest of the 8 to the half's median), and what the split follows:
     a logistic fit of the side each pixel is painted on against its world height and the height
@@ -239,6 +240,10 @@ def two_tone_views(model, meshes, shapes: int = 8, steps: int = 20) -> None:
         held = [procedural_mesh(rng) for _ in range(shapes)]
         sets.append((f"{shapes} held-out procedural shapes",
                      [SimpleNamespace(vertices=v.astype(np.float32), faces=f.astype(np.int32), uv=None) for v, f in held]))
+        # drawn after the others, so those stay the shapes they were
+        stalked = [procedural_mesh(rng, stalked_share=1.0) for _ in range(shapes)]
+        sets.append((f"{shapes} held-out stalked shapes (the surface mostly off mid-height)",
+                     [SimpleNamespace(vertices=v.astype(np.float32), faces=f.astype(np.int32), uv=None) for v, f in stalked]))
     for label, group in sets:
         t0 = time.perf_counter()
         parts = []
@@ -492,13 +497,18 @@ def two_tone_by_view(model, meshes, steps: int, extra: list) -> None:
     and, on area-uniform surface points, by each final decoded view alone
     (``consistency.two_tone_by_view``): is a shortfall every view's, or one view's that the
     quality aggregation lets own those texels? And the split of the views' majority on the same
-    points (``consistency.two_tone_view_vote``): is it in the views, or in the fusion?"""
+    points (``consistency.two_tone_view_vote``): is it in the views, or in the fusion? And, on the
+    same seen texels, the shares a split at the surface's area median would score, not at
+    mid-height (``export.toy.area_median_height``): does the model halve the surface instead?"""
+    from texfusion_rt.consistency import NAMED_COLOURS, two_tone_split, two_tone_view_vote
     from texfusion_rt.consistency import two_tone_by_view as by_view
-    from texfusion_rt.consistency import two_tone_view_vote
     from texfusion_rt.evaluation import texture_figures, two_tone_colours
+    from texfusion_rt.export.toy import area_median_height
     from texfusion_rt.raycast import RayCaster
 
     for mesh in meshes:
+        median = area_median_height(mesh.vertices, mesh.faces)
+        y_median = median * float(np.ptp(mesh.vertices[:, 1]))  # centred on its bounding box
         for prompt in TWO_TONE:
             t0 = time.perf_counter()
             f = texture_figures(mesh, prompt, model, seed=0, overrides=[f"rounds.steps={steps}"] + extra)
@@ -510,6 +520,11 @@ def two_tone_by_view(model, meshes, steps: int, extra: list) -> None:
             print(f"two-tone by view, {Path(mesh.source).name}, {prompt}, steps {steps}: texture "
                   f"{f.two_tone.upper:.2f}/{f.two_tone.lower:.2f} (halves {f.two_tone.halves()}), the views' majority "
                   f"{vote.upper:.2f}/{vote.lower:.2f} ({time.perf_counter() - t0:.0f} s)")
+            first, second = (np.asarray(NAMED_COLOURS[c]) for c in two_tone_colours(prompt))
+            at_median = np.where(a.texel_xyz[..., 1:2] > y_median, first, second)
+            ref = two_tone_split(a.texel_xyz, at_median, first, second, mask=a.seen)
+            print(f"  a split at the surface's area median ({median:+.3f} of the height from mid-height) "
+                  f"would score {ref.upper:.2f}/{ref.lower:.2f}")
             print("  " + " ".join(f"{c.azimuth_deg:.0f}/{c.elevation_deg:.0f}: {t.upper:.2f}/{t.lower:.2f}"
                                   for c, t in zip(a.cameras, views)))
 

@@ -196,6 +196,17 @@ def _toy_recipe(args):
         if not 0 <= args.frame_shift < 0.5:  # also refuses nan
             raise ConfigError(f"--frame-shift {args.frame_shift}: expected at least 0 and under 0.5")
         recipe = replace(recipe, frame_shift=args.frame_shift)
+    if args.stalked_share is not None:
+        if not 0 <= args.stalked_share <= 1:  # also refuses nan
+            raise ConfigError(f"--stalked-share {args.stalked_share}: expected a share from 0 to 1")
+        recipe = replace(recipe, stalked_share=args.stalked_share)
+    if args.tapered_share is not None:
+        if not 0 <= args.tapered_share <= 1:  # also refuses nan
+            raise ConfigError(f"--tapered-share {args.tapered_share}: expected a share from 0 to 1")
+        recipe = replace(recipe, tapered_share=args.tapered_share)
+    if recipe.stalked_share + recipe.tapered_share > 1:
+        raise ConfigError(f"--stalked-share {recipe.stalked_share} and --tapered-share {recipe.tapered_share}: "
+                          "together at most 1")
     if args.depth_normalize is not None:
         recipe = replace(recipe, depth_normalize=args.depth_normalize)
     if args.init is not None:
@@ -307,6 +318,12 @@ def register(subparsers) -> None:
                    help="pan each training camera up or down by up to this share of the picture's "
                         "half-height (FOV widened to keep the object in frame), so mid-height leaves "
                         "the centre row (0: off)")
+    t.add_argument("--stalked-share", dest="stalked_share", type=float, default=None,
+                   help="share of training shapes that are a body on thin parts or under them "
+                        "(stands, legs, masts), whose surface lies mostly above or below mid-height (0: none)")
+    t.add_argument("--tapered-share", dest="tapered_share", type=float, default=None,
+                   help="share of training shapes that are an upright body narrowing or widening with "
+                        "height (cones, bells, frustums), whose surface lies mostly on one side of mid-height (0: none)")
     t.add_argument("--depth-normalize", dest="depth_normalize", choices=("view", "object"), default=None,
                    help="depth maps normalized per view (view, SD2-depth's) or over the camera's fixed "
                         "range around the normalized object (object: absolute depth)")

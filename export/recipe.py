@@ -229,6 +229,32 @@ class ToyRecipe:
     # SIMS 0.97/0.94, 1.00/0.86 | 0.72/0.99, 0.84/0.99. So the drop is the pan's, and the extra
     # steps alone do not move suzanne's split either. Not kept
     frame_shift: float = 0.0
+    # the share of training shapes that are a body on thin parts or under them (stands, legs,
+    # stems, masts: :func:`texfusion_rt.export.toy._stalked`), whose surface lies mostly well above
+    # or below mid-height. Why: on the other shapes the area median sits within about 0.1 of the
+    # height of mid-height (5-95 % of them: -0.12 to +0.16), so a two-tone split that halves the
+    # visible surface is right on average in training, and the 32x32 two-pair model paints a split
+    # between mid-height and the area median: on the seen texels a split at the area median would
+    # score bunny 1.00/0.74, suzanne 0.72/1.00 (bunny's surface median 0.12 of its height below
+    # mid-height, suzanne's 0.12 above; bench_toy.py --two-tone-by-view), and SIMS at 20 steps
+    # paints 1.00/0.83 and 0.72/0.99 for yellow/purple and red/blue there. Measured (`export toy
+    # OUT --seed 0 --init <the two-pair 32x32 model, at pairs above> --vae-recipe plane-split
+    # --vae-widths 24,48,48,48 --image-size 256 --cameras rounds --stalked-share 0.4 --pairs
+    # red/blue,yellow/purple --unet-caption-mix named=0.25,two_tone=0.35,free=0.4 --unet-steps 2400
+    # --minutes 45`: 2732 s, the UNet cut at 1145 steps, eps MSE 0.0225): SIMS at 20 steps
+    # 0.98/0.92, 1.00/0.84 | 0.75/0.99, 0.87/0.99 on bunny | suzanne, against the control's (the
+    # same command without the option, frame_shift above) 0.97/0.94, 1.00/0.86 | 0.72/0.99,
+    # 0.84/0.99: within run-to-run reach. Single views of held-out stalked shapes split as well
+    # before as after (0.97/0.90, 0.98/0.91 on the model it started from; 0.98/0.90, 0.99/0.91
+    # after; bench_toy.py --two-tone-views): the split runs along thin rods there, where its place
+    # costs the shares, and the loss, little. Not kept. 0: none, and no draw
+    stalked_share: float = 0.0
+    # the share of training shapes that are an upright body narrowing or widening with height
+    # (cones, bells, frustums, pyramids: :func:`texfusion_rt.export.toy._tapered`), whose surface
+    # runs across mid-height and lies mostly on the wide end's side. Where stalked shapes move the
+    # area median off mid-height with thin parts the split runs along (its place there costs the
+    # loss little), these put the split across a wide surface. 0: none, and no draw
+    tapered_share: float = 0.0
     # weight of the attention-binding loss (:func:`attention_binding`): on two-tone rows, each
     # colour token's cross-attention over the picture is pulled onto its own half's surface. A
     # training aid only (the exported graphs keep the default attention); 0 is off. Measured

@@ -14,7 +14,10 @@ Data (never the meshes of the test suite: shapes are made here):
 * meshes: unions of 1-4 trimesh primitives (box, sphere, cylinder, cone, capsule, torus, annulus,
   revolved profiles), each randomly scaled, sheared, rotated and placed, plus stick figures (thin
   limbs), four-legged bodies, plates and the repository's example vase; normalized exactly as the
-  runtime normalizes a mesh (bounding box centred, largest side 1, +y up);
+  runtime normalizes a mesh (bounding box centred, largest side 1, +y up); ``--stalked-share`` and
+  ``--tapered-share`` mix in bodies on thin parts or under them and upright bodies that narrow or
+  widen with height, whose surface lies mostly above or below mid-height (:func:`_stalked`,
+  :func:`_tapered`);
 * cameras: the runtime's orbit cameras, azimuth uniform, elevation mostly around the preset ring
   (30 degrees), some level and some near the top view, the FOV anywhere between the tight fit and
   the bounding-sphere fit (round 2's and round 1's framings); ``--cameras rounds``: the object
@@ -170,8 +173,95 @@ def _quadruped(rng: np.random.Generator) -> list[trimesh.Trimesh]:
     return parts
 
 
-def procedural_mesh(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """A random shape in the runtime's normalized frame: (vertices (n, 3) float64, faces (m, 3))."""
+def _stalked(rng: np.random.Generator) -> list[trimesh.Trimesh]:
+    """A body on thin parts or under them: a primitive with one to four rods (stand, legs, stem) below
+    it, or (mast, antenna, wick, handle) above it, 0.2-1.6 times its height long, sometimes ending
+    in a small plate (a lamp's foot). The rods add height and little surface, so most of the
+    surface lies well above or below mid-height (the area median, as a share of the height,
+    about 0.1-0.3 either way: :func:`area_median_height`), where the other shapes keep it within
+    about 0.1 of mid-height."""
+    body = _place(_primitive(rng), rng, 0.0)
+    lo, hi = body.bounds
+    H = hi[1] - lo[1]
+    side = 1.0 if rng.random() < 0.5 else -1.0  # rods above (+1) or below (-1) the body
+    n = int(rng.choice([1, 2, 3, 4], p=[0.4, 0.2, 0.15, 0.25]))
+    length = H * rng.uniform(0.2, 1.6)
+    width = float(np.max(hi - lo))
+    parts = [body]
+    for _ in range(n):
+        r = width * rng.uniform(0.015, 0.05)
+        ln = length * (rng.uniform(0.85, 1.0) if n > 1 else 1.0)
+        rod = trimesh.creation.cylinder(radius=r, height=ln + 0.1 * H, sections=10)
+        rod.apply_transform(trimesh.transformations.rotation_matrix(-np.pi / 2, [1, 0, 0]))  # along y
+        tilt = trimesh.transformations.rotation_matrix(rng.uniform(-0.4, 0.4), [1, 0, 0]) @ \
+            trimesh.transformations.rotation_matrix(rng.uniform(-0.4, 0.4), [0, 0, 1])
+        rod.apply_transform(tilt)
+        # rooted at a vertex of the body's top (or bottom) tenth, a twentieth of its height inside it
+        y = body.vertices[:, 1]
+        near = np.flatnonzero(side * (y - (hi[1] if side > 0 else lo[1])) >= -0.1 * H)
+        root = body.vertices[near[rng.integers(len(near))]]
+        rod.apply_translation(root + side * np.array([0.0, ln / 2 + 0.05 * H - 0.1 * H, 0.0]))
+        parts.append(rod)
+    if rng.random() < 0.25:
+        foot = trimesh.creation.cylinder(radius=width * rng.uniform(0.1, 0.3), height=0.03 * width, sections=24)
+        foot.apply_transform(trimesh.transformations.rotation_matrix(-np.pi / 2, [1, 0, 0]))
+        foot.apply_translation([0.5 * (lo[0] + hi[0]), (hi[1] if side > 0 else lo[1]) + side * length, 0.5 * (lo[2] + hi[2])])
+        parts.append(foot)
+    return parts
+
+
+def _tapered(rng: np.random.Generator) -> trimesh.Trimesh:
+    """An upright body that narrows with height, or widens: a solid of revolution (or a pyramid or
+    prism, at 3-6 sections) whose radius runs from 0.25-0.5 at its wide end to 0.02-0.2 at its
+    narrow end along ``t ** p`` (p 0.5-2), slightly squashed and tilted. A bell, a cone, a lamp
+    shade, a bottle: surface runs across mid-height, and most of it lies on the wide end's side
+    (the area median 0.05-0.25 of the height off mid-height: :func:`area_median_height`), so a
+    two-tone split that halves the surface misses mid-height where it paints."""
+    t = np.linspace(0.0, 1.0, 16)
+    wide, narrow = rng.uniform(0.25, 0.5), rng.uniform(0.02, 0.2)
+    r = wide + (narrow - wide) * t ** rng.uniform(0.5, 2.0)
+    h = rng.uniform(0.6, 1.2)
+    z = h * t if rng.random() < 0.5 else h * (1.0 - t)  # wide end at the bottom, or at the top
+    order = np.argsort(z)
+    r, z = r[order], z[order]
+    profile = np.column_stack([np.concatenate([[0.0], r, [0.0]]), np.concatenate([[z[0]], z, [z[-1]]])])
+    sections = int(rng.choice([3, 4, 5, 6, 24, 24, 24]))
+    body = trimesh.creation.revolve(profile, sections=sections)
+    body.apply_transform(trimesh.transformations.rotation_matrix(-np.pi / 2, [1, 0, 0]))  # axis along y
+    S = np.diag([rng.uniform(0.7, 1.3), 1.0, rng.uniform(0.7, 1.3), 1.0])
+    tilt = trimesh.transformations.rotation_matrix(rng.uniform(-0.2, 0.2), [1, 0, 0]) @ \
+        trimesh.transformations.rotation_matrix(rng.uniform(-0.2, 0.2), [0, 0, 1])
+    body.apply_transform(tilt @ S)
+    return body
+
+
+def area_median_height(vertices: np.ndarray, faces: np.ndarray) -> float:
+    """The height (world y) that halves the surface's area (faces counted at their centroid's
+    height), as a share of the height extent: 0 at mid-height, +-0.5 at the top and bottom."""
+    tri = vertices[faces]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    y = tri[:, :, 1].mean(axis=1)
+    order = np.argsort(y)
+    # each face's area centred on its height on the cumulative curve, which is then read at half
+    median = np.interp(0.5 * area.sum(), np.cumsum(area[order]) - 0.5 * area[order], y[order])
+    lo, hi = vertices[:, 1].min(), vertices[:, 1].max()
+    return float((median - 0.5 * (lo + hi)) / (hi - lo))
+
+
+def procedural_mesh(rng: np.random.Generator, stalked_share: float = 0.0,
+                    tapered_share: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """A random shape in the runtime's normalized frame: (vertices (n, 3) float64, faces (m, 3)).
+    ``stalked_share``: the chance of a body on or under thin parts (:func:`_stalked`);
+    ``tapered_share``: of an upright body that narrows or widens with height (:func:`_tapered`).
+    A share of 0 draws nothing, so with both at 0 the shapes are those of the recipes before them."""
+    family = None
+    if stalked_share > 0 and rng.random() < stalked_share:
+        family = trimesh.util.concatenate(_stalked(rng))
+    elif tapered_share > 0 and rng.random() < tapered_share / max(1.0 - stalked_share, 1e-9):
+        family = _tapered(rng)
+    if family is not None:
+        family.apply_transform(trimesh.transformations.rotation_matrix(rng.uniform(0, 2 * np.pi), [0, 1, 0]))
+        return _normalized(family)
     u = rng.random()
     if u < 0.12:
         parts = _figure(rng)
@@ -332,7 +422,7 @@ def make_dataset(recipe: ToyRecipe, rng: np.random.Generator, progress: Callable
     captions = []
     k = 0
     for m in range(recipe.meshes):
-        v, f = example_mesh() if m == 0 else procedural_mesh(rng)
+        v, f = example_mesh() if m == 0 else procedural_mesh(rng, recipe.stalked_share, recipe.tapered_share)
         caster = RayCaster(v, f)
         fovs = round_fovs(v, "object") if recipe.cameras == "rounds" else None
         for _ in range(recipe.views_per_mesh):
@@ -971,7 +1061,7 @@ def vae_cache_key(recipe: ToyRecipe) -> str:
     """What the trained VAE depends on: the data recipe, the VAE recipe and architecture, the seed."""
     import hashlib
 
-    keys = ("seed", "meshes", "views_per_mesh", "image_size", "caption_mix", "pairs", "cameras", "frame_shift", "vae_steps", "vae_batch",
+    keys = ("seed", "meshes", "views_per_mesh", "image_size", "caption_mix", "pairs", "cameras", "frame_shift", "stalked_share", "tapered_share", "vae_steps", "vae_batch",
             "vae_crop", "vae_lr", "vae_warmup", "vae_decay", "vae_kl", "split_meshes", "split_views",
             "vae_split_share", "vae_balance")
     vae = dict(TOY["vae"], block_out_channels=list(recipe.vae_widths))

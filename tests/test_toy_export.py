@@ -41,6 +41,74 @@ def test_procedural_shapes_are_normalized_and_varied():
     assert len(set(extents)) == 12 and len(set(faces)) > 3
 
 
+def test_area_median_height_is_the_height_that_halves_the_surface():
+    import trimesh
+
+    from texfusion_rt.export.toy import area_median_height
+
+    box = trimesh.creation.box(extents=[1.0, 0.5, 1.0]).subdivide().subdivide()
+    assert abs(area_median_height(box.vertices, box.faces)) < 0.02
+    # a thin rod below adds height, hardly any surface: the surface's median moves above mid-height
+    rod = trimesh.creation.cylinder(radius=0.01, height=0.5, sections=8)
+    rod.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [1, 0, 0]))
+    rod.apply_translation([0.0, -0.5, 0.0])
+    both = trimesh.util.concatenate([box, rod])
+    assert 0.15 < area_median_height(both.vertices, both.faces) < 0.3
+    flipped = both.vertices * [1.0, -1.0, 1.0]
+    assert np.isclose(area_median_height(flipped, both.faces), -area_median_height(both.vertices, both.faces))
+
+
+def test_stalked_shapes_hold_their_surface_off_mid_height_either_way():
+    from texfusion_rt.export.toy import area_median_height, procedural_mesh
+
+    rng = np.random.default_rng(0)
+    medians = []
+    for _ in range(60):
+        v, f = procedural_mesh(rng, stalked_share=1.0)
+        lo, hi = v.min(axis=0), v.max(axis=0)
+        assert np.allclose(0.5 * (lo + hi), 0.0, atol=1e-9) and np.isclose(np.max(hi - lo), 1.0)
+        medians.append(area_median_height(v, f))
+    medians = np.array(medians)
+    # most of them well off mid-height, above and below alike
+    assert (np.abs(medians) > 0.1).mean() > 0.6
+    assert (medians > 0.1).mean() > 0.25 and (medians < -0.1).mean() > 0.25
+    # the other shapes keep their surface nearer mid-height: the family is what moves it
+    rng = np.random.default_rng(0)
+    others = np.array([area_median_height(*procedural_mesh(rng)) for _ in range(60)])
+    assert np.median(np.abs(others)) < 0.5 * np.median(np.abs(medians))
+    # share 0 draws nothing: the recipes before it get the same shapes
+    a, b = np.random.default_rng(5), np.random.default_rng(5)
+    va, _ = procedural_mesh(a)
+    vb, _ = procedural_mesh(b, stalked_share=0.0, tapered_share=0.0)
+    assert np.array_equal(va, vb) and a.bit_generator.state == b.bit_generator.state
+
+
+def test_tapered_shapes_are_upright_and_hold_most_surface_on_the_wide_side():
+    from texfusion_rt.export.toy import area_median_height, procedural_mesh
+
+    rng = np.random.default_rng(0)
+    medians, across = [], []
+    for _ in range(60):
+        v, f = procedural_mesh(rng, tapered_share=1.0)
+        lo, hi = v.min(axis=0), v.max(axis=0)
+        assert np.allclose(0.5 * (lo + hi), 0.0, atol=1e-9) and np.isclose(np.max(hi - lo), 1.0)
+        medians.append(area_median_height(v, f))
+        # surface runs across mid-height: some face spans y = 0 or lies within 2 % of it
+        y = v[f][:, :, 1]
+        across.append(bool(((y.min(axis=1) <= 0) & (y.max(axis=1) >= 0)).any()))
+    medians = np.array(medians)
+    assert all(across)
+    assert (np.abs(medians) > 0.05).mean() > 0.9
+    assert (medians > 0.05).mean() > 0.3 and (medians < -0.05).mean() > 0.3
+    # both families at once: each at about its share
+    rng = np.random.default_rng(1)
+    kinds = []
+    for _ in range(200):
+        v, f = procedural_mesh(rng, stalked_share=0.25, tapered_share=0.25)
+        kinds.append(abs(area_median_height(v, f)) > 0.05)
+    assert 0.45 < np.mean(kinds) < 0.9
+
+
 def test_pictures_follow_the_runtime_conventions():
     from texfusion_rt.cameras import orbit_camera
     from texfusion_rt.export.toy import BACKGROUND, example_mesh, render_view
@@ -186,7 +254,7 @@ def test_default_recipe_is_the_bundled_models():
                      "vae_split_share": 0.5, "vae_balance": 0.0, "boundary_weight": 0.0, "boundary_band": 1,
                      "unet_widths": tuple(TOY["unet"]["block_out_channels"]), "depth_normalize": "view",
                      "unet_heads": TOY["unet"]["attention_head_dim"],
-                     "cameras": "orbit", "frame_shift": 0.0, "text_layers": TOY["text_encoder"]["num_hidden_layers"],
+                     "cameras": "orbit", "frame_shift": 0.0, "stalked_share": 0.0, "tapered_share": 0.0, "text_layers": TOY["text_encoder"]["num_hidden_layers"],
                      "text_identity": 0.0, "attention_binding": 0.0, "init": None, "pairs": None,
                      "vae_decoder_steps": 0, "vae_widths": tuple(TOY["vae"]["block_out_channels"]),
                      "vae_from": None}
@@ -642,6 +710,8 @@ def test_export_toy_init_of_another_architecture_is_one_line(toy_folder, tmp_pat
                                           ("--unet-heads", "0"), ("--unet-heads", "5"),
                                           ("--depth-normalize", "far"), ("--cameras", "random"),
                                           ("--frame-shift", "-0.1"), ("--frame-shift", "0.5"), ("--frame-shift", "nan"),
+                                          ("--stalked-share", "-0.1"), ("--stalked-share", "1.5"), ("--stalked-share", "nan"),
+                                          ("--tapered-share", "-0.1"), ("--tapered-share", "nan"),
                                           ("--text-lr", "0"), ("--text-lr", "nan"), ("--text-layers", "0"),
                                           ("--text-identity", "-1"), ("--text-identity", "nan"),
                                           ("--unet-caption-mix", "named=0.5,free=0.5"),
@@ -667,4 +737,10 @@ def test_export_toy_bad_option_is_one_line_from_the_command(tmp_path):
                           "--text-lr", "nan"], capture_output=True, text=True, timeout=120)
     assert res.returncode == 2
     assert len(res.stderr.strip().splitlines()) == 1 and "--text-lr" in res.stderr, res.stderr
+    assert not (tmp_path / "m").exists()
+
+
+def test_export_toy_refuses_shape_families_over_the_whole(tmp_path):
+    line = _refused(["export", "toy", str(tmp_path / "m"), "--stalked-share", "0.6", "--tapered-share", "0.6"])
+    assert "--stalked-share" in line and "--tapered-share" in line and "at most 1" in line, line
     assert not (tmp_path / "m").exists()
