@@ -216,8 +216,9 @@ def two_tone_views(model, meshes, shapes: int = 8, steps: int = 20) -> None:
     """The two-tone split of the model's single views (plain DDIM, seed 0, azimuth 0 and 135,
     elevation 30, tight FOV), no sampler involved: on each test mesh, and on ``shapes`` held-out
     procedural shapes of the training generator (``export.toy.procedural_mesh`` on its own seed;
-    needs the ``export`` extra), and on ``shapes`` held-out stalked ones (a body on thin parts or
-    under them, whose surface lies mostly above or below mid-height). The share of hit pixels above y = 0 nearer the first colour /
+    needs the ``export`` extra), and on ``shapes`` held-out stalked and tapered ones each (a body
+    on thin parts or under them; an upright body narrowing or widening with height: the surface
+    mostly above or below mid-height). The share of hit pixels above y = 0 nearer the first colour /
     below nearer the second, how many views reach 0.9 on both halves, how many paint each half in
     its own named colour (the nearest of the 8 to the half's median), and what the split follows:
     a logistic fit of the side each pixel is painted on against its world height and the height
@@ -242,8 +243,11 @@ def two_tone_views(model, meshes, shapes: int = 8, steps: int = 20) -> None:
                      [SimpleNamespace(vertices=v.astype(np.float32), faces=f.astype(np.int32), uv=None) for v, f in held]))
         # drawn after the others, so those stay the shapes they were
         stalked = [procedural_mesh(rng, stalked_share=1.0) for _ in range(shapes)]
-        sets.append((f"{shapes} held-out stalked shapes (the surface mostly off mid-height)",
-                     [SimpleNamespace(vertices=v.astype(np.float32), faces=f.astype(np.int32), uv=None) for v, f in stalked]))
+        tapered = [procedural_mesh(rng, tapered_share=1.0) for _ in range(shapes)]
+        for name, group in (("stalked", stalked), ("tapered", tapered)):
+            sets.append((f"{shapes} held-out {name} shapes (the surface mostly off mid-height)",
+                         [SimpleNamespace(vertices=v.astype(np.float32), faces=f.astype(np.int32), uv=None)
+                          for v, f in group]))
     for label, group in sets:
         t0 = time.perf_counter()
         parts = []

@@ -253,7 +253,21 @@ class ToyRecipe:
     # (cones, bells, frustums, pyramids: :func:`texfusion_rt.export.toy._tapered`), whose surface
     # runs across mid-height and lies mostly on the wide end's side. Where stalked shapes move the
     # area median off mid-height with thin parts the split runs along (its place there costs the
-    # loss little), these put the split across a wide surface. 0: none, and no draw
+    # loss little), these put the split across a wide surface. Measured (`export toy OUT --seed 1
+    # --init <the --stalked-share run above> --vae-recipe plane-split --vae-widths 24,48,48,48
+    # --image-size 256 --cameras rounds --stalked-share 0.15 --tapered-share 0.4 --pairs
+    # red/blue,yellow/purple --unet-caption-mix named=0.25,two_tone=0.35,free=0.4 --unet-steps 2400
+    # --minutes 44`: 2667 s, data 578 s, the UNet cut at 1211 steps, eps MSE 0.0226): SIMS at 20
+    # steps 0.99/0.88, 1.00/0.80 | 0.79/1.00 red over purple, 0.90/0.98 yellow over purple on bunny
+    # | suzanne. Suzanne's yellow/purple clears the bar, the first suzanne case to, but the split
+    # came down on both meshes (bunny's lower shares 0.92 -> 0.88 and 0.84 -> 0.80), where a split
+    # that read mid-height instead of the surface would rise on bunny: a shift, not that
+    # correction, and not told apart from the data's seed (seed 1 alone lowered the bundled
+    # recipe's split on every pair). The held-out tapered shapes' single views split well before
+    # it (0.95/0.96, 0.96/0.96 on the two-pair model; 0.97/0.97 after). `independent` at 20 steps:
+    # 0.94/0.94, 0.97/0.90 | 0.78/0.98, 0.88/0.97, so bunny's shortfall under SIMS is the
+    # sampler's: its ring views paint bunny's lower half 0.58-0.93 under SIMS, the top view 0.20.
+    # Not kept. 0: none, and no draw
     tapered_share: float = 0.0
     # weight of the attention-binding loss (:func:`attention_binding`): on two-tone rows, each
     # colour token's cross-attention over the picture is pulled onto its own half's surface. A
