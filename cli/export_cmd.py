@@ -196,14 +196,12 @@ def _toy_recipe(args):
         if not 0 <= args.frame_shift < 0.5:  # also refuses nan
             raise ConfigError(f"--frame-shift {args.frame_shift}: expected at least 0 and under 0.5")
         recipe = replace(recipe, frame_shift=args.frame_shift)
-    if args.stalked_share is not None:
-        if not 0 <= args.stalked_share <= 1:  # also refuses nan
-            raise ConfigError(f"--stalked-share {args.stalked_share}: expected a share from 0 to 1")
-        recipe = replace(recipe, stalked_share=args.stalked_share)
-    if args.tapered_share is not None:
-        if not 0 <= args.tapered_share <= 1:  # also refuses nan
-            raise ConfigError(f"--tapered-share {args.tapered_share}: expected a share from 0 to 1")
-        recipe = replace(recipe, tapered_share=args.tapered_share)
+    for name in ("stalked_share", "tapered_share"):  # the shape families' shares
+        share = getattr(args, name)
+        if share is not None:
+            if not 0 <= share <= 1:  # also refuses nan
+                raise ConfigError(f"--{name.replace('_', '-')} {share}: expected a share from 0 to 1")
+            recipe = replace(recipe, **{name: share})
     if recipe.stalked_share + recipe.tapered_share > 1:
         raise ConfigError(f"--stalked-share {recipe.stalked_share} and --tapered-share {recipe.tapered_share}: "
                           "together at most 1")
