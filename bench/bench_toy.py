@@ -3,7 +3,7 @@
     OMP_WAIT_POLICY=PASSIVE python bench/bench_toy.py [--model models/toy-sd2-depth]
         [--steps 10,20,50] [--seeds 4] [--meshes bunny.ply,suzanne.ply] [--grid docs/toy-grid.png]
         [--only named,two-tone,free] [--set KEY=VALUE ...] [--ablation ROWS] [--two-tone-views]
-        [--two-tone-by-view] [--two-tone-ceiling] [--two-tone-pairs all|FIRST:SECOND,...]
+        [--two-tone-by-view] [--two-tone-steps] [--two-tone-seeds] [--two-tone-ceiling] [--two-tone-pairs all|FIRST:SECOND,...]
         [--two-tone-reading] [--text-probe] [--cross-attention]
 
 Prints, from the model's manifest, the training's wall time per phase and final losses; the model
@@ -24,6 +24,10 @@ many colour classes); then per step count and sampler (``sims``, ``independent``
 meshes and on held-out procedural shapes: is a shortfall the model's or the sampler's?
 ``--two-tone-by-view`` splits each two-tone SIMS texture and, alone, each of its final decoded
 views: is a texture's shortfall every view's, or the one view's that owns those texels?
+``--two-tone-seeds`` splits single views of the ring cameras over ``--seeds`` seeds: how far does
+the model's own split move from one seed to the next?
+``--two-tone-steps`` splits, under each sampler, every step's decoded x0 views: at which step of
+which round does a sampler lose the split that another keeps?
 ``--two-tone-ceiling`` bakes, from each two-tone SIMS run's cameras, the exact split and its VAE
 round trip (``evaluation.two_tone_ceiling``): what a perfect UNet would get, with and without
 the model's latent space; each with its halves' median colours (a round trip can keep the shares
@@ -274,6 +278,40 @@ def two_tone_views(model, meshes, shapes: int = 8, steps: int = 20) -> None:
                          f"{own}/{len(sh)} with each half in its own named colour, "
                          f"split follows height {w[1] / (w[1] + w[2]):.2f}")
         print(f"two-tone single views, {label}: " + " | ".join(parts) + f" ({time.perf_counter() - t0:.0f} s)", flush=True)
+
+
+def two_tone_seeds(model, meshes, seeds: int, steps: int = 20) -> None:
+    """How much the model's single views (plain DDIM, no sampler) move the two-tone split from one
+    seed to the next: each two-tone prompt on each mesh from the object preset's ring cameras at
+    round 2's FOV (elevation 30, every 45 degrees), seeds 0 .. ``seeds`` - 1; per camera the mean
+    shares over the seeds and the lowest of each, then how many of all the views reach 0.9 on both
+    halves. A sampler that makes the views agree on one split cannot do better than the views' own
+    spread lets it; the independent sampler's fusion averages the spread."""
+    from texfusion_rt.cameras import preset_cameras
+    from texfusion_rt.consistency import two_tone_split
+    from texfusion_rt.evaluation import single_view_samples, two_tone_colours
+    from texfusion_rt.raycast import RayCaster
+    from texfusion_rt.texsize import round_fovs
+
+    for mesh in meshes:  # prepared meshes (load_mesh): normalized, y up
+        caster = RayCaster.from_mesh(mesh)
+        ring = [c for c in preset_cameras("object", round_fovs(mesh.vertices, "object")[1]) if c.elevation_deg < 60.0]
+        for prompt in TWO_TONE:
+            t0 = time.perf_counter()
+            first, second = two_tone_colours(prompt)
+            parts, both, total = [], 0, 0
+            for cam in ring:
+                views = single_view_samples(model, mesh, prompt, list(range(seeds)), steps=steps, camera=cam)
+                xyz, _ = caster.surface_points(cam, views[0].image.shape[0])
+                sh = np.array([(t.upper, t.lower) for t in
+                               (two_tone_split(xyz, v.image, first, second, mask=v.hit) for v in views)])
+                both += int((sh >= 0.9).all(axis=1).sum())
+                total += len(sh)
+                parts.append(f"{cam.azimuth_deg:.0f}: {sh[:, 0].mean():.2f}/{sh[:, 1].mean():.2f} "
+                             f"(lowest {sh[:, 0].min():.2f}/{sh[:, 1].min():.2f})")
+            print(f"two-tone single views by seed, {Path(mesh.source).name}, {prompt}, seeds 0-{seeds - 1}: "
+                  f"{both}/{total} views >= 0.9 on both ({time.perf_counter() - t0:.0f} s)", flush=True)
+            print("  " + " ".join(parts), flush=True)
 
 
 def _held_out_pair_views(model, shapes: int):
@@ -533,6 +571,85 @@ def two_tone_by_view(model, meshes, steps: int, extra: list) -> None:
                                   for c, t in zip(a.cameras, views)))
 
 
+def two_tone_steps(model, meshes, steps: int, samplers: list, extra: list) -> None:
+    """Where in a run the split is made or lost: each two-tone prompt (seed 0) under each sampler,
+    every denoiser call's x0 prediction decoded, and per step of each round the share of the ring
+    views' hit pixels above mid-height nearer the first colour and below nearer the second (a
+    latent pixel's colour: the mean of the 8 x 8 block it decodes to; height: its surface point in
+    the normalized frame), as the mean over the step's ring views with the worst lower share and its
+    camera, and the top views' lower share. A latent pixel's block mean is coarser than the bake,
+    so these shares sit below the texture's; compare them between samplers and steps. First, per
+    pair, which colour the latent midpoint of the two halves' flat pictures decodes to, and which
+    half it counts for: where views' outputs blend, the band goes to that half."""
+    from contextlib import closing
+
+    from texfusion_rt.config import load_config
+    from texfusion_rt.consistency import NAMED_COLOURS, nearer_first, nearest_named, two_tone_split
+    from texfusion_rt.evaluation import MEASURE_OVERRIDES, two_tone_colours
+    from texfusion_rt.pipeline import start_job, texture_steps
+
+    for prompt in TWO_TONE:  # where a blend of the two halves' latents counts
+        pair = two_tone_colours(prompt)
+        flat = np.stack([np.broadcast_to(np.asarray(NAMED_COLOURS[c], np.float32)[:, None, None] * 2.0 - 1.0,
+                                         (3, 64, 64)) for c in pair])
+        z = model.vae_encode(np.ascontiguousarray(flat), None)
+        blend = model.decode_views(0.5 * (z[:1] + z[1:]))[0, 16:48, 16:48].reshape(-1, 3).mean(axis=0)
+        print(f"{prompt}: the latent midpoint of flat {pair[0]} and {pair[1]} pictures decodes to "
+              f"{nearest_named(blend)}, counted for {pair[0] if nearer_first(blend, *pair) else pair[1]}")
+    for mesh in meshes:
+        for prompt in TWO_TONE:
+            first, second = two_tone_colours(prompt)
+            for sampler in samplers:
+                t0 = time.perf_counter()
+                cfg = load_config(None, list(MEASURE_OVERRIDES) + [f"rounds.steps={steps}",
+                                                                    f"rounds.sampler={sampler}"] + extra)
+                job = start_job(mesh, prompt, model, cfg, 0, None, None)
+                denoiser = job.make_denoiser()
+                calls = []  # (round, t, x0 (V, C, h, w), the V views' buffers)
+                rnd, last_t = 1, None
+                with closing(texture_steps(job)) as requests:
+                    try:
+                        request = next(requests)
+                        while True:
+                            eps = np.asarray(denoiser(request.x, request.t, request.depth, list(request.prompts)),
+                                             np.float32).reshape(request.x.shape)
+                            if last_t is not None and request.t > last_t:
+                                rnd = 2
+                            last_t = request.t
+                            a = float(job.abar[request.t])
+                            calls.append((rnd, request.t, (request.x - np.sqrt(1.0 - a) * eps) / np.sqrt(a),
+                                          request.views))
+                            request = requests.send(eps)
+                    except StopIteration as done:
+                        asset = done.value
+                tt = two_tone_split(asset.texel_xyz, asset.texture, first, second, mask=asset.seen)
+                print(f"two-tone by step, {Path(mesh.source).name}, {prompt}, {sampler}, steps {steps}: texture "
+                      f"{tt.upper:.2f}/{tt.lower:.2f} ({time.perf_counter() - t0:.0f} s)", flush=True)
+                rows: dict = {}
+                for rnd, t, x0, views in calls:
+                    images = model.decode_views(x0)
+                    for image, buf in zip(images, views):
+                        s = image.shape[0] // buf.height
+                        colour = image.reshape(buf.height, s, buf.width, s, 3).mean(axis=(1, 3))
+                        y = buf.xyz[..., 1]
+                        near = nearer_first(colour, first, second)
+                        up, low = buf.hit & (y > 0), buf.hit & (y < 0)
+                        rows.setdefault((rnd, t), []).append(
+                            (buf.camera, float(near[up].mean()) if up.any() else np.nan,
+                             float((~near[low]).mean()) if low.any() else np.nan))
+                def mean(shares: list) -> float:  # over the views that see that half
+                    seen = [v for v in shares if not np.isnan(v)]
+                    return float(np.mean(seen)) if seen else float("nan")
+
+                for (rnd, t), views in rows.items():
+                    ring = [v for v in views if v[0].elevation_deg < 60.0]
+                    top = [v[2] for v in views if v[0].elevation_deg >= 60.0]
+                    worst = min(ring, key=lambda v: np.nan_to_num(v[2], nan=2.0))
+                    print(f"  round {rnd} t {t:4d}: ring {mean([v[1] for v in ring]):.2f}/"
+                          f"{mean([v[2] for v in ring]):.2f}, lowest lower share {worst[2]:.2f} at "
+                          f"{worst[0].azimuth_deg:.0f}/{worst[0].elevation_deg:.0f}; top lower {mean(top):.2f}")
+
+
 def two_tone_ceiling(model, meshes, steps: int, extra: list) -> None:
     """Each two-tone prompt's SIMS texture (seed 0) beside the texture baked from the exact split
     as its cameras see it, and from the exact split's VAE round trip."""
@@ -604,6 +721,10 @@ def main() -> None:
                     help="only the two-tone split a perfect UNet would bake, with and without the model's VAE")
     ap.add_argument("--two-tone-by-view", action="store_true",
                     help="only the two-tone split of each SIMS texture and of each of its final views (first of --steps)")
+    ap.add_argument("--two-tone-seeds", action="store_true",
+                    help="only how far the single views' two-tone split moves between seeds (--seeds of them)")
+    ap.add_argument("--two-tone-steps", action="store_true",
+                    help="only the two-tone split of every step's x0 views, per sampler of --samplers (first of --steps)")
     ap.add_argument("--two-tone-pairs", default=None,
                     help="only the two-tone split of these ordered pairs FIRST:SECOND,... (or 'all' 56), first of --steps")
     ap.add_argument("--two-tone-reading", action="store_true",
@@ -641,6 +762,12 @@ def main() -> None:
         return
     if args.two_tone_pairs:
         two_tone_pairs(model, meshes, int(args.steps.split(",")[0]), args.two_tone_pairs, args.overrides)
+        return
+    if args.two_tone_seeds:
+        two_tone_seeds(model, meshes, args.seeds)
+        return
+    if args.two_tone_steps:
+        two_tone_steps(model, meshes, int(args.steps.split(",")[0]), args.samplers.split(","), args.overrides)
         return
     if args.two_tone_by_view:
         two_tone_by_view(model, meshes, int(args.steps.split(",")[0]), args.overrides)

@@ -265,9 +265,12 @@ class ToyRecipe:
     # correction, and not told apart from the data's seed (seed 1 alone lowered the bundled
     # recipe's split on every pair). The held-out tapered shapes' single views split well before
     # it (0.95/0.96, 0.96/0.96 on the two-pair model; 0.97/0.97 after). `independent` at 20 steps:
-    # 0.94/0.94, 0.97/0.90 | 0.78/0.98, 0.88/0.97, so bunny's shortfall under SIMS is the
-    # sampler's: its ring views paint bunny's lower half 0.58-0.93 under SIMS, the top view 0.20.
-    # Not kept. 0: none, and no draw
+    # 0.94/0.94, 0.97/0.90 | 0.78/0.98, 0.88/0.97: it fuses views that disagree. The model's own
+    # single views (8 seeds, bench_toy.py --two-tone-seeds) split bunny low from the front (the
+    # lower half 0.71-0.77 in the lower colour at azimuths 0 and 45) and high from the back (the
+    # upper half 0.87-0.89 in the upper colour at 180); SIMS makes the views agree, and where they
+    # disagree the upper colour wins (bench_toy.py --two-tone-steps; models/README.md). Not kept.
+    # 0: none, and no draw
     tapered_share: float = 0.0
     # weight of the attention-binding loss (:func:`attention_binding`): on two-tone rows, each
     # colour token's cross-attention over the picture is pulled onto its own half's surface. A
