@@ -128,7 +128,22 @@ class ToyRecipe:
     # steps) did not sharpen the split: SIMS at 20 steps gave named colours 6/8 | 7/8 and two-tone
     # 0.94/0.82, 0.17/0.97 | 0.81/0.67, 0.27/0.98 on bunny | suzanne (the defaults' model: 8/8,
     # 0.91/0.93, 0.95/0.85 | 8/8, 0.53/0.98, 0.73/0.86): which colour takes the middle changes
-    # from one training run to the next
+    # from one training run to the next. On the tapered 32x32 model (``tapered_share`` below),
+    # trained on with pair rows at 0.6 (`export toy OUT --seed 2 --init <that model> --vae-recipe
+    # plane-split --vae-widths 24,48,48,48 --image-size 256 --cameras rounds --stalked-share 0.15
+    # --tapered-share 0.4 --pairs red/blue,yellow/purple --unet-caption-mix
+    # named=0.2,two_tone=0.6,free=0.2 --unet-steps 2400 --minutes 42`: 2543 s, data 482 s, the
+    # UNet cut at 1278 steps, eps MSE 0.0206), bunny's front views split less low (8 seeds,
+    # bench_toy.py --two-tone-seeds: the lower half in the lower colour 0.87, 0.85, 0.94 at
+    # azimuths 0, 45, 315 for red/blue, before 0.76, 0.77, 0.84; views over 0.9 on both halves
+    # 35 and 37 of 64 on bunny, before 28 and 31; suzanne 15 and 38, before 21 and 43). SIMS at
+    # 20 steps 0.99/0.92, 1.00/0.81 | 0.77/0.99, 0.91/0.95 on bunny | suzanne: two of the four
+    # cases over the bar, each half in its own colour; `independent` 0.92/0.96, 0.97/0.93 |
+    # 0.76/0.99, 0.87/0.96; at 10 steps 0.99/0.92, 1.00/0.83 | 0.79/0.99, 0.89/0.95, at 50
+    # 0.99/0.87, 1.00/0.69 | 0.77/0.99, 0.87/0.93. Gate 16 | 16 of 16 clean, 5 | 6 classes; named
+    # 8/8 | 8/8; "an object" over 8 seeds 2 | 3 classes. Bunny yellow/purple stays at 0.81 under
+    # SIMS where its views improved and `independent` clears it. Not kept: 13 MB, over the
+    # bundle's 12, and short on two cases
     unet_caption_mix: dict = field(default_factory=lambda: {"named": 0.3, "two_tone": 0.2, "free": 0.5})
     # the ordered colour pairs of the two-tone captions (``export toy --pairs``): None is all 56 of
     # the 8 named colours (about 34 pictures each at the default data size); a shorter list puts
