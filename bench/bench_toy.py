@@ -587,6 +587,23 @@ def two_tone_steps(model, meshes, steps: int, samplers: list, extra: list) -> No
     from texfusion_rt.consistency import NAMED_COLOURS, nearer_first, nearest_named, two_tone_split
     from texfusion_rt.evaluation import MEASURE_OVERRIDES, two_tone_colours
     from texfusion_rt.pipeline import start_job, texture_steps
+    from texfusion_rt.sims import drive
+
+    def recorded(requests, calls: list):
+        """Pass a run's requests through unchanged, keeping each with its answer in ``calls``."""
+        with closing(requests):
+            request = next(requests)
+            while True:
+                eps = yield request
+                calls.append((request, np.asarray(eps, np.float32).reshape(request.x.shape)))
+                try:
+                    request = requests.send(eps)
+                except StopIteration as done:
+                    return done.value
+
+    def mean(shares: list) -> float:  # over the views that see that half
+        seen = [v for v in shares if not np.isnan(v)]
+        return float(np.mean(seen)) if seen else float("nan")
 
     for prompt in TWO_TONE:  # where a blend of the two halves' latents counts
         pair = two_tone_colours(prompt)
@@ -604,43 +621,28 @@ def two_tone_steps(model, meshes, steps: int, samplers: list, extra: list) -> No
                 cfg = load_config(None, list(MEASURE_OVERRIDES) + [f"rounds.steps={steps}",
                                                                     f"rounds.sampler={sampler}"] + extra)
                 job = start_job(mesh, prompt, model, cfg, 0, None, None)
-                denoiser = job.make_denoiser()
-                calls = []  # (round, t, x0 (V, C, h, w), the V views' buffers)
-                rnd, last_t = 1, None
-                with closing(texture_steps(job)) as requests:
-                    try:
-                        request = next(requests)
-                        while True:
-                            eps = np.asarray(denoiser(request.x, request.t, request.depth, list(request.prompts)),
-                                             np.float32).reshape(request.x.shape)
-                            if last_t is not None and request.t > last_t:
-                                rnd = 2
-                            last_t = request.t
-                            a = float(job.abar[request.t])
-                            calls.append((rnd, request.t, (request.x - np.sqrt(1.0 - a) * eps) / np.sqrt(a),
-                                          request.views))
-                            request = requests.send(eps)
-                    except StopIteration as done:
-                        asset = done.value
+                calls: list = []
+                asset = drive(recorded(texture_steps(job), calls), job.make_denoiser())
                 tt = two_tone_split(asset.texel_xyz, asset.texture, first, second, mask=asset.seen)
                 print(f"two-tone by step, {Path(mesh.source).name}, {prompt}, {sampler}, steps {steps}: texture "
                       f"{tt.upper:.2f}/{tt.lower:.2f} ({time.perf_counter() - t0:.0f} s)", flush=True)
                 rows: dict = {}
-                for rnd, t, x0, views in calls:
-                    images = model.decode_views(x0)
-                    for image, buf in zip(images, views):
+                rnd, last_t = 1, None
+                for request, eps in calls:
+                    if last_t is not None and request.t > last_t:  # round 2 starts over from t 500
+                        rnd = 2
+                    last_t = request.t
+                    a = float(job.abar[request.t])
+                    images = model.decode_views((request.x - np.sqrt(1.0 - a) * eps) / np.sqrt(a))  # x0
+                    for image, buf in zip(images, request.views):
                         s = image.shape[0] // buf.height
                         colour = image.reshape(buf.height, s, buf.width, s, 3).mean(axis=(1, 3))
                         y = buf.xyz[..., 1]
                         near = nearer_first(colour, first, second)
                         up, low = buf.hit & (y > 0), buf.hit & (y < 0)
-                        rows.setdefault((rnd, t), []).append(
+                        rows.setdefault((rnd, request.t), []).append(
                             (buf.camera, float(near[up].mean()) if up.any() else np.nan,
                              float((~near[low]).mean()) if low.any() else np.nan))
-                def mean(shares: list) -> float:  # over the views that see that half
-                    seen = [v for v in shares if not np.isnan(v)]
-                    return float(np.mean(seen)) if seen else float("nan")
-
                 for (rnd, t), views in rows.items():
                     ring = [v for v in views if v[0].elevation_deg < 60.0]
                     top = [v[2] for v in views if v[0].elevation_deg >= 60.0]
