@@ -14,7 +14,10 @@ many colour classes); then per step count and sampler (``sims``, ``independent``
   (Lab) to the named one, with the mean single-colour fraction and chroma;
 * two-tone: for "a red and blue object" and "a yellow and purple object", the share of seen
   texels above mid-height nearer the first colour and below nearer the second, and the named
-  colour nearest to each half's median with its chroma (are the halves the colours named at all?);
+  colour nearest to each half's median with its chroma (are the halves the colours named at all?),
+  and where the split sits: the height of the horizontal cut that fits the painted halves best,
+  from mid-height, and the share of texels on their side of it (``TwoTone.cut``: a clean band
+  too high or too low, or a mottled split?);
 * colour-free: "an object" over ``--seeds`` seeds: single-colour fraction, chroma, the median
   colour's name, and the cross-view disagreement of the decoded views (Delta E), with the ratio
   SIMS / independent.
@@ -156,7 +159,7 @@ def measure(mesh, model, steps: int, sampler: str, seeds: int, only: set, extra:
         parts = []
         for prompt in TWO_TONE:
             f = texture_figures(mesh, prompt, model, seed=0, overrides=over)
-            parts.append(f"{f.two_tone.upper:.2f}/{f.two_tone.lower:.2f} ({f.two_tone.halves()})")
+            parts.append(f"{f.two_tone.upper:.2f}/{f.two_tone.lower:.2f} ({f.two_tone.halves()}, {f.two_tone.band()})")
         row["two-tone"] = " ".join(parts)
     if "free" in only:
         fr, ch, dis, names = [], [], [], []
@@ -560,7 +563,8 @@ def two_tone_by_view(model, meshes, steps: int, extra: list) -> None:
             vote = two_tone_view_vote(a.views, a.cameras, caster, *two_tone_colours(prompt),
                                       rng=np.random.default_rng(0))
             print(f"two-tone by view, {Path(mesh.source).name}, {prompt}, steps {steps}: texture "
-                  f"{f.two_tone.upper:.2f}/{f.two_tone.lower:.2f} (halves {f.two_tone.halves()}), the views' majority "
+                  f"{f.two_tone.upper:.2f}/{f.two_tone.lower:.2f} (halves {f.two_tone.halves()}, {f.two_tone.band()}), "
+                  f"the views' majority "
                   f"{vote.upper:.2f}/{vote.lower:.2f} ({time.perf_counter() - t0:.0f} s)")
             first, second = (np.asarray(NAMED_COLOURS[c]) for c in two_tone_colours(prompt))
             at_median = np.where(a.texel_xyz[..., 1:2] > y_median, first, second)
@@ -665,7 +669,7 @@ def two_tone_ceiling(model, meshes, steps: int, extra: list) -> None:
             f = texture_figures(mesh, prompt, model, seed=0, overrides=overrides)
             c = ceiling(f.asset, model, *two_tone_colours(prompt), overrides=overrides)
             print(f"two-tone ceiling, {Path(mesh.source).name}, {prompt}, steps {steps}: SIMS "
-                  f"{f.two_tone.upper:.2f}/{f.two_tone.lower:.2f} ({f.two_tone.halves()}) | exact views "
+                  f"{f.two_tone.upper:.2f}/{f.two_tone.lower:.2f} ({f.two_tone.halves()}, {f.two_tone.band()}) | exact views "
                   f"{c.views.upper:.2f}/{c.views.lower:.2f} ({c.views.halves()}) | exact views through the "
                   f"VAE {c.vae.upper:.2f}/{c.vae.lower:.2f} ({c.vae.halves()}) "
                   f"({time.perf_counter() - t0:.0f} s)", flush=True)
@@ -697,7 +701,7 @@ def two_tone_pairs(model, meshes, steps: int, pairs: str, extra: list) -> None:
             if f.two_tone.halves_are(a, b):
                 own.append(f"{a}/{b}")
             print(f"two-tone pair, {Path(mesh.source).name}, {a} and {b}, steps {steps}: "
-                  f"{f.two_tone.upper:.2f}/{f.two_tone.lower:.2f}, halves {f.two_tone.halves()} "
+                  f"{f.two_tone.upper:.2f}/{f.two_tone.lower:.2f}, halves {f.two_tone.halves()}, {f.two_tone.band()} "
                   f"({time.perf_counter() - t0:.0f} s)", flush=True)
         print(f"two-tone pairs, {Path(mesh.source).name}, steps {steps}: {len(good)}/{len(chosen)} at 0.9/0.9 "
               f"({' '.join(good) or 'none'}); median upper {np.median(up):.2f}, lower {np.median(lo):.2f}; "

@@ -285,3 +285,27 @@ def test_two_tone_split_names_the_colour_each_half_is():
     assert (tt.upper, tt.lower) == (1.0, 1.0)
     assert tt.upper_chroma < COLOURFUL_CHROMA / 2 and tt.lower_chroma > COLOURFUL_CHROMA
     assert tt.halves().startswith(f"{tt.upper_colour} C") and not tt.halves_are("yellow", "purple")
+
+
+def test_two_tone_split_finds_where_a_shifted_band_sits():
+    """The best cut tells a clean band at the wrong height (the cut's height, fit 1) from a
+    mottled split (fit near a half), wherever each is."""
+    y = np.linspace(-0.5, 0.5, 201)
+    xyz = np.zeros((y.size, 3))
+    xyz[:, 1] = y
+    high = np.where(y[:, None] > 0.1, NAMED_COLOURS["red"], NAMED_COLOURS["blue"])
+    tt = two_tone_split(xyz, high, "red", "blue")
+    assert abs(tt.cut - 0.1) < 0.01 and tt.cut_fit == 1.0 and tt.upper < 0.9 and tt.lower == 1.0
+    assert tt.band() == "cut +0.10 (fit 1.00)"
+    # measured from ``mid``: the same band is at mid-height when mid is its height
+    at_mid = two_tone_split(xyz, high, "red", "blue", mid=0.1)
+    assert abs(at_mid.cut) < 0.01 and (at_mid.upper, at_mid.lower) == (1.0, 1.0)
+    low = np.where(y[:, None] > -0.2, NAMED_COLOURS["red"], NAMED_COLOURS["blue"])
+    assert abs(two_tone_split(xyz, low, "red", "blue").cut + 0.2) < 0.01
+    mottled = np.where(np.random.default_rng(0).random((y.size, 1)) < 0.5, NAMED_COLOURS["red"],
+                       NAMED_COLOURS["blue"])
+    assert two_tone_split(xyz, mottled, "red", "blue").cut_fit < 0.65
+    # one colour everywhere: every point is on its side with the cut beyond an end
+    all_red = np.broadcast_to(NAMED_COLOURS["red"], (y.size, 3))
+    one = two_tone_split(xyz, all_red, "red", "blue")
+    assert one.cut_fit == 1.0 and one.cut < -0.5

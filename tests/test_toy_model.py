@@ -147,7 +147,7 @@ def test_two_tone_paints_its_colours_the_right_way_up(model, mesh, first, second
     tt = f.two_tone
     assert tt.n_upper > 100 and tt.n_lower > 100
     assert tt.upper >= 0.9 and tt.lower >= 0.9, (
-        f"{first} above / {second} below: {tt.upper:.3f} / {tt.lower:.3f} of the seen texels")
+        f"{first} above / {second} below: {tt.upper:.3f} / {tt.lower:.3f} of the seen texels, {tt.band()}")
     assert tt.halves_are(first, second), f"{first} above / {second} below: the halves are {tt.halves()}"
 
 

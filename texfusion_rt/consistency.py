@@ -379,6 +379,11 @@ class TwoTone:
     two colours a point is nearer; these say whether each half is the colour the prompt names at
     all (a pale pink over a cyan scores as red over blue in the shares, and as pink over cyan here;
     a near-white over a cyan scores as yellow over purple, and as an upper chroma near 10 here).
+    cut, cut_fit (:func:`two_tone_split` only, else NaN): where the painted split sits. ``cut`` is
+    the height, relative to ``mid``, of the horizontal cut that puts the most counted points on
+    their colour's side (nearer ``first`` above it, the rest below); ``cut_fit`` is the share of
+    points it puts there. A high fit with a cut away from 0 is a clean band at the wrong height
+    (> 0: the second colour climbs above mid-height); a low fit is a mottled split, wherever it is.
     """
 
     upper: float
@@ -389,6 +394,8 @@ class TwoTone:
     lower_colour: str = ""
     upper_chroma: float = float("nan")
     lower_chroma: float = float("nan")
+    cut: float = float("nan")
+    cut_fit: float = float("nan")
 
     def halves_are(self, first: str, second: str) -> bool:
         """Is the upper half's median nearest to ``first`` and the lower half's to ``second``?"""
@@ -398,6 +405,33 @@ class TwoTone:
         """The halves' colours as the bench prints them: "pink C32/cyan C37"."""
         return "/".join(f"{name or '-'} C{chroma:.0f}" for name, chroma in
                         ((self.upper_colour, self.upper_chroma), (self.lower_colour, self.lower_chroma)))
+
+    def band(self) -> str:
+        """Where the split sits, as the bench prints it: "cut +0.09 (fit 0.97)"."""
+        return f"cut {self.cut:+.2f} (fit {self.cut_fit:.2f})"
+
+
+def best_cut(y: np.ndarray, above: np.ndarray) -> tuple[float, float]:
+    """(height, share): the horizontal cut of heights ``y`` (n,) that puts the most points on
+    their side, ``above`` (n,) bool saying which side each belongs to, and the share it puts
+    there. Cuts run between consecutive distinct heights and beyond both ends; among equally
+    good cuts, the one nearest 0. NaNs for no points."""
+    y = np.asarray(y, np.float64)
+    above = np.asarray(above, bool)
+    if y.size == 0:
+        return float("nan"), float("nan")
+    order = np.argsort(y, kind="stable")
+    ys, up = y[order], above[order]
+    # wrong[k]: points on the wrong side of a cut below sorted point k (k = 0 .. n).
+    below_up = np.concatenate([[0], np.cumsum(up)])
+    above_down = np.concatenate([[0], np.cumsum((~up)[::-1])])[::-1]
+    wrong = below_up + above_down
+    # a cut can only fall between distinct heights
+    valid = np.concatenate([[True], ys[1:] != ys[:-1], [True]])
+    heights = np.concatenate([[ys[0] - 1e-6], (ys[1:] + ys[:-1]) / 2.0, [ys[-1] + 1e-6]])
+    best = np.flatnonzero(valid & (wrong == wrong[valid].min()))
+    pick = best[np.argmin(np.abs(heights[best]))]
+    return float(heights[pick]), float(1.0 - wrong[pick] / ys.size)
 
 
 def nearer_first(colours: np.ndarray, first: Colour, second: Colour) -> np.ndarray:
@@ -443,10 +477,12 @@ def two_tone_split(
     lower = float((d_second[down] < d_first[down]).mean()) if n_down else float("nan")
     up_median = np.median(lab[up], axis=0) if n_up else np.full(3, np.nan)
     down_median = np.median(lab[down], axis=0) if n_down else np.full(3, np.nan)
+    cut, cut_fit = best_cut(yk - mid, d_first < d_second)
     return TwoTone(upper=upper, lower=lower, n_upper=n_up, n_lower=n_down,
                    upper_colour=_nearest_named_lab(up_median) if n_up else "",
                    lower_colour=_nearest_named_lab(down_median) if n_down else "",
-                   upper_chroma=float(chroma(up_median)), lower_chroma=float(chroma(down_median)))
+                   upper_chroma=float(chroma(up_median)), lower_chroma=float(chroma(down_median)),
+                   cut=cut, cut_fit=cut_fit)
 
 
 def two_tone_views(
