@@ -45,7 +45,11 @@ class ToyRecipe:
     # same 7680 pictures; seed 0, --minutes 42, all 4800 UNet steps, VAE 22.32 dB, eps MSE 0.0371)
     # split suzanne's single views better (0.84/0.89, 0.81/0.93) but not its texture: SIMS at 20
     # steps two-tone 0.90/0.75, 0.97/0.83 | 0.77/0.53, 0.69/0.93 on bunny | suzanne, named colours
-    # 4/8 | 5/8 (chroma 56), gate 15 and 16 of 16 clean. Not kept
+    # 4/8 | 5/8 (chroma 56), gate 15 and 16 of 16 clean. On the 32x32 pair-rows model (beside
+    # unet_caption_mix), trained on the same way for 42 minutes (seed 3, its command otherwise;
+    # 2550 s, data 541 s, the UNet cut at 1128 steps, eps MSE 0.0209): SIMS at 20 steps 0.98/0.91,
+    # 1.00/0.83 | 0.75/1.00, 0.87/0.98, so suzanne yellow/purple fell back under the bar;
+    # independent 0.94/0.94, 0.97/0.92 | 0.74/1.00, 0.86/0.95. Not kept
     meshes: int = 640
     views_per_mesh: int = 12
     # pictures' side in pixels; the latents (and the runtime's default latent resolution) are an
@@ -143,7 +147,12 @@ class ToyRecipe:
     # 0.99/0.87, 1.00/0.69 | 0.77/0.99, 0.87/0.93. Gate 16 | 16 of 16 clean, 5 | 6 classes; named
     # 8/8 | 8/8; "an object" over 8 seeds 2 | 3 classes. Bunny yellow/purple stays at 0.81 under
     # SIMS where its views improved and `independent` clears it. Not kept: 13 MB, over the
-    # bundle's 12, and short on two cases
+    # bundle's 12, and short on two cases. Trained on again from that model's twice-the-shapes
+    # run (beside ``meshes``) with pair rows at 0.8 (named=0.1,two_tone=0.8,free=0.1, seed 4,
+    # 2562 s, the UNet cut at 1152 steps, eps MSE 0.0221): SIMS at 20 steps 0.99/0.88, 1.00/0.83 |
+    # 0.74/1.00, 0.92/0.95 with a pink lower half, none of the four cases; independent 0.97/0.95,
+    # 0.99/0.91 | 0.73/1.00, 0.88/0.96. Suzanne red/blue's band stays at +0.08 (TwoTone.cut). Not
+    # kept
     unet_caption_mix: dict = field(default_factory=lambda: {"named": 0.3, "two_tone": 0.2, "free": 0.5})
     # the ordered colour pairs of the two-tone captions (``export toy --pairs``): None is all 56 of
     # the 8 named colours (about 34 pictures each at the default data size); a shorter list puts

@@ -67,7 +67,9 @@ def test_named_colours_land_on_their_colour(model, mesh):
 # sub-pixel rays past the silhouette: 0.95/0.85 and
 # 0.53/0.98; with Algorithm 1's nearest-texel write: 0.87/0.97, 0.96/0.83; 0.49/0.99, 0.73/0.78;
 # the sampler settings before the lead view's background: 0.84/0.92, 0.97/0.71; 0.56/0.95,
-# 0.71/0.72). The split is right way up, but one colour spreads across mid-height.
+# 0.71/0.72). The split is right way up, but one colour spreads across mid-height. The best
+# horizontal cut (TwoTone.cut, in the normalized frame; bunny is 0.98 tall, suzanne 0.71) sits at
+# -0.02 and -0.03 on bunny (fit 0.93, 0.92) and +0.12 and +0.07 on suzanne (fit 0.83 both).
 # Not only on unseen shapes: on 8 held-out procedural shapes of the training generator (single
 # views, azimuth 0 and 135, elevation 30, 20 steps), the model gives 0.83/0.91 (red/blue) and
 # 0.91/0.68 (yellow/purple), and none of the 16 views per pair reaches 0.9 on both halves.
