@@ -3,7 +3,7 @@
     OMP_WAIT_POLICY=PASSIVE python bench/bench_toy.py [--model models/toy-sd2-depth]
         [--steps 10,20,50] [--seeds 4] [--meshes bunny.ply,suzanne.ply] [--grid docs/toy-grid.png]
         [--only named,two-tone,free] [--set KEY=VALUE ...] [--ablation ROWS] [--two-tone-views]
-        [--two-tone-by-view] [--two-tone-steps] [--two-tone-seeds] [--two-tone-ceiling] [--two-tone-pairs all|FIRST:SECOND,...]
+        [--two-tone-by-view] [--two-tone-steps] [--two-tone-seeds] [--two-tone-elevations] [--two-tone-ceiling] [--two-tone-pairs all|FIRST:SECOND,...]
         [--two-tone-reading] [--text-probe] [--cross-attention]
 
 Prints, from the model's manifest, the training's wall time per phase and final losses; the model
@@ -29,6 +29,8 @@ meshes and on held-out procedural shapes: is a shortfall the model's or the samp
 views: is a texture's shortfall every view's, or the one view's that owns those texels?
 ``--two-tone-seeds`` splits single views of the ring cameras over ``--seeds`` seeds: how far does
 the model's own split move from one seed to the next?
+``--two-tone-elevations`` splits single views from four azimuths at elevations 20, 30 and 40
+over ``--seeds`` seeds: does the band the model paints move with the camera's elevation?
 ``--two-tone-steps`` splits, under each sampler, every step's decoded x0 views: at which step of
 which round does a sampler lose the split that another keeps?
 ``--two-tone-ceiling`` bakes, from each two-tone SIMS run's cameras, the exact split and its VAE
@@ -315,6 +317,42 @@ def two_tone_seeds(model, meshes, seeds: int, steps: int = 20) -> None:
             print(f"two-tone single views by seed, {Path(mesh.source).name}, {prompt}, seeds 0-{seeds - 1}: "
                   f"{both}/{total} views >= 0.9 on both ({time.perf_counter() - t0:.0f} s)", flush=True)
             print("  " + " ".join(parts), flush=True)
+
+
+def two_tone_elevations(model, meshes, seeds: int, steps: int = 20,
+                        elevations: tuple = (20.0, 30.0, 40.0)) -> None:
+    """Where the model's single views (plain DDIM, no sampler) put the two-tone band, by camera
+    elevation: each two-tone prompt on each mesh from azimuths 0, 90, 180 and 270 at each of
+    ``elevations`` (round 2's FOV and distance), seeds 0 .. ``seeds`` - 1; per elevation the
+    mean and spread of the best cut's height (``TwoTone.cut``), its fit and the mean shares. The
+    object preset's cameras sit at 30 degrees and round 1 jitters them by up to 10: a band that
+    moves with elevation is read from the image row, not from the height."""
+    from texfusion_rt.cameras import CAMERA_DISTANCE, orbit_camera
+    from texfusion_rt.consistency import two_tone_split
+    from texfusion_rt.evaluation import single_view_samples, two_tone_colours
+    from texfusion_rt.raycast import RayCaster
+    from texfusion_rt.texsize import round_fovs
+
+    for mesh in meshes:  # prepared meshes (load_mesh): normalized, y up
+        caster = RayCaster.from_mesh(mesh)
+        fov = round_fovs(mesh.vertices, "object")[1]
+        for prompt in TWO_TONE:
+            t0 = time.perf_counter()
+            first, second = two_tone_colours(prompt)
+            parts = []
+            for elevation in elevations:
+                splits = []
+                for azimuth in (0.0, 90.0, 180.0, 270.0):
+                    cam = orbit_camera(azimuth, elevation, fov, CAMERA_DISTANCE)
+                    views = single_view_samples(model, mesh, prompt, list(range(seeds)), steps=steps, camera=cam)
+                    xyz, _ = caster.surface_points(cam, views[0].image.shape[0])
+                    splits += [two_tone_split(xyz, v.image, first, second, mask=v.hit) for v in views]
+                cuts = np.array([t.cut for t in splits])
+                parts.append(f"{elevation:.0f}: cut {cuts.mean():+.3f} (sd {cuts.std():.3f}, fit "
+                             f"{np.mean([t.cut_fit for t in splits]):.2f}) "
+                             f"{np.mean([t.upper for t in splits]):.2f}/{np.mean([t.lower for t in splits]):.2f}")
+            print(f"two-tone single views by elevation, {Path(mesh.source).name}, {prompt}, seeds 0-{seeds - 1}: "
+                  + " | ".join(parts) + f" ({time.perf_counter() - t0:.0f} s)", flush=True)
 
 
 def _held_out_pair_views(model, shapes: int):
@@ -729,6 +767,8 @@ def main() -> None:
                     help="only the two-tone split of each SIMS texture and of each of its final views (first of --steps)")
     ap.add_argument("--two-tone-seeds", action="store_true",
                     help="only how far the single views' two-tone split moves between seeds (--seeds of them)")
+    ap.add_argument("--two-tone-elevations", action="store_true",
+                    help="only where single views put the two-tone band, by camera elevation (--seeds per camera)")
     ap.add_argument("--two-tone-steps", action="store_true",
                     help="only the two-tone split of every step's x0 views, per sampler of --samplers (first of --steps)")
     ap.add_argument("--two-tone-pairs", default=None,
@@ -771,6 +811,9 @@ def main() -> None:
         return
     if args.two_tone_seeds:
         two_tone_seeds(model, meshes, args.seeds)
+        return
+    if args.two_tone_elevations:
+        two_tone_elevations(model, meshes, args.seeds)
         return
     if args.two_tone_steps:
         two_tone_steps(model, meshes, int(args.steps.split(",")[0]), args.samplers.split(","), args.overrides)
