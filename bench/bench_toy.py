@@ -285,6 +285,18 @@ def two_tone_views(model, meshes, shapes: int = 8, steps: int = 20) -> None:
         print(f"two-tone single views, {label}: " + " | ".join(parts) + f" ({time.perf_counter() - t0:.0f} s)", flush=True)
 
 
+def _single_view_splits(model, mesh, caster, prompt: str, cam, seeds: int, steps: int) -> list:
+    """The two-tone split (:class:`~texfusion_rt.consistency.TwoTone`) of the single views
+    (plain DDIM) of ``prompt`` from ``cam``, seeds 0 .. ``seeds`` - 1."""
+    from texfusion_rt.consistency import two_tone_split
+    from texfusion_rt.evaluation import single_view_samples, two_tone_colours
+
+    first, second = two_tone_colours(prompt)
+    views = single_view_samples(model, mesh, prompt, list(range(seeds)), steps=steps, camera=cam)
+    xyz, _ = caster.surface_points(cam, views[0].image.shape[0])
+    return [two_tone_split(xyz, v.image, first, second, mask=v.hit) for v in views]
+
+
 def two_tone_seeds(model, meshes, seeds: int, steps: int = 20) -> None:
     """How much the model's single views (plain DDIM, no sampler) move the two-tone split from one
     seed to the next: each two-tone prompt on each mesh from the object preset's ring cameras at
@@ -293,8 +305,6 @@ def two_tone_seeds(model, meshes, seeds: int, steps: int = 20) -> None:
     halves. A sampler that makes the views agree on one split cannot do better than the views' own
     spread lets it; the independent sampler's fusion averages the spread."""
     from texfusion_rt.cameras import preset_cameras
-    from texfusion_rt.consistency import two_tone_split
-    from texfusion_rt.evaluation import single_view_samples, two_tone_colours
     from texfusion_rt.raycast import RayCaster
     from texfusion_rt.texsize import round_fovs
 
@@ -303,13 +313,10 @@ def two_tone_seeds(model, meshes, seeds: int, steps: int = 20) -> None:
         ring = [c for c in preset_cameras("object", round_fovs(mesh.vertices, "object")[1]) if c.elevation_deg < 60.0]
         for prompt in TWO_TONE:
             t0 = time.perf_counter()
-            first, second = two_tone_colours(prompt)
             parts, both, total = [], 0, 0
             for cam in ring:
-                views = single_view_samples(model, mesh, prompt, list(range(seeds)), steps=steps, camera=cam)
-                xyz, _ = caster.surface_points(cam, views[0].image.shape[0])
                 sh = np.array([(t.upper, t.lower) for t in
-                               (two_tone_split(xyz, v.image, first, second, mask=v.hit) for v in views)])
+                               _single_view_splits(model, mesh, caster, prompt, cam, seeds, steps)])
                 both += int((sh >= 0.9).all(axis=1).sum())
                 total += len(sh)
                 parts.append(f"{cam.azimuth_deg:.0f}: {sh[:, 0].mean():.2f}/{sh[:, 1].mean():.2f} "
@@ -328,8 +335,6 @@ def two_tone_elevations(model, meshes, seeds: int, steps: int = 20,
     object preset's cameras sit at 30 degrees and round 1 jitters them by up to 10: a band that
     moves with elevation is read from the image row, not from the height."""
     from texfusion_rt.cameras import CAMERA_DISTANCE, orbit_camera
-    from texfusion_rt.consistency import two_tone_split
-    from texfusion_rt.evaluation import single_view_samples, two_tone_colours
     from texfusion_rt.raycast import RayCaster
     from texfusion_rt.texsize import round_fovs
 
@@ -338,15 +343,12 @@ def two_tone_elevations(model, meshes, seeds: int, steps: int = 20,
         fov = round_fovs(mesh.vertices, "object")[1]
         for prompt in TWO_TONE:
             t0 = time.perf_counter()
-            first, second = two_tone_colours(prompt)
             parts = []
             for elevation in elevations:
                 splits = []
                 for azimuth in (0.0, 90.0, 180.0, 270.0):
                     cam = orbit_camera(azimuth, elevation, fov, CAMERA_DISTANCE)
-                    views = single_view_samples(model, mesh, prompt, list(range(seeds)), steps=steps, camera=cam)
-                    xyz, _ = caster.surface_points(cam, views[0].image.shape[0])
-                    splits += [two_tone_split(xyz, v.image, first, second, mask=v.hit) for v in views]
+                    splits += _single_view_splits(model, mesh, caster, prompt, cam, seeds, steps)
                 cuts = np.array([t.cut for t in splits])
                 parts.append(f"{elevation:.0f}: cut {cuts.mean():+.3f} (sd {cuts.std():.3f}, fit "
                              f"{np.mean([t.cut_fit for t in splits]):.2f}) "
