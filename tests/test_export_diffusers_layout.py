@@ -7,8 +7,10 @@ The hub layout: ``model_index.json``, ``unet/ vae/ text_encoder/`` (save_pretrai
 ``tokenizer_config.json`` (SD2's: the special tokens map pads with ``"!"``),
 ``scheduler/scheduler_config.json`` of a PNDMScheduler, and the pipeline's own depth estimator
 (``depth_estimator/``, a DPT, here a tiny one) and ``feature_extractor/``, which the export
-ignores. Older folders' scheduler configs have no ``prediction_type``: both variants are
-exported, loaded and checked.
+ignores. The folder as saved is exported, loaded and checked. Older folders' scheduler configs
+have no ``prediction_type``; that variant differs from it in that file alone, so it is checked
+where the export reads the file: it gives the same scheduler settings, epsilon included, and so
+the same manifest (exporting its identical graphs again would only repeat the export's 50 s).
 """
 
 from __future__ import annotations
@@ -88,8 +90,8 @@ def _export(src: Path, out: Path) -> subprocess.CompletedProcess:
 
 @pytest.fixture(scope="module")
 def hub(tmp_path_factory):
-    """(source folder, {variant: exported model folder}) for the scheduler config as saved
-    (with ``prediction_type``) and without it."""
+    """(source folder as saved, a copy whose scheduler config has no ``prediction_type``, the
+    source's exported model folder)."""
     root = tmp_path_factory.mktemp("hub")
     src = _hub_folder(root)
     old = root / "older" / src.name
@@ -98,16 +100,13 @@ def hub(tmp_path_factory):
     sched = json.loads(cfg_path.read_text())
     del sched["prediction_type"]
     cfg_path.write_text(json.dumps(sched, indent=2))
-    out = {}
-    for variant, folder in (("with", src), ("without", old)):
-        r = _export(folder, root / f"model-{variant}")
-        assert r.returncode == 0, r.stderr[-2000:]
-        out[variant] = root / f"model-{variant}"
-    return src, out
+    r = _export(src, root / "model")
+    assert r.returncode == 0, r.stderr[-2000:]
+    return src, old, root / "model"
 
 
 def test_hub_layout_is_what_diffusers_writes(hub):
-    src, _ = hub
+    src, _, _ = hub
     index = json.loads((src / "model_index.json").read_text())
     assert index["_class_name"] == "StableDiffusionDepth2ImgPipeline"
     assert {"unet", "vae", "text_encoder", "tokenizer", "scheduler", "depth_estimator", "feature_extractor"} <= set(index)
@@ -118,18 +117,17 @@ def test_hub_layout_is_what_diffusers_writes(hub):
     assert "prediction_type" in json.loads((src / "scheduler" / "scheduler_config.json").read_text())
 
 
-@pytest.mark.parametrize("variant", ["with", "without"])
-def test_exported_folder_loads_with_diffusers_scheduler_defaults(hub, variant):
+def test_exported_folder_loads_with_diffusers_scheduler_defaults(hub):
     from texfusion_rt.models import load_model
 
-    _, models = hub
-    model = load_model(models[variant], provider="cpu", threads=2)
+    _, _, folder = hub
+    model = load_model(folder, provider="cpu", threads=2)
     sc = model.scheduler_config
     assert model.prediction_type == sc["prediction_type"] == "epsilon"
     assert (sc["num_train_timesteps"], sc["beta_schedule"]) == (1000, "scaled_linear")
     assert sc["beta_start"] == pytest.approx(0.00085) and sc["beta_end"] == pytest.approx(0.012)
-    manifest = json.loads((models[variant] / "manifest.json").read_text())
-    assert manifest["scheduler"]["prediction_type"] == "epsilon"  # filled at export too
+    manifest = json.loads((folder / "manifest.json").read_text())
+    assert manifest["scheduler"]["prediction_type"] == "epsilon"
     assert not any("depth" in name or "feature" in name for name in manifest["files"])
     # SD2's tokenizer: the special tokens map's "!" pads (id 0), not the config's end token
     assert (model.manifest.text["pad_id"], model.manifest.text["pad_token"]) == (0, "!")
@@ -137,20 +135,36 @@ def test_exported_folder_loads_with_diffusers_scheduler_defaults(hub, variant):
     assert ids[0] == 49406 and (ids[ids.tolist().index(49407) + 1:] == 0).all()
 
 
+def test_older_scheduler_config_without_prediction_type_reads_as_epsilon(hub):
+    """The older folder as the export reads it: diffusers' default (epsilon) where its scheduler
+    config leaves ``prediction_type`` out, every other setting and every weight as the folder
+    saved with it, so its export writes the same manifest and graphs."""
+    from texfusion_rt.export.sd2_depth import load_diffusers
+
+    src, old, _ = hub
+    assert "prediction_type" not in json.loads((old / "scheduler" / "scheduler_config.json").read_text())
+    saved, older = load_diffusers(src), load_diffusers(old)
+    assert older.scheduler["prediction_type"] == "epsilon"
+    assert older.scheduler == saved.scheduler
+    for a, b in ((saved.unet, older.unet), (saved.vae, older.vae), (saved.text_encoder, older.text_encoder)):
+        sa, sb = a.state_dict(), b.state_dict()
+        assert sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k]) for k in sa)
+
+
 def test_exported_folder_textures_a_mesh(hub, prepared):
     from texfusion_rt.config import load_config
     from texfusion_rt.models import load_model
     from texfusion_rt.pipeline import texture_mesh
 
-    _, models = hub
-    model = load_model(models["without"], provider="cpu", threads=2)
+    _, _, folder = hub
+    model = load_model(folder, provider="cpu", threads=2)
     asset = texture_mesh(prepared("bunny.ply"), "a red vase", model, config=load_config(None, FAST), seed=0)
     assert asset.texture.shape == (128, 128, 3) and np.isfinite(asset.texture).all()
     assert asset.report["unet_calls"] > 0 and asset.report["texture_coverage"] > 0
 
 
 def test_unknown_prediction_type_is_refused_at_export_in_one_line(hub, tmp_path):
-    src, _ = hub
+    src, _, _ = hub
     bad = tmp_path / "bad"
     shutil.copytree(src, bad, ignore=shutil.ignore_patterns("depth_estimator", "feature_extractor"))
     cfg_path = bad / "scheduler" / "scheduler_config.json"
