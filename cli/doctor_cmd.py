@@ -7,7 +7,7 @@ import os
 import platform
 import sys
 
-from texfusion_rt.models import MODEL_ENV, available_providers, default_model, resolve_provider
+from texfusion_rt.models import MODEL_ENV, THREADS_ENV, available_providers, default_model, default_threads, resolve_provider
 
 PACKAGES = ("texfusion-rt", "numpy", "onnxruntime", "onnxruntime-gpu", "tokenizers", "trimesh",
             "embreex", "xatlas", "OpenImageIO", "scipy", "pillow", "torch", "diffusers",
@@ -22,6 +22,9 @@ def report() -> list[str]:
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "CUDA_VISIBLE_DEVICES"):
         if var in os.environ:
             lines.append(f"{var:<15} {os.environ[var]}")
+    threads = default_threads()
+    lines.append(f"threads         {threads} per session (from {THREADS_ENV}; texture --threads overrides)" if threads
+                 else f"threads         onnxruntime's default, one per physical core ({THREADS_ENV} or texture --threads sets it)")
     for name in PACKAGES:
         try:
             ver = md.version(name)

@@ -7,22 +7,32 @@ Test modules take these from here (``from conftest import ...``) and never impor
 The shared meshes live in ``../shared/meshes`` beside the checkout. Without them the tests that
 need them skip, except when ``CI`` is set: there a missing mesh fails the suite, so that a CI run
 cannot pass by skipping its real-mesh tests.
+
+Each pytest-xdist worker runs with ``OMP_NUM_THREADS`` set to its share of the cores (unless the
+environment sets it), before numpy loads: numpy's BLAS, torch, and the runtime's onnxruntime
+sessions (:func:`texfusion_rt.models.default_threads`) follow it, here and in the commands the
+tests start, so that two workers on two cores do not run four spinning thread pools. Measured
+there: the toy model's texture runs take 6.3 s each instead of 11.5 s, with the same bytes.
 """
 
 from __future__ import annotations
 
-import ast
-import json
 import os
-import shutil
-import subprocess
-import sys
-from pathlib import Path
 
-import numpy as np
-import pytest
+if "PYTEST_XDIST_WORKER_COUNT" in os.environ and "OMP_NUM_THREADS" not in os.environ:
+    os.environ["OMP_NUM_THREADS"] = str(max(1, (os.cpu_count() or 1) // int(os.environ["PYTEST_XDIST_WORKER_COUNT"])))
 
-from texfusion_rt.mesh import load_mesh
+import ast  # noqa: E402
+import json  # noqa: E402
+import shutil  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+from texfusion_rt.mesh import load_mesh  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED_MESHES = REPO.parent / "shared" / "meshes"

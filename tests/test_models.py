@@ -55,6 +55,29 @@ def test_bundled_model_facts(model):
     assert total < 8.5e6, f"bundled model is {total / 1e6:.1f} MB"
 
 
+@pytest.mark.parametrize("value,expected", [("3", 3), ("2,1", 2), (" 4 ", 4), ("0", None), ("", None),
+                                            ("abc", None), ("-1", None)])
+def test_default_threads_follow_omp_num_threads(monkeypatch, value, expected):
+    from texfusion_rt.models import default_threads
+
+    monkeypatch.setenv("OMP_NUM_THREADS", value)
+    assert default_threads() == expected
+
+
+def test_sessions_asked_for_no_threads_take_omp_num_threads(monkeypatch):
+    """OMP_NUM_THREADS caps a session given no threads; threads asked for win; without either,
+    onnxruntime's default (0: one per core)."""
+    def intra_op(m):
+        return {g.threads for g in m.graphs.values()}, {g.session.get_session_options().intra_op_num_threads
+                                                         for g in m.graphs.values()}
+
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")
+    assert intra_op(load_model(BUNDLED, provider="cpu")) == ({1}, {1})
+    assert intra_op(load_model(BUNDLED, provider="cpu", threads=2)) == ({2}, {2})
+    monkeypatch.delenv("OMP_NUM_THREADS")
+    assert intra_op(load_model(BUNDLED, provider="cpu")) == ({None}, {0})
+
+
 def test_scaling_factor_comes_from_manifest(folder_copy):
     _edit_manifest(folder_copy, lambda d: d.__setitem__("scaling_factor", 0.5))
     m = load_model(folder_copy, provider="cpu")
@@ -328,9 +351,16 @@ def test_cli_model_verify(folder_copy):
     assert len(lines) == 1 and "tokenizer.json: sha256 mismatch" in lines[0]
 
 
-def test_cli_doctor():
+def test_cli_doctor(monkeypatch):
     r = _cli("doctor")
     assert r.returncode == 0 and "CPUExecutionProvider" in r.stdout and "onnxruntime" in r.stdout
+    for value, says in (("3", "threads         3 per session (from OMP_NUM_THREADS"),
+                        (None, "threads         onnxruntime's default")):
+        if value is None:
+            monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+        else:
+            monkeypatch.setenv("OMP_NUM_THREADS", value)
+        assert says in _cli("doctor").stdout
 
 
 # ---- ControlNet backbone (paper section 4.3) ---------------------------------------------------

@@ -342,7 +342,8 @@ class OutputConfig:
 
 @dataclass(frozen=True)
 class RuntimeConfig:
-    """provider : "cpu", "cuda" or None (CUDA when available). threads : intra-op threads (None: onnxruntime's default)."""
+    """provider : "cpu", "cuda" or None (CUDA when available). threads : intra-op threads (None:
+    ``OMP_NUM_THREADS`` where set, else onnxruntime's default; :func:`texfusion_rt.models.default_threads`)."""
 
     provider: Literal["cpu", "cuda"] | None = None
     threads: int | None = None
@@ -350,7 +351,7 @@ class RuntimeConfig:
     def __post_init__(self) -> None:
         if self.threads is not None and self.threads < 1:
             raise ConfigError(f"runtime.threads = {self.threads}; expected a positive integer (or none: "
-                              "onnxruntime's default)")
+                              "OMP_NUM_THREADS, else onnxruntime's default)")
 
 
 @dataclass(frozen=True)

@@ -5,11 +5,20 @@ each numpy input to the session's type. Provider choice: ``None`` -> the CUDA ex
 when onnxruntime offers it, else CPU; ``"cuda"`` / ``"cpu"`` force one. On CUDA, inputs are copied
 once into device buffers and outputs are bound on the device (IO binding), so a UNet step copies
 host->device and device->host once each; on CPU a plain ``run``.
+
+Threads: a session asked for none (``threads=None``, ``runtime.threads`` unset) takes
+``OMP_NUM_THREADS`` where that holds a positive integer, the per-process cap that job schedulers,
+render-farm slots and test runners set and that numpy's BLAS and torch already follow, and which
+onnxruntime's own thread pool does not read; without it, onnxruntime's default (a thread per
+physical core, spinning while it waits). Measured on 2 cores with two processes texturing at once
+(the toy model, bunny, 20 steps): 11.5 s a run each at onnxruntime's default, 6.3 s with one
+thread each (``OMP_NUM_THREADS=1``), the same texture bytes.
 """
 
 from __future__ import annotations
 
 import logging
+import os
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -29,6 +38,15 @@ _ORT_TYPES = {
     "tensor(int32)": ("int32", np.int32),
 }
 PROVIDERS = {"cpu": "CPUExecutionProvider", "cuda": "CUDAExecutionProvider"}
+THREADS_ENV = "OMP_NUM_THREADS"
+
+
+def default_threads() -> int | None:
+    """Intra-op threads of a session asked for none: ``OMP_NUM_THREADS`` where its first (or
+    only) entry is a positive integer (OpenMP also takes a list, "4,2", per nesting level), else
+    None: onnxruntime's default."""
+    first = os.environ.get(THREADS_ENV, "").split(",")[0].strip()
+    return int(first) if first.isdigit() and int(first) > 0 else None
 
 
 def _ort():
@@ -89,6 +107,8 @@ class Graph:
         opts = ort.SessionOptions()
         opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         opts.log_severity_level = 3
+        threads = threads or default_threads()
+        self.threads = threads
         if threads:
             opts.intra_op_num_threads = int(threads)
             opts.inter_op_num_threads = 1
