@@ -11,8 +11,9 @@ cannot pass by skipping its real-mesh tests.
 Each pytest-xdist worker runs with ``OMP_NUM_THREADS`` set to its share of the cores (unless the
 environment sets it), before numpy loads: numpy's BLAS, torch, and the runtime's onnxruntime
 sessions (:func:`texfusion_rt.models.default_threads`) follow it, here and in the commands the
-tests start, so that two workers on two cores do not run four spinning thread pools. Measured
-there: the toy model's texture runs take 6.3 s each instead of 11.5 s, with the same bytes.
+tests start, so that two workers on two cores do not run four spinning thread pools
+(``bench/bench_threads.py``: 0.63-0.83 x the time per texture run, the same bytes; the suite
+565 s against 728-786 s on two cores).
 """
 
 from __future__ import annotations

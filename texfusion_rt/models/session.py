@@ -11,8 +11,10 @@ Threads: a session asked for none (``threads=None``, ``runtime.threads`` unset) 
 render-farm slots and test runners set and that numpy's BLAS and torch already follow, and which
 onnxruntime's own thread pool does not read; without it, onnxruntime's default (a thread per
 physical core, spinning while it waits). Measured on 2 cores with two processes texturing at once
-(the toy model, bunny, 20 steps): 11.5 s a run each at onnxruntime's default, 6.3 s with one
-thread each (``OMP_NUM_THREADS=1``), the same texture bytes.
+(``bench/bench_threads.py``: the toy model, bunny, 20 steps): with ``OMP_NUM_THREADS=1`` each
+run takes 0.63-0.83 x the time it takes at onnxruntime's default (12.0 -> 7.6 s, 10.6 -> 8.8 s
+on a busier machine), with the same texture bytes; one process alone takes the same time either
+way (``OMP_NUM_THREADS=2``: 1.01 x).
 """
 
 from __future__ import annotations
