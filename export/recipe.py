@@ -217,7 +217,14 @@ class ToyRecipe:
     text_identity: float = 0.0
     # how the depth maps map inverse depth to [-1, 1] (:data:`texfusion_rt.depth.NORMALIZATIONS`);
     # the manifest's ``depth.normalize`` tells the runtime. "view" is SD2-depth's per-image
-    # normalization; "object" fixes the range by the camera distance, so depth is absolute
+    # normalization; "object" fixes the range by the camera distance, so depth is absolute.
+    # Measured at 32x32 latents, trained on from the pair-rows model (beside unet_caption_mix)
+    # with "object" (seed 5, the rest of its command, 2542 s, the UNet cut at 1104 steps, eps MSE
+    # 0.0198): the two-tone band still rises about 0.05 per 10 degrees of camera elevation in
+    # single views (bench_toy.py --two-tone-elevations; bunny red/blue -0.05 / +0.01 / +0.05 at
+    # 20 / 30 / 40, suzanne +0.01 / +0.06 / +0.10, within 0.01 of that model), and SIMS at 20
+    # steps gives 0.99/0.92, 1.00/0.88 | 0.78/0.99, 0.85/0.99; independent 0.97/0.97, 0.99/0.95 |
+    # 0.79/1.00, 0.84/0.98. Not kept
     depth_normalize: str = "view"
     # where the training cameras sit: "orbit" (:func:`random_camera`), elevation mostly 10-50
     # degrees and any FOV between the tight and the bounding-sphere fit; "rounds"
