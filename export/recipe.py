@@ -224,7 +224,9 @@ class ToyRecipe:
     # single views (bench_toy.py --two-tone-elevations; bunny red/blue -0.05 / +0.01 / +0.05 at
     # 20 / 30 / 40, suzanne +0.01 / +0.06 / +0.10, within 0.01 of that model), and SIMS at 20
     # steps gives 0.99/0.92, 1.00/0.88 | 0.78/0.99, 0.85/0.99; independent 0.97/0.97, 0.99/0.95 |
-    # 0.79/1.00, 0.84/0.98. Not kept
+    # 0.79/1.00, 0.84/0.98. Trained on again from it (seed 6, the UNet cut at 1092 steps, 2196 on
+    # absolute depth in all): the same slope (bunny -0.05 / +0.01 / +0.05, suzanne +0.02 / +0.07 /
+    # +0.11), SIMS 0.99/0.94, 1.00/0.88 | 0.74/1.00, 0.84/0.99. Neither kept
     depth_normalize: str = "view"
     # where the training cameras sit: "orbit" (:func:`random_camera`), elevation mostly 10-50
     # degrees and any FOV between the tight and the bounding-sphere fit; "rounds"
