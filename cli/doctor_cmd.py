@@ -7,7 +7,8 @@ import os
 import platform
 import sys
 
-from texfusion_rt.models import MODEL_ENV, THREADS_ENV, available_providers, default_model, default_threads, resolve_provider
+from texfusion_rt.models import (MODEL_ENV, THREADS_ENV, available_providers, default_model, default_threads,
+                                 resolve_provider)
 
 PACKAGES = ("texfusion-rt", "numpy", "onnxruntime", "onnxruntime-gpu", "tokenizers", "trimesh",
             "embreex", "xatlas", "OpenImageIO", "scipy", "pillow", "torch", "diffusers",
@@ -19,12 +20,15 @@ def report() -> list[str]:
     lines = [f"python          {platform.python_version()} ({sys.executable})",
              f"platform        {platform.platform()}",
              f"cpu cores       {os.cpu_count()}"]
-    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "CUDA_VISIBLE_DEVICES"):
+    for var in (THREADS_ENV, "MKL_NUM_THREADS", "CUDA_VISIBLE_DEVICES"):
         if var in os.environ:
             lines.append(f"{var:<15} {os.environ[var]}")
     threads = default_threads()
-    lines.append(f"threads         {threads} per session (from {THREADS_ENV}; texture --threads overrides)" if threads
-                 else f"threads         onnxruntime's default, one per physical core ({THREADS_ENV} or texture --threads sets it)")
+    if threads:
+        lines.append(f"threads         {threads} per session (from {THREADS_ENV}; texture --threads overrides)")
+    else:
+        lines.append(f"threads         onnxruntime's default, one per physical core "
+                     f"({THREADS_ENV} or texture --threads sets it)")
     for name in PACKAGES:
         try:
             ver = md.version(name)

@@ -12,4 +12,5 @@ from .model import DEFAULT_MODEL_NAME, MODEL_ENV, Denoiser, Model, default_model
 from .session import THREADS_ENV, available_providers, default_threads, resolve_provider
 
 __all__ = ["FORMAT_VERSION", "Manifest", "read_manifest", "Model", "Denoiser", "load_model",
-           "available_providers", "resolve_provider", "default_threads", "THREADS_ENV", "default_model", "DEFAULT_MODEL_NAME", "MODEL_ENV"]
+           "available_providers", "resolve_provider", "default_threads", "THREADS_ENV", "default_model",
+           "DEFAULT_MODEL_NAME", "MODEL_ENV"]
